@@ -1,0 +1,63 @@
+"""H_MLC: the label-free score of multi-view layout consistency.
+
+All frames' floor boundaries of a room are lifted to the world and binned in the top view
+(world x, z). Consistent layouts pile up on the same wall cells, so the entropy of that 2D
+histogram is low; inconsistent ones smear out. The defaults follow the official
+implementation (DESIGN section 3): floor points only; keep the points whose distance from the
+median centre is below its 99th percentile; square cells of ``grid_size`` pose units aligned
+at ``min - 20 cells``; counts normalised to a distribution; entropy in bits.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mlc.geometry import FLOOR, boundaries_to_world
+
+DEFAULT_GRID_SIZE = 0.025
+GRID_PADDING_CELLS = 20
+OUTLIER_QUANTILE = 0.99
+
+
+def floor_points_world(phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.ndarray) -> np.ndarray:
+    """Finite world points ``(P, 3)`` of all frames' floor boundaries, inliers only.
+
+    Inliers: distance from the median centre strictly below its 99th percentile, so that a
+    few far-off points (a floor boundary near the horizon) do not stretch the histogram.
+    """
+    points = boundaries_to_world(phi_coords, poses, cam_h)[:, FLOOR].reshape(-1, 3)
+    points = points[np.isfinite(points).all(axis=1)]
+    if len(points) == 0:
+        raise ValueError("no floor boundary point could be lifted (all NaN or at/above the horizon)")
+    distance = np.linalg.norm(points - np.median(points, axis=0), axis=1)
+    inliers = distance < np.quantile(distance, OUTLIER_QUANTILE)
+    return points[inliers] if inliers.any() else points
+
+
+def top_view_cells(points_world: np.ndarray, grid_size: float = DEFAULT_GRID_SIZE) -> np.ndarray:
+    """Integer top-view cell ``(ix, iz)`` of each world point ``(P, 3)``: ``(P, 2)``.
+
+    Cell edges start ``GRID_PADDING_CELLS`` cells below the minimum x and z.
+    """
+    if not grid_size > 0:
+        raise ValueError(f"grid_size must be positive, got {grid_size}")
+    xz = points_world[:, [0, 2]]
+    return np.floor((xz - xz.min(axis=0)) / grid_size).astype(np.int64) + GRID_PADDING_CELLS
+
+
+def histogram_entropy(counts: np.ndarray) -> float:
+    """Shannon entropy in bits of non-negative counts normalised to a distribution."""
+    counts = np.asarray(counts, dtype=np.float64).ravel()
+    p = counts[counts > 0] / counts.sum()
+    return float(-(p * np.log2(p)).sum())
+
+
+def h_mlc(phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.ndarray, grid_size: float = DEFAULT_GRID_SIZE) -> float:
+    """H_MLC of one room in bits: entropy of the top-view histogram of its floor boundaries.
+
+    ``phi_coords``: (N, 2, W) radians; ``poses``: (N, 4, 4) camera-to-world; ``cam_h``: (N,).
+    A dataset's H_MLC is the mean of this over its rooms.
+    """
+    cells = top_view_cells(floor_points_world(phi_coords, poses, cam_h), grid_size)
+    _, counts = np.unique(cells, axis=0, return_counts=True)
+    return histogram_entropy(counts)

@@ -1,0 +1,221 @@
+"""Equirectangular conventions, SE(3) helpers, lifting of layout boundaries and re-projection.
+
+Every convention of DESIGN section 3 lives here and nowhere else:
+
+* Column ``u`` of a ``W``-wide panorama has longitude ``theta = ((u + 0.5) / W - 0.5) * 2 pi``;
+  row ``v`` of an ``H``-high one has latitude ``phi = ((v + 0.5) / H - 0.5) * pi``;
+  ``phi > 0`` is below the horizon.
+* Camera frame: x right, y down, z forward; the bearing of ``(theta, phi)`` is
+  ``(cos phi sin theta, sin phi, cos phi cos theta)``.
+* A pose is the 4x4 camera-to-world matrix, ``X_world = R @ X_cam + t``; quaternions are
+  Hamilton ``[qx, qy, qz, qw]``. The world is gravity-aligned with y down, so the floor of a
+  frame is the plane ``y_cam = +cam_h``.
+* A layout boundary ``phi_coords`` is ``(2, W)`` radians: row 0 ceiling (negative), row 1 floor.
+
+Points that cannot be lifted (a floor boundary at or above the horizon, a ceiling boundary at
+or below it, NaN input) become NaN points; re-projecting a NaN point gives column -1 and NaN phi.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+CEILING, FLOOR = 0, 1
+QUATERNION_NORM_TOLERANCE = 1e-3
+
+
+def column_longitudes(width: int) -> np.ndarray:
+    """Longitude ``theta`` (radians) of each of the ``width`` columns' centres, shape ``(W,)``."""
+    return ((np.arange(width, dtype=np.float64) + 0.5) / width - 0.5) * 2.0 * np.pi
+
+
+def row_latitudes(height: int) -> np.ndarray:
+    """Latitude ``phi`` (radians, positive below the horizon) of each row's centre, ``(H,)``."""
+    return ((np.arange(height, dtype=np.float64) + 0.5) / height - 0.5) * np.pi
+
+
+def longitude_to_column(theta: np.ndarray, width: int) -> np.ndarray:
+    """Nearest column of longitudes ``theta`` (radians, any shape), wrapping at the seam."""
+    return np.floor((np.asarray(theta) / (2.0 * np.pi) + 0.5) * width).astype(np.int64) % width
+
+
+def bearings(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """Unit bearings ``(..., 3)`` in the camera frame for broadcastable ``theta`` and ``phi``."""
+    theta, phi = np.broadcast_arrays(np.asarray(theta, np.float64), np.asarray(phi, np.float64))
+    cos_phi = np.cos(phi)
+    return np.stack([cos_phi * np.sin(theta), np.sin(phi), cos_phi * np.cos(theta)], axis=-1)
+
+
+def spherical(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Longitude and latitude ``(theta, phi)`` of camera-frame points ``(..., 3)``."""
+    x, y, z = points[..., 0], points[..., 1], points[..., 2]
+    return np.arctan2(x, z), np.arctan2(y, np.hypot(x, z))
+
+
+def quaternion_to_rotation(quaternion: np.ndarray) -> np.ndarray:
+    """Rotation matrix ``(3, 3)`` of a Hamilton quaternion ``[qx, qy, qz, qw]``.
+
+    Raises ``ValueError`` unless the quaternion is finite and of unit norm within 1e-3: a
+    silently normalised quaternion would hide a corrupt pose file.
+    """
+    q = np.asarray(quaternion, dtype=np.float64)
+    if q.shape != (4,):
+        raise ValueError(f"quaternion must have 4 values [qx, qy, qz, qw], got shape {q.shape}")
+    if not np.all(np.isfinite(q)):
+        raise ValueError(f"quaternion has non-finite values: {q.tolist()}")
+    norm = float(np.linalg.norm(q))
+    if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+        raise ValueError(f"quaternion must have unit norm (within {QUATERNION_NORM_TOLERANCE}), got norm {norm:.6g}")
+    x, y, z, w = q / norm
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def rotation_to_quaternion(rotation: np.ndarray) -> np.ndarray:
+    """Hamilton quaternion ``[qx, qy, qz, qw]`` (with ``qw >= 0``) of a rotation matrix ``(3, 3)``."""
+    r = np.asarray(rotation, dtype=np.float64)
+    # Shepperd's method: branch on the largest diagonal term to stay well conditioned.
+    trace = np.trace(r)
+    if trace > 0:
+        s = 2.0 * np.sqrt(1.0 + trace)
+        q = np.array([(r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, s / 4])
+    else:
+        i = int(np.argmax(np.diag(r)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + r[i, i] - r[j, j] - r[k, k])
+        q = np.empty(4)
+        q[i] = s / 4
+        q[j] = (r[j, i] + r[i, j]) / s
+        q[k] = (r[k, i] + r[i, k]) / s
+        q[3] = (r[k, j] - r[j, k]) / s
+    q /= np.linalg.norm(q)
+    return q if q[3] >= 0 else -q
+
+
+def pose_matrix(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """Camera-to-world 4x4 pose from a rotation ``(3, 3)`` and a translation ``(3,)``."""
+    pose = np.eye(4)
+    pose[:3, :3] = rotation
+    pose[:3, 3] = translation
+    return pose
+
+
+def pose_from_quaternion(quaternion: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """Camera-to-world 4x4 pose from ``[qx, qy, qz, qw]`` and a translation ``(3,)``."""
+    t = np.asarray(translation, dtype=np.float64)
+    if t.shape != (3,) or not np.all(np.isfinite(t)):
+        raise ValueError(f"translation must be 3 finite numbers, got {np.asarray(translation).tolist()}")
+    return pose_matrix(quaternion_to_rotation(quaternion), t)
+
+
+def yaw_rotation(yaw_rad: float) -> np.ndarray:
+    """Rotation about the (downward) world y axis; yaw 0 looks along +z, yaw pi/2 along +x."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def invert_pose(pose: np.ndarray) -> np.ndarray:
+    """Inverse of rigid poses ``(..., 4, 4)`` (world-to-camera from camera-to-world)."""
+    pose = np.asarray(pose, dtype=np.float64)
+    rotation_t = np.swapaxes(pose[..., :3, :3], -1, -2)
+    inverse = np.zeros_like(pose)
+    inverse[..., :3, :3] = rotation_t
+    inverse[..., :3, 3] = -np.einsum("...ij,...j->...i", rotation_t, pose[..., :3, 3])
+    inverse[..., 3, 3] = 1.0
+    return inverse
+
+
+def transform_points(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 pose to points ``(..., 3)``: ``R @ p + t``."""
+    pose = np.asarray(pose, dtype=np.float64)
+    return np.asarray(points, dtype=np.float64) @ pose[:3, :3].T + pose[:3, 3]
+
+
+def check_boundaries(phi_coords: np.ndarray, cam_h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Validate and convert a stack of boundaries ``(N, 2, W)`` and camera heights ``(N,)``.
+
+    NaN boundaries are allowed (they are masked downstream); camera heights must be positive.
+    """
+    phi_coords = np.asarray(phi_coords, dtype=np.float64)
+    cam_h = np.asarray(cam_h, dtype=np.float64)
+    if phi_coords.ndim != 3 or phi_coords.shape[1] != 2 or phi_coords.shape[2] < 1:
+        raise ValueError(f"phi_coords must have shape (N, 2, W), got {phi_coords.shape}")
+    if cam_h.shape != (phi_coords.shape[0],):
+        raise ValueError(f"cam_h must have shape ({phi_coords.shape[0]},) to match phi_coords, got {cam_h.shape}")
+    if not np.all(np.isfinite(cam_h) & (cam_h > 0)):
+        raise ValueError(f"cam_h must be finite and positive, got {cam_h.tolist()}")
+    return phi_coords, cam_h
+
+
+def check_poses(poses: np.ndarray, n_frames: int) -> np.ndarray:
+    """Validate a stack of rigid camera-to-world poses ``(N, 4, 4)``."""
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.shape != (n_frames, 4, 4):
+        raise ValueError(f"poses must have shape ({n_frames}, 4, 4) to match phi_coords, got {poses.shape}")
+    if not np.all(np.isfinite(poses)):
+        raise ValueError("poses contain non-finite values")
+    rotations = poses[:, :3, :3]
+    error = np.abs(rotations @ np.swapaxes(rotations, 1, 2) - np.eye(3)).max(axis=(1, 2))
+    if np.any(error > 1e-3):
+        raise ValueError(f"poses must be rigid: frame {int(np.argmax(error))} has a non-orthonormal rotation")
+    return poses
+
+
+def ceiling_heights(phi_coords: np.ndarray, cam_h: np.ndarray) -> np.ndarray:
+    """Per-frame distance from camera to ceiling, ``(N,)``, in the units of ``cam_h``.
+
+    ``h_c = mean_theta(cam_h * tan(-phi_ceiling) / tan(phi_floor))`` over the columns where both
+    boundaries are valid (the 360-MLC supplementary); NaN for a frame with no such column.
+    """
+    phi_coords, cam_h = check_boundaries(phi_coords, cam_h)
+    phi_c, phi_f = phi_coords[:, CEILING], phi_coords[:, FLOOR]
+    valid = (phi_c < 0) & (phi_f > 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.where(valid, np.tan(-phi_c) / np.tan(phi_f), 0.0)
+    count = valid.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, cam_h * ratio.sum(axis=1) / count, np.nan)
+
+
+def lift_boundaries(phi_coords: np.ndarray, cam_h: np.ndarray) -> np.ndarray:
+    """Lift boundaries ``(N, 2, W)`` to 3D points ``(N, 2, W, 3)`` in each camera's frame.
+
+    Floor point = bearing * (cam_h / bearing_y); ceiling point = bearing * (-h_c / bearing_y)
+    with the frame's ceiling height of :func:`ceiling_heights`. A floor boundary at or above
+    the horizon, a ceiling boundary at or below it, or NaN input gives a NaN point.
+    """
+    phi_coords, cam_h = check_boundaries(phi_coords, cam_h)
+    theta = column_longitudes(phi_coords.shape[2])
+    rays = bearings(theta, phi_coords)  # (N, 2, W, 3)
+    plane_y = np.stack([-ceiling_heights(phi_coords, cam_h), cam_h], axis=1)  # (N, 2)
+    liftable = np.stack([phi_coords[:, CEILING] < 0, phi_coords[:, FLOOR] > 0], axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        scale = np.where(liftable, plane_y[:, :, None] / rays[..., 1], np.nan)
+    return rays * scale[..., None]
+
+
+def boundaries_to_world(phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.ndarray) -> np.ndarray:
+    """Lift boundaries ``(N, 2, W)`` and move them to world coordinates: ``(N, 2, W, 3)``."""
+    points = lift_boundaries(phi_coords, cam_h)
+    poses = check_poses(poses, points.shape[0])
+    n, _, width, _ = points.shape
+    world = points.reshape(n, 2 * width, 3) @ np.swapaxes(poses[:, :3, :3], 1, 2) + poses[:, None, :3, 3]
+    return world.reshape(n, 2, width, 3)
+
+
+def reproject(points_world: np.ndarray, pose: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Re-project world points ``(..., 3)`` into a frame with camera-to-world ``pose``.
+
+    Returns the nearest column (int64, wrapping at the seam; -1 for NaN points) and the
+    latitude ``phi`` (radians; NaN for NaN points), both of shape ``(...)``.
+    """
+    points_cam = transform_points(points_world, invert_pose(pose))
+    theta, phi = spherical(points_cam)
+    valid = np.isfinite(phi) & np.isfinite(theta)
+    cols = np.where(valid, longitude_to_column(np.where(valid, theta, 0.0), width), -1)
+    return cols, np.where(valid, phi, np.nan)

@@ -1,0 +1,1 @@
+"""Procedural multi-view rooms: exact footprints, camera placements and their layout boundaries."""
