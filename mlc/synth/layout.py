@@ -17,14 +17,13 @@ import shapely.validation
 from mlc.geometry import CEILING, FLOOR, column_longitudes, pose_matrix, yaw_rotation
 
 
-def ray_polygon_distances(origin_xz: np.ndarray, directions_xz: np.ndarray, footprint_xz: np.ndarray) -> np.ndarray:
-    """Distance along each ray to the nearest edge of a closed polygon.
+def ray_edge_distances(origin_xz: np.ndarray, directions_xz: np.ndarray, polygon_xz: np.ndarray) -> np.ndarray:
+    """Distance along each ray to each edge of a closed polygon, ``inf`` where it misses: (R, K).
 
-    ``origin_xz``: (2,); ``directions_xz``: (R, 2) unit vectors; ``footprint_xz``: (K, 2)
-    vertices in order (the last joins the first). Returns (R,) distances, ``inf`` where a ray
-    hits no edge (the origin is outside the room).
+    ``origin_xz``: (2,); ``directions_xz``: (R, 2) unit vectors; ``polygon_xz``: (K, 2)
+    vertices in order (edge k joins vertex k to vertex k + 1, the last to the first).
     """
-    starts = np.asarray(footprint_xz, dtype=np.float64)
+    starts = np.asarray(polygon_xz, dtype=np.float64)
     edges = np.roll(starts, -1, axis=0) - starts  # (K, 2)
     to_start = starts - np.asarray(origin_xz, dtype=np.float64)  # (K, 2)
 
@@ -37,7 +36,23 @@ def ray_polygon_distances(origin_xz: np.ndarray, directions_xz: np.ndarray, foot
         t = cross(to_start[None], edges[None]) / denominator  # along the ray
         s = cross(to_start[None], d) / denominator  # along the edge
     hit = (np.abs(denominator) > 1e-12) & (t > 1e-9) & (s >= 0.0) & (s <= 1.0)
-    return np.where(hit, t, np.inf).min(axis=1)
+    return np.where(hit, t, np.inf)
+
+
+def ray_polygon_hits(origin_xz: np.ndarray, directions_xz: np.ndarray, polygon_xz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance along each ray to the nearest edge of a closed polygon, and that edge's index.
+
+    Returns (R,) distances, ``inf`` where a ray hits no edge, and (R,) edge indices (-1 there).
+    """
+    t = ray_edge_distances(origin_xz, directions_xz, polygon_xz)
+    nearest = t.argmin(axis=1)
+    distance = t[np.arange(len(t)), nearest]
+    return distance, np.where(np.isfinite(distance), nearest, -1)
+
+
+def ray_polygon_distances(origin_xz: np.ndarray, directions_xz: np.ndarray, footprint_xz: np.ndarray) -> np.ndarray:
+    """Distance along each ray to the nearest edge of a closed polygon (``inf`` if none)."""
+    return ray_polygon_hits(origin_xz, directions_xz, footprint_xz)[0]
 
 
 def footprint_boundaries(
@@ -76,10 +91,20 @@ class RoomViews:
 
 
 def sample_camera_positions(
-    footprint_xz: np.ndarray, n: int, rng: np.random.Generator, min_wall_distance: float = 0.5
+    footprint_xz: np.ndarray,
+    n: int,
+    rng: np.random.Generator,
+    min_wall_distance: float = 0.5,
+    obstacles: tuple[np.ndarray, ...] = (),
+    min_obstacle_distance: float = 0.4,
 ) -> np.ndarray:
-    """``n`` top-view positions ``(n, 2)`` uniformly inside the footprint, at least ``min_wall_distance`` from every wall."""
+    """``n`` top-view positions ``(n, 2)`` uniformly inside the footprint.
+
+    Each is at least ``min_wall_distance`` from every wall and ``min_obstacle_distance`` from
+    every obstacle polygon (furniture footprints).
+    """
     polygon = shapely.Polygon(footprint_xz)
+    keep_out = shapely.union_all([shapely.Polygon(o) for o in obstacles]) if obstacles else None
     if not polygon.is_valid:
         raise ValueError(f"footprint is not a simple polygon: {shapely.validation.explain_validity(polygon)}")
     min_x, min_z, max_x, max_z = polygon.bounds
@@ -87,7 +112,10 @@ def sample_camera_positions(
     for _ in range(1000):
         candidates = rng.uniform((min_x, min_z), (max_x, max_z), size=(4 * n, 2))
         inside = shapely.contains_xy(polygon, candidates[:, 0], candidates[:, 1])
-        far = shapely.distance(polygon.exterior, shapely.points(candidates)) >= min_wall_distance
+        points = shapely.points(candidates)
+        far = shapely.distance(polygon.exterior, points) >= min_wall_distance
+        if keep_out is not None:
+            far &= shapely.distance(keep_out, points) >= min_obstacle_distance
         positions = np.concatenate([positions, candidates[inside & far]])
         if len(positions) >= n:
             return positions[:n]

@@ -1,0 +1,79 @@
+"""Frames per second of the synthetic renderer and of whole-frame generation, on this machine.
+
+``render`` is ``render_panorama`` alone; ``generate`` is what ``mlc synth`` does per frame
+(render, exact labels, JPEG encoding, atomic writes). Rooms are drawn from both domains.
+
+    .venv/bin/python benchmarks/renderer.py            # print the table
+    .venv/bin/python benchmarks/renderer.py --write    # and update BENCHMARKS.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from common import write_section  # noqa: E402
+
+from mlc.geometry import pose_matrix, yaw_rotation  # noqa: E402
+from mlc.synth.generate import SynthConfig, generate_dataset  # noqa: E402
+from mlc.synth.layout import sample_camera_positions  # noqa: E402
+from mlc.synth.render import render_panorama  # noqa: E402
+from mlc.synth.rooms import random_room  # noqa: E402
+
+TARGETS_FPS = {256: 4.0, 512: 1.0}
+
+
+def render_fps(domain: str, height: int, frames: int) -> float:
+    """Median frames per second of ``render_panorama`` over ``frames`` random views of random rooms."""
+    rng = np.random.default_rng(0)
+    times = []
+    for i in range(frames):
+        spec = random_room(domain, rng)
+        (x, z), = sample_camera_positions(spec.footprint_xz, 1, rng, obstacles=tuple(b.footprint_xz for b in spec.furniture))
+        pose = pose_matrix(yaw_rotation(rng.uniform(-np.pi, np.pi)), (x, -1.5, z))
+        start = time.perf_counter()
+        render_panorama(spec, pose, 1.5, height, noise_seed=i)
+        times.append(time.perf_counter() - start)
+    return 1.0 / float(np.median(times))
+
+
+def generate_fps(domain: str, height: int, rooms: int, views: int) -> float:
+    """Frames per second of ``generate_dataset`` (whole frames written to disk)."""
+    with tempfile.TemporaryDirectory() as out:
+        start = time.perf_counter()
+        generate_dataset(out, SynthConfig(domain=domain, rooms=rooms, views=views, height=height, seed=0))
+        return rooms * views / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--frames", type=int, default=12)
+    parser.add_argument("--write", action="store_true", help="update BENCHMARKS.md")
+    args = parser.parse_args()
+    rows = ["| size | domain | render (median) | generate (whole frames) | target |", "|---|---|---:|---:|---:|"]
+    for height, target in TARGETS_FPS.items():
+        for domain in ("source", "target"):
+            render = render_fps(domain, height, args.frames)
+            generate = generate_fps(domain, height, rooms=max(1, args.frames // 4), views=4)
+            verdict = "met" if generate >= target else "MISSED"
+            rows.append(f"| {height}x{2 * height} | {domain} | {render:.1f} frames/s | {generate:.1f} frames/s | {target:g} frames/s ({verdict}) |")
+            print(rows[-1], flush=True)
+    if args.write:
+        body = "\n".join(
+            [
+                f"One process, numpy on the CPU; {args.frames} random views of random rooms per row. "
+                "Command: `.venv/bin/python benchmarks/renderer.py --write`.",
+                "",
+                *rows,
+            ]
+        )
+        write_section("renderer", "## Synthetic renderer\n\n" + body)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,348 @@
+"""The on-disk scene format of the public multi-view layout datasets (DESIGN section 4).
+
+```
+<data_dir>/
+  img/<frame>.jpg|.png                 equirectangular RGB, 2:1
+  geometry_info/<frame>.json           {"translation": [tx,ty,tz], "quaternion": [qx,qy,qz,qw], "cam_h": h}
+  labels/gt/<frame>.npz                optional: key "phi_coords", (2, W) float radians
+  scene_list__<split>.json             {"<room>": ["<frame>", ...], ...}
+```
+
+Reading validates every frame. A frame or room that breaks a rule is *rejected*: reported with
+its path and a one-line reason and set aside, while the rest loads. Only a data directory that
+cannot be read at all (missing, or no readable scene list) raises :class:`DataDirError`.
+
+The ZInD-style geometry variant is read too, recognised by its keys: ``translation: [x, z]``
+(top-view position), ``rotation`` (yaw in degrees about the downward y axis, 0 looking along
++z, 90 along +x), ``camera_height``, optional ``ceiling_height`` and ``scale`` (pose units per
+coordinate, default 1). It becomes the pose ``scale * (x, -camera_height, z)`` with that yaw,
+the floor being the world plane y = 0, and ``cam_h = scale * camera_height``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from dataclasses import asdict, dataclass, field
+from io import BytesIO
+from pathlib import Path
+
+import numpy as np
+
+from mlc.atomic import write_bytes_atomic, write_text_atomic
+from mlc.geometry import pose_from_quaternion, quaternion_to_rotation, rotation_to_quaternion, yaw_rotation
+from mlc.scenes.images import InvalidImage, check_image_bytes, decode_rgb, encode_image
+
+FRAME_NAME = re.compile(r"[A-Za-z0-9_.-]+")
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+MAX_TRANSLATION = 1e5  # pose units: beyond this a translation is corrupt, not a building
+MAX_JSON_BYTES = 1 << 20
+MIN_FRAMES_PER_ROOM = 2
+
+
+class InvalidInput(ValueError):
+    """A frame or file that breaks a rule of the format; the message is the one-line reason."""
+
+
+class DataDirError(Exception):
+    """The data directory itself cannot be used (missing, or no readable scene list)."""
+
+
+@dataclass(frozen=True)
+class FrameGeometry:
+    """A frame's camera: camera-to-world translation and quaternion ``[qx, qy, qz, qw]``, height above the floor."""
+
+    translation: np.ndarray
+    quaternion: np.ndarray
+    cam_h: float
+    ceiling_height: float | None = None
+
+    @property
+    def pose(self) -> np.ndarray:
+        """Camera-to-world 4x4 pose."""
+        return pose_from_quaternion(self.quaternion, self.translation)
+
+    def to_json(self) -> dict:
+        return {"translation": self.translation.tolist(), "quaternion": self.quaternion.tolist(), "cam_h": self.cam_h}
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One validated frame: where its files are, its image size and its camera."""
+
+    name: str
+    room: str
+    image_path: Path
+    geometry_path: Path
+    label_path: Path | None
+    height: int
+    width: int
+    geometry: FrameGeometry
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self.geometry.pose
+
+    @property
+    def cam_h(self) -> float:
+        return self.geometry.cam_h
+
+
+@dataclass(frozen=True)
+class Room:
+    """A room: the unit of multi-view consistency, with at least two valid frames."""
+
+    name: str
+    frames: tuple[Frame, ...]
+
+    @property
+    def poses(self) -> np.ndarray:
+        """(N, 4, 4) camera-to-world poses."""
+        return np.stack([frame.pose for frame in self.frames])
+
+    @property
+    def cam_h(self) -> np.ndarray:
+        """(N,) camera heights."""
+        return np.array([frame.cam_h for frame in self.frames])
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """Something set aside: a frame (or a room, named in ``frame``), its path and the reason."""
+
+    frame: str
+    path: str
+    reason: str
+
+
+@dataclass
+class SceneSplit:
+    """The valid rooms of one split and everything that was rejected on the way."""
+
+    data_dir: Path
+    split: str
+    rooms: dict[str, Room] = field(default_factory=dict)
+    rejected: list[Rejection] = field(default_factory=list)
+
+    def report(self) -> dict:
+        """The ``mlc validate`` report: valid frames per room and the rejections."""
+        return {
+            "rooms": {name: len(room.frames) for name, room in self.rooms.items()},
+            "rejected": [asdict(rejection) for rejection in self.rejected],
+        }
+
+
+def scene_list_path(data_dir: Path, split: str) -> Path:
+    return Path(data_dir) / f"scene_list__{split}.json"
+
+
+def read_scene_list(data_dir: Path, split: str) -> dict:
+    """The raw scene list of a split; raises :class:`DataDirError` when it cannot be used at all."""
+    data_dir = Path(data_dir)
+    if not data_dir.is_dir():
+        raise DataDirError(f"{data_dir}: not a directory")
+    path = scene_list_path(data_dir, split)
+    if not path.is_file():
+        available = sorted(p.name for p in data_dir.glob("scene_list__*.json"))
+        hint = f"; found {', '.join(available)}" if available else ""
+        raise DataDirError(f"{path}: no scene list for split {split!r}{hint}")
+    try:
+        scenes = json.loads(path.read_bytes())
+    except (OSError, ValueError) as error:
+        raise DataDirError(f"{path}: unreadable scene list: {error}") from error
+    if not isinstance(scenes, dict):
+        raise DataDirError(f"{path}: the scene list must be a JSON object of room -> frame names")
+    return scenes
+
+
+def _finite_vector(value: object, length: int, what: str) -> np.ndarray:
+    if not isinstance(value, list) or len(value) != length or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+        raise InvalidInput(f"{what} must be a list of {length} numbers, got {json.dumps(value)[:80]}")
+    vector = np.array(value, dtype=np.float64)
+    if not np.all(np.isfinite(vector)):
+        raise InvalidInput(f"{what} has non-finite values: {value}")
+    return vector
+
+
+def _positive(value: object, what: str) -> float:
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
+        raise InvalidInput(f"{what} must be a positive number, got {json.dumps(value)}")
+    return float(value)
+
+
+def parse_geometry(info: object) -> FrameGeometry:
+    """A frame's geometry from its parsed JSON (MVL or ZInD-style keys), raising :class:`InvalidInput`."""
+    if not isinstance(info, dict):
+        raise InvalidInput(f"geometry must be a JSON object, got {type(info).__name__}")
+    if "quaternion" in info or "cam_h" in info:
+        for key in ("translation", "quaternion", "cam_h"):
+            if key not in info:
+                raise InvalidInput(f"missing key {key!r}")
+        translation = _finite_vector(info["translation"], 3, "translation")
+        quaternion = _finite_vector(info["quaternion"], 4, "quaternion")
+        cam_h = _positive(info["cam_h"], "cam_h")
+        ceiling_height = None
+    elif "camera_height" in info or "rotation" in info:
+        for key in ("translation", "rotation", "camera_height"):
+            if key not in info:
+                raise InvalidInput(f"missing key {key!r} (ZInD-style geometry)")
+        x, z = _finite_vector(info["translation"], 2, "translation")
+        yaw_deg = _finite_vector([info["rotation"]], 1, "rotation")[0]
+        scale = _positive(info.get("scale", 1.0), "scale")
+        camera_height = _positive(info["camera_height"], "camera_height")
+        translation = scale * np.array([x, -camera_height, z])
+        quaternion = rotation_to_quaternion(yaw_rotation(math.radians(yaw_deg)))
+        cam_h = scale * camera_height
+        ceiling_height = scale * _positive(info["ceiling_height"], "ceiling_height") if "ceiling_height" in info else None
+    else:
+        raise InvalidInput("geometry has neither MVL keys (translation, quaternion, cam_h) nor ZInD-style keys (translation, rotation, camera_height)")
+    if np.abs(translation).max() > MAX_TRANSLATION:
+        raise InvalidInput(f"translation {translation.tolist()} is beyond {MAX_TRANSLATION:g} pose units")
+    try:
+        quaternion_to_rotation(quaternion)
+    except ValueError as error:
+        raise InvalidInput(str(error)) from error
+    return FrameGeometry(translation=translation, quaternion=quaternion, cam_h=cam_h, ceiling_height=ceiling_height)
+
+
+def read_geometry(path: Path) -> FrameGeometry:
+    """Read and validate ``geometry_info/<frame>.json``."""
+    try:
+        if path.stat().st_size > MAX_JSON_BYTES:
+            raise InvalidInput(f"geometry file is larger than {MAX_JSON_BYTES} bytes")
+        info = json.loads(path.read_bytes())
+    except OSError as error:
+        raise InvalidInput(f"cannot read geometry: {error.strerror or error}") from error
+    except ValueError as error:
+        raise InvalidInput(f"malformed JSON: {error}") from error
+    return parse_geometry(info)
+
+
+def read_label(path: Path, width: int) -> np.ndarray:
+    """Read ``labels/gt/<frame>.npz``: ``phi_coords`` of shape (2, width), finite, as float32."""
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            if "phi_coords" not in archive.files:
+                raise InvalidInput(f"label has no 'phi_coords' array (keys: {', '.join(archive.files) or 'none'})")
+            phi = archive["phi_coords"]
+    except InvalidInput:
+        raise
+    except Exception as error:  # np.load raises many kinds (zip, pickle, format) on a broken file
+        raise InvalidInput(f"unreadable label: {error}") from error
+    if phi.shape != (2, width):
+        raise InvalidInput(f"label phi_coords must have shape (2, {width}) to match the image, got {phi.shape}")
+    if not np.issubdtype(phi.dtype, np.floating) or not np.all(np.isfinite(phi)):
+        raise InvalidInput("label phi_coords must be finite floats")
+    return phi.astype(np.float32)
+
+
+def _inside(path: Path, root: Path) -> bool:
+    """Whether ``path`` resolves (following symlinks) to a place inside ``root``."""
+    return path.resolve().is_relative_to(root)
+
+
+def validate_frame(data_dir: Path, room: str, name: object, decode_images: bool = True) -> Frame:
+    """Check every rule of the format for one frame; raises ``InvalidInput`` with the reason."""
+    root = Path(data_dir).resolve()
+    if not isinstance(name, str) or not name:
+        raise InvalidInput(f"frame names must be non-empty strings, got {json.dumps(name)}")
+    if "/" in name or "\\" in name:
+        raise InvalidInput("frame name contains a path separator")
+    if not FRAME_NAME.fullmatch(name) or set(name) == {"."}:
+        raise InvalidInput("frame names may use only letters, digits, '_', '-' and '.'")
+    images = [root / "img" / f"{name}{suffix}" for suffix in IMAGE_SUFFIXES]
+    image_path = next((p for p in images if p.is_file()), None)
+    if image_path is None:
+        raise InvalidInput("missing image img/<frame>.jpg or .png")
+    geometry_path = root / "geometry_info" / f"{name}.json"
+    label_path = root / "labels" / "gt" / f"{name}.npz"
+    for path in (image_path, geometry_path, label_path):
+        if path.exists() and not _inside(path, root):
+            raise InvalidInput(f"{path.relative_to(root)} links outside the data directory")
+    if not geometry_path.is_file():
+        raise InvalidInput("missing geometry_info/<frame>.json")
+    try:
+        data = image_path.read_bytes()
+        height, width = check_image_bytes(data)
+        if decode_images:
+            decode_rgb(data)
+    except OSError as error:
+        raise InvalidInput(f"cannot read image: {error.strerror or error}") from error
+    except InvalidImage as error:
+        raise InvalidInput(str(error)) from error
+    geometry = read_geometry(geometry_path)
+    has_label = label_path.is_file()
+    if has_label:
+        read_label(label_path, width)
+    return Frame(
+        name=name,
+        room=room,
+        image_path=image_path,
+        geometry_path=geometry_path,
+        label_path=label_path if has_label else None,
+        height=height,
+        width=width,
+        geometry=geometry,
+    )
+
+
+def _rejected_path(data_dir: Path, name: object) -> str:
+    """The path to report for a rejected frame: its image if the name is usable, else the scene list entry."""
+    if isinstance(name, str) and FRAME_NAME.fullmatch(name) and set(name) != {"."}:
+        return str(Path(data_dir) / "img" / name)
+    return f"{data_dir}/img/{name!r}"
+
+
+def load_split(data_dir: Path, split: str = "training", decode_images: bool = True) -> SceneSplit:
+    """Validate and load one split. Bad frames and rooms are rejected with reasons; the rest loads."""
+    data_dir = Path(data_dir)
+    scenes = read_scene_list(data_dir, split)
+    result = SceneSplit(data_dir=data_dir, split=split)
+    list_path = str(scene_list_path(data_dir, split))
+    seen: dict[str, str] = {}
+    for room_name, names in scenes.items():
+        if not isinstance(names, list):
+            result.rejected.append(Rejection(room_name, list_path, "room entry must be a list of frame names"))
+            continue
+        frames = []
+        for name in names:
+            if isinstance(name, str) and name in seen:
+                result.rejected.append(Rejection(name, _rejected_path(data_dir, name), f"duplicate frame (already listed in room {seen[name]})"))
+                continue
+            try:
+                frames.append(validate_frame(data_dir, room_name, name, decode_images))
+                seen[name] = room_name
+            except InvalidInput as error:
+                result.rejected.append(Rejection(str(name), _rejected_path(data_dir, name), str(error)))
+        if len(frames) < MIN_FRAMES_PER_ROOM:
+            reason = f"room has {len(frames)} valid frame(s); multi-view consistency needs at least {MIN_FRAMES_PER_ROOM}"
+            result.rejected.append(Rejection(room_name, list_path, reason))
+            continue
+        result.rooms[room_name] = Room(name=room_name, frames=tuple(frames))
+    return result
+
+
+def write_frame(
+    data_dir: Path,
+    name: str,
+    image_rgb: np.ndarray,
+    geometry: FrameGeometry,
+    phi_coords: np.ndarray | None = None,
+    suffix: str = ".jpg",
+) -> None:
+    """Write one frame's image, geometry and optional label, each file atomically."""
+    if not FRAME_NAME.fullmatch(name) or set(name) == {"."}:
+        raise ValueError(f"invalid frame name {name!r}")
+    data_dir = Path(data_dir)
+    write_bytes_atomic(data_dir / "img" / f"{name}{suffix}", encode_image(image_rgb, suffix))
+    write_text_atomic(data_dir / "geometry_info" / f"{name}.json", json.dumps(geometry.to_json()))
+    if phi_coords is not None:
+        buffer = BytesIO()
+        np.savez_compressed(buffer, phi_coords=np.asarray(phi_coords, dtype=np.float32))
+        write_bytes_atomic(data_dir / "labels" / "gt" / f"{name}.npz", buffer.getvalue())
+
+
+def write_scene_list(data_dir: Path, split: str, rooms: dict[str, list[str]]) -> None:
+    """Write ``scene_list__<split>.json`` atomically."""
+    write_text_atomic(scene_list_path(data_dir, split), json.dumps(rooms, indent=1))

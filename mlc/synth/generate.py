@@ -1,0 +1,95 @@
+"""Write a synthetic multi-view dataset in the MVL layout, with exact ground truth.
+
+Each room is drawn from its own random stream (``seed``, room index), so a dataset is
+deterministic for a seed and room k is the same whatever the number of rooms. Cameras stand at
+random positions at least 0.5 m from walls and 0.4 m from furniture, with random yaw and a
+camera height of 1.2-1.8 m. Labels are the exact boundaries of the nearest wall per column.
+``pose_noise_m`` perturbs the *written* horizontal positions (the images and labels keep the
+true ones), and ``pose_scale`` multiplies the written translations, as monocular SLAM would
+leave them; ``cam_h`` stays metric.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from mlc.geometry import pose_matrix, rotation_to_quaternion, yaw_rotation
+from mlc.scenes.mvl import FrameGeometry, read_scene_list, scene_list_path, write_frame, write_scene_list
+from mlc.synth.layout import footprint_boundaries, sample_camera_positions
+from mlc.synth.render import render_panorama
+from mlc.synth.rooms import Domain, random_room
+
+CAM_H_RANGE_M = (1.2, 1.8)
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """What ``mlc synth`` generates."""
+
+    domain: Domain = "source"
+    rooms: int = 4
+    views: int = 6
+    height: int = 256
+    seed: int = 0
+    split: str = "training"
+    pose_noise_m: float = 0.0
+    pose_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.rooms < 1 or self.views < 1:
+            raise ValueError("rooms and views must be at least 1")
+        if self.height < 8 or self.height % 2:
+            raise ValueError(f"height must be an even number of at least 8 rows, got {self.height}")
+        if self.pose_noise_m < 0 or not self.pose_scale > 0:
+            raise ValueError("pose_noise_m must be >= 0 and pose_scale > 0")
+
+
+def room_name(config: SynthConfig, index: int) -> str:
+    """``<scene>_<version>_room<k>``, the public datasets' naming."""
+    return f"{config.domain}-{config.split}-s{config.seed}_0_room{index}"
+
+
+def generate_dataset(out_dir: Path, config: SynthConfig, progress: Callable[[int], None] | None = None) -> dict[str, list[str]]:
+    """Render ``config.rooms`` rooms of ``config.views`` frames into ``out_dir``; returns the scene list.
+
+    An existing scene list of the same split is extended (rooms of the same name replaced), so
+    several calls with different seeds can fill one split. ``progress(n)`` is called after
+    each frame with the number of frames done.
+    """
+    out_dir = Path(out_dir)
+    scene_list: dict[str, list[str]] = {}
+    for k in range(config.rooms):
+        rng = np.random.default_rng([config.seed, k])
+        # Pose noise has its own stream: noisy and exact datasets of a seed show the same images.
+        pose_rng = np.random.default_rng([config.seed, k, 1])
+        spec = random_room(config.domain, rng)
+        positions = sample_camera_positions(spec.footprint_xz, config.views, rng, obstacles=tuple(b.footprint_xz for b in spec.furniture))
+        name = room_name(config, k)
+        scene_list[name] = []
+        for i, (x, z) in enumerate(positions):
+            cam_h = float(rng.uniform(*CAM_H_RANGE_M))
+            rotation = yaw_rotation(rng.uniform(-np.pi, np.pi))
+            pose = pose_matrix(rotation, (x, -cam_h, z))
+            image = render_panorama(spec, pose, cam_h, config.height, noise_seed=int(rng.integers(1 << 30)))
+            label = footprint_boundaries(spec.footprint_xz, pose, cam_h, spec.room_height, 2 * config.height)
+            written = pose[:3, 3].copy()
+            written[[0, 2]] += pose_rng.normal(0.0, config.pose_noise_m, 2)
+            geometry = FrameGeometry(translation=written * config.pose_scale, quaternion=rotation_to_quaternion(rotation), cam_h=cam_h)
+            frame = f"{name}_{i}"
+            write_frame(out_dir, frame, image, geometry, label)
+            scene_list[name].append(frame)
+            if progress is not None:
+                progress(k * config.views + i + 1)
+    existing = _existing_scene_list(out_dir, config.split)
+    existing.update(scene_list)
+    write_scene_list(out_dir, config.split, existing)
+    return scene_list
+
+
+def _existing_scene_list(out_dir: Path, split: str) -> dict[str, list[str]]:
+    """The split's current scene list, empty if there is none (a corrupt one raises: never overwrite it)."""
+    return dict(read_scene_list(out_dir, split)) if scene_list_path(out_dir, split).exists() else {}

@@ -1,0 +1,146 @@
+"""Vectorised ray casting of equirectangular panoramas of a :class:`RoomSpec`.
+
+Every column of a gravity-aligned panorama shares one horizontal direction, so the room shell
+costs one ray-polygon intersection per column: a pixel of latitude ``phi`` meets the floor at
+horizontal distance ``cam_h / tan(phi)``, the ceiling at ``(room_height - cam_h) / tan(-phi)``,
+and the nearest wall at the column's wall distance, whichever comes first. Furniture boxes are
+intersected per column the same way (side faces and the top face). The visible floor-wall
+boundary is therefore exactly the ground-truth label of :func:`footprint_boundaries` (nearest
+wall, furniture ignored), which the tests check pixel by pixel on a flat-shaded rendering.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from mlc.geometry import column_longitudes, row_latitudes
+from mlc.synth.layout import ray_edge_distances, ray_polygon_hits
+from mlc.synth.rooms import RoomSpec
+from mlc.synth.textures import albedo
+
+FLOOR, CEILING, WALL, BOX_SIDE, BOX_TOP = 0, 1, 2, 3, 4
+# Flat shading (for tests): one plain colour per surface class.
+FLAT_COLORS = {FLOOR: (200, 40, 40), CEILING: (40, 200, 40), WALL: (40, 40, 200)}
+LIGHT_FALLOFF_M = 2.5
+
+
+def _ray_convex_span(origin_xz: np.ndarray, directions_xz: np.ndarray, polygon_xz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Entry and exit distances of rays through a convex polygon the origin is outside of, and the entry edge.
+
+    Returns (R,) ``t_in``, ``t_out`` (``inf`` for a miss) and the entry edge index (-1 for a miss).
+    """
+    t = ray_edge_distances(origin_xz, directions_xz, polygon_xz)
+    entry_edge = t.argmin(axis=1)
+    t_in = t[np.arange(len(t)), entry_edge]
+    hit = np.isfinite(t_in)
+    t_out = np.where(np.isfinite(t), t, -np.inf).max(axis=1)
+    return t_in, np.where(hit, t_out, np.inf), np.where(hit, entry_edge, -1)
+
+
+def _edge_frames(polygon_xz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit direction (K, 2) of each edge and its left normal (inward for a counter-clockwise polygon)."""
+    edges = np.roll(polygon_xz, -1, axis=0) - polygon_xz
+    along = edges / np.linalg.norm(edges, axis=1, keepdims=True)
+    return along, np.stack([-along[:, 1], along[:, 0]], axis=1)
+
+
+def render_panorama(
+    spec: RoomSpec, pose: np.ndarray, cam_h: float, height: int, *, flat: bool = False, noise_seed: int = 0
+) -> np.ndarray:
+    """Render an ``(height, 2 * height, 3)`` uint8 RGB panorama from a gravity-aligned camera.
+
+    ``pose``: camera-to-world; ``cam_h``: camera height above the floor (the floor is the world
+    plane y = camera y + cam_h). ``flat``: plain colours per surface class, no furniture, no
+    lights, no sensor effects (for checking labels against pixels).
+    """
+    pose = np.asarray(pose, dtype=np.float64)
+    if abs(pose[1, 1] - 1.0) > 1e-9:
+        raise ValueError("render_panorama needs a gravity-aligned pose (rotation about the y axis only)")
+    if not 0 < cam_h < spec.room_height:
+        raise ValueError(f"cam_h must lie between the floor and the ceiling: 0 < {cam_h} < {spec.room_height}")
+    width = 2 * height
+    theta = column_longitudes(width)
+    directions = np.stack([np.sin(theta), np.zeros(width), np.cos(theta)], axis=1) @ pose[:3, :3].T
+    dir_xz = directions[:, [0, 2]]
+    origin = pose[[0, 2], 3]
+    wall_distance, wall_index = ray_polygon_hits(origin, dir_xz, spec.footprint_xz)
+    if not np.all(np.isfinite(wall_distance)):
+        raise ValueError("the camera is not inside the room")
+
+    tan_phi = np.tan(row_latitudes(height))[:, None]  # (H, 1); positive below the horizon
+    with np.errstate(divide="ignore"):
+        plane_distance = np.where(tan_phi > 0, cam_h / tan_phi, (spec.room_height - cam_h) / -tan_phi)
+    hits_wall = plane_distance > wall_distance[None]
+    distance = np.where(hits_wall, wall_distance[None], plane_distance)  # horizontal, (H, W)
+    surface = np.where(hits_wall, WALL, np.where(tan_phi > 0, FLOOR, CEILING))
+    element = np.where(hits_wall, wall_index[None], 0)  # wall, or box, index
+    box_edge = np.zeros_like(element)
+
+    if flat:
+        image = np.zeros((height, width, 3), dtype=np.uint8)
+        for kind, color in FLAT_COLORS.items():
+            image[surface == kind] = color
+        return image
+
+    for b, box in enumerate(spec.furniture):
+        t_in, t_out, entry = _ray_convex_span(origin, dir_xz, box.footprint_xz)
+        drop_in = t_in[None] * tan_phi  # how far below the camera the ray is on entering
+        top_drop = cam_h - box.height
+        side = (drop_in >= top_drop) & (drop_in <= cam_h) & (t_in[None] < distance)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            top_distance = np.where(tan_phi > 0, top_drop / tan_phi, np.inf)
+        top = (top_drop > 0) & (drop_in < top_drop) & (top_distance <= t_out[None]) & (top_distance < distance) & ~side
+        distance = np.where(side, t_in[None], np.where(top, top_distance, distance))
+        surface = np.where(side, BOX_SIDE, np.where(top, BOX_TOP, surface))
+        element = np.where(side | top, b, element)
+        box_edge = np.where(side, entry[None], box_edge)
+
+    # World coordinates of every visible point (y down; floor at floor_y).
+    x = origin[0] + distance * dir_xz[None, :, 0]
+    z = origin[1] + distance * dir_xz[None, :, 1]
+    drop = distance * tan_phi  # below the camera
+    floor_y = pose[1, 3] + cam_h
+    above_floor = cam_h - drop
+
+    color = np.zeros((height, width, 3))
+    normal = np.zeros((height, width, 3))
+    for kind, material, up in ((FLOOR, spec.floor, -1.0), (CEILING, spec.ceiling, 1.0)):
+        mask = surface == kind
+        color[mask] = albedo(material, x[mask], z[mask])
+        normal[mask] = (0.0, up, 0.0)
+    along, inward = _edge_frames(spec.footprint_xz)
+    for k in np.unique(element[surface == WALL]):
+        mask = (surface == WALL) & (element == k)
+        start = spec.footprint_xz[k]
+        u = (x[mask] - start[0]) * along[k, 0] + (z[mask] - start[1]) * along[k, 1]
+        color[mask] = albedo(spec.walls[k], u, above_floor[mask])
+        normal[mask] = (inward[k, 0], 0.0, inward[k, 1])
+    for b, box in enumerate(spec.furniture):
+        top = (surface == BOX_TOP) & (element == b)
+        color[top] = albedo(box.material, x[top], z[top])
+        normal[top] = (0.0, -1.0, 0.0)
+        box_along, box_inward = _edge_frames(box.footprint_xz)
+        for k in range(len(box.footprint_xz)):
+            mask = (surface == BOX_SIDE) & (element == b) & (box_edge == k)
+            if mask.any():
+                start = box.footprint_xz[k]
+                u = (x[mask] - start[0]) * box_along[k, 0] + (z[mask] - start[1]) * box_along[k, 1]
+                # Slightly darker than the top: furniture sides catch less light.
+                color[mask] = 0.85 * albedo(box.material, u, above_floor[mask])
+                normal[mask] = (-box_inward[k, 0], 0.0, -box_inward[k, 1])
+
+    shading = np.full((height, width), spec.ambient)[..., None] * np.ones(3)
+    points = np.stack([x, floor_y - above_floor, z], axis=-1)
+    for light in spec.lights:
+        to_light = light.position - points
+        dist = np.linalg.norm(to_light, axis=-1)
+        lambert = np.clip((normal * to_light).sum(axis=-1) / np.maximum(dist, 1e-6), 0.0, None)
+        shading += (light.intensity * lambert / (1.0 + (dist / LIGHT_FALLOFF_M) ** 2))[..., None] * np.asarray(light.color)
+    image = color * shading * spec.sensor.exposure
+
+    rng = np.random.default_rng(noise_seed)
+    if spec.sensor.blur_px > 0:
+        image = cv2.GaussianBlur(image, (0, 0), spec.sensor.blur_px * height / 512)
+    image = image + rng.normal(0.0, spec.sensor.noise_std, image.shape)
+    return (np.clip(image, 0.0, 1.0) * 255 + 0.5).astype(np.uint8)

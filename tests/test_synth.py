@@ -1,0 +1,109 @@
+from pathlib import Path
+
+import numpy as np
+import pytest
+import shapely
+
+from mlc.geometry import FLOOR, row_latitudes
+from mlc.pseudo_labels import multiview_pseudo_labels
+from mlc.scenes import load_split, read_label
+from mlc.synth.generate import SynthConfig, generate_dataset, room_name
+from mlc.synth.layout import footprint_boundaries, sample_camera_positions
+from mlc.synth.render import FLAT_COLORS, FLOOR as FLOOR_SURFACE, CEILING as CEILING_SURFACE, render_panorama
+from mlc.synth.rooms import random_room
+from mlc.geometry import pose_matrix, yaw_rotation
+
+
+@pytest.fixture(scope="module")
+def source_data(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("source")
+    generate_dataset(out, SynthConfig(domain="source", rooms=3, views=5, height=64, seed=1))
+    return out
+
+
+def test_generated_data_validates_and_is_deterministic(source_data, tmp_path):
+    scenes = load_split(source_data)
+    assert scenes.rejected == [] and len(scenes.rooms) == 3
+    assert all(len(room.frames) == 5 for room in scenes.rooms.values())
+    assert all(frame.label_path is not None and (frame.height, frame.width) == (64, 128) for room in scenes.rooms.values() for frame in room.frames)
+    generate_dataset(tmp_path, SynthConfig(domain="source", rooms=1, views=5, height=64, seed=1))
+    name = "source-training-s1_0_room0_3"
+    for part in (f"img/{name}.jpg", f"geometry_info/{name}.json", f"labels/gt/{name}.npz"):
+        assert (tmp_path / part).read_bytes() == (source_data / part).read_bytes(), part
+
+
+def test_ground_truth_is_multi_view_consistent_in_convex_rooms(tmp_path):
+    config = SynthConfig(domain="source", rooms=6, views=6, height=256, seed=5)
+    generate_dataset(tmp_path, config)
+    scenes = load_split(tmp_path)
+    convex = 0
+    for k in range(config.rooms):
+        # The generator draws room k from the stream (seed, k): the same footprint again.
+        footprint = shapely.Polygon(random_room("source", np.random.default_rng([config.seed, k])).footprint_xz)
+        if footprint.convex_hull.area > footprint.area + 1e-9:
+            continue
+        convex += 1
+        room = scenes.rooms[room_name(config, k)]
+        labels = np.stack([read_label(f.label_path, f.width) for f in room.frames])
+        pseudo = multiview_pseudo_labels(labels, room.poses, room.cam_h)
+        error = np.abs(pseudo.phi[:, FLOOR] - labels[:, FLOOR])
+        assert np.median(error) < 2e-3
+        assert np.quantile(error, 0.99) < 5e-3
+    assert convex >= 2
+
+
+def test_labels_match_the_pixels_of_a_flat_rendering():
+    rng = np.random.default_rng(3)
+    height = 128
+    rows = row_latitudes(height)
+    for domain in ("source", "target"):
+        for _ in range(3):
+            spec = random_room(domain, rng)
+            (x, z), = sample_camera_positions(spec.footprint_xz, 1, rng)
+            cam_h = float(rng.uniform(1.2, 1.8))
+            pose = pose_matrix(yaw_rotation(rng.uniform(-np.pi, np.pi)), (x, -cam_h, z))
+            image = render_panorama(spec, pose, cam_h, height, flat=True)
+            label = footprint_boundaries(spec.footprint_xz, pose, cam_h, spec.room_height, 2 * height)
+            floor_rows = (image == FLAT_COLORS[FLOOR_SURFACE]).all(axis=-1)
+            ceiling_rows = (image == FLAT_COLORS[CEILING_SURFACE]).all(axis=-1)
+            first_floor = floor_rows.argmax(axis=0)  # first floor row from the top, per column
+            last_ceiling = height - 1 - ceiling_rows[::-1].argmax(axis=0)
+            # The label's row: the first row centre below the floor boundary, the last above the ceiling one.
+            expected_floor = np.searchsorted(rows, label[1], side="right")
+            expected_ceiling = np.searchsorted(rows, label[0], side="left") - 1
+            assert np.abs(first_floor - expected_floor).max() <= 1
+            assert np.abs(last_ceiling - expected_ceiling).max() <= 1
+
+
+def test_domains_differ_in_shape_and_clutter():
+    rng = np.random.default_rng(0)
+    source = [random_room("source", rng) for _ in range(30)]
+    target = [random_room("target", rng) for _ in range(30)]
+
+    def manhattan(spec) -> bool:
+        edges = np.roll(spec.footprint_xz, -1, axis=0) - spec.footprint_xz
+        return bool(np.all(np.isclose(edges, 0, atol=1e-9).any(axis=1)))
+
+    assert all(manhattan(s) for s in source)
+    assert sum(manhattan(s) for s in target) <= 12
+    assert np.mean([len(s.furniture) for s in target]) >= 3 > np.mean([len(s.furniture) for s in source])
+    assert all(2.4 <= s.room_height <= 3.4 for s in source + target)
+
+
+def test_pose_noise_and_scale_change_only_the_written_poses(tmp_path):
+    exact, noisy = tmp_path / "exact", tmp_path / "noisy"
+    generate_dataset(exact, SynthConfig(rooms=1, views=4, height=32, seed=2))
+    generate_dataset(noisy, SynthConfig(rooms=1, views=4, height=32, seed=2, pose_noise_m=0.1, pose_scale=3.7))
+    for a, b in zip(load_split(exact).rooms.values(), load_split(noisy).rooms.values()):
+        for fa, fb in zip(a.frames, b.frames):
+            assert fa.image_path.read_bytes() == fb.image_path.read_bytes()
+            assert fa.label_path.read_bytes() == fb.label_path.read_bytes()
+            assert fa.cam_h == fb.cam_h
+            offset = fb.geometry.translation / 3.7 - fa.geometry.translation
+            assert 0 < np.abs(offset[[0, 2]]).max() < 0.5 and abs(offset[1]) < 1e-12
+
+
+def test_generating_into_an_existing_split_extends_its_scene_list(tmp_path):
+    generate_dataset(tmp_path, SynthConfig(rooms=1, views=2, height=32, seed=0))
+    generate_dataset(tmp_path, SynthConfig(rooms=1, views=2, height=32, seed=1))
+    assert len(load_split(tmp_path).rooms) == 2
