@@ -14,8 +14,11 @@ $(VENV)/.installed: pyproject.toml
 
 setup: $(VENV)/.installed
 
-## The main job on the embedded data (for now: the 360-MLC math on an analytic multi-view room).
+## The main job on the embedded data. Until the pipeline lands: generate and validate
+## synthetic target-domain rooms, and show the 360-MLC math on an analytic room.
 demo: setup
+	$(BIN)/mlc synth .mlc/demo --domain target --rooms 2 --views 4 --height 128
+	$(BIN)/mlc validate .mlc/demo
 	$(BIN)/mlc demo
 
 ## The test suite.
