@@ -107,3 +107,82 @@ def synth(
         scene_list = generate_dataset(out_dir, config, progress=lambda done: bar.update(done - bar.n))
     result = {"out_dir": str(out_dir), "split": split, "rooms": len(scene_list), "frames": sum(map(len, scene_list.values()))}
     emit(result, as_json)
+
+
+def _load_split_or_exit(data_dir: Path, split: str):
+    """Load a split, reporting rejections on stderr; exit 2 if the folder is unusable."""
+    from mlc.scenes import DataDirError, load_split
+
+    try:
+        scenes = load_split(data_dir, split)
+    except DataDirError as error:
+        typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(code=2) from error
+    for rejection in scenes.rejected:
+        typer.echo(f"rejected {rejection.path}: {rejection.reason}", err=True)
+    if not scenes.rooms:
+        typer.echo(f"error: {data_dir}: no valid room in split {split!r}", err=True)
+        raise typer.Exit(code=2)
+    return scenes
+
+
+def _load_model_or_exit(checkpoint: str | None):
+    from mlc.inference import best_device
+    from mlc.models.checkpoints import CheckpointError, load_horizonnet, resolve_checkpoint
+
+    try:
+        path = resolve_checkpoint(checkpoint)
+        return path, load_horizonnet(path).to(best_device())
+    except CheckpointError as error:
+        typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(code=2) from error
+
+
+@app.command()
+def pretrain(
+    data_dir: Annotated[Path, typer.Argument(help="Labelled data in the MVL layout.")],
+    out: Annotated[Path, typer.Option(help="Where the best checkpoint goes; per-epoch ones go to <out stem>.epochs/.")],
+    epochs: Annotated[int, typer.Option(min=1)] = 30,
+    split: Annotated[str, typer.Option(help="Split to train on.")] = "training",
+    val_split: Annotated[str | None, typer.Option(help="Split to select the best epoch on (default: hold out 15% of the rooms).")] = None,
+    batch_size: Annotated[int, typer.Option(min=1)] = 8,
+    lr: Annotated[float, typer.Option(min=0.0)] = 1e-3,
+    seed: Annotated[int, typer.Option()] = 0,
+    half: Annotated[bool, typer.Option(help="Store the best checkpoint in float16 (half the size).")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """Supervised pre-training (L1 on the boundaries), best epoch by validation 3D IoU."""
+    from mlc.training.supervised import PretrainConfig, pretrain as run_pretrain, split_rooms
+
+    scenes = _load_split_or_exit(data_dir, split)
+    config = PretrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, half=half)
+    if val_split is None:
+        train_rooms, val_rooms = split_rooms(scenes.rooms, config.val_fraction, seed)
+    else:
+        train_rooms, val_rooms = scenes.rooms, _load_split_or_exit(data_dir, val_split).rooms
+
+    def report(entry: dict) -> None:
+        val = entry.get("val") or {}
+        typer.echo(f"epoch {entry['epoch']}/{epochs}: loss {entry['loss']:.4f}, {entry['images_per_second']:.1f} img/s" + (f", val 2D IoU {val['iou_2d']:.3f} 3D IoU {val['iou_3d']:.3f}" if val else ""), err=True)
+
+    metadata = {"training_data": str(data_dir.resolve()), "split": split, "parent_sha256": None}
+    record = run_pretrain(train_rooms, val_rooms, out, config, metadata, on_epoch=report)
+    emit({"checkpoint": str(out), "best_epoch": record["best_epoch"], "best": record["best"], "train_frames": record["train_frames"], "val_rooms": len(val_rooms), "epochs": record["epochs"]} if as_json else {"checkpoint": str(out), "best_epoch": record["best_epoch"], "best": record["best"] or {}}, as_json)
+
+
+@app.command()
+def evaluate(
+    data_dir: Annotated[Path, typer.Argument(help="Data in the MVL layout; GT metrics use the frames that have labels.")],
+    checkpoint: Annotated[str | None, typer.Option(help="Checkpoint file (default: the shipped source-domain model).")] = None,
+    split: Annotated[str, typer.Option()] = "testing",
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """GT metrics (2D/3D IoU, RMSE, delta_1) over labelled frames and H_MLC over rooms."""
+    from mlc.evaluation import evaluate_rooms
+
+    scenes = _load_split_or_exit(data_dir, split)
+    path, model = _load_model_or_exit(checkpoint)
+    typer.echo(f"evaluating {path} on {sum(len(r.frames) for r in scenes.rooms.values())} frames of {len(scenes.rooms)} rooms", err=True)
+    result = evaluate_rooms(model, scenes.rooms).summary()
+    result["rejected"] = len(scenes.rejected)
+    emit(result, as_json)

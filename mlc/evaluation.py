@@ -1,0 +1,76 @@
+"""Evaluation of a layout model on a split: GT metrics where labels exist, H_MLC over rooms."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from mlc.entropy import h_mlc
+from mlc.inference import predict_boundaries
+from mlc.metrics import layout_scores
+from mlc.models.horizonnet import HorizonNet
+from mlc.scenes.mvl import Room, read_label
+
+
+@dataclass
+class Evaluation:
+    """Mean GT metrics over labelled frames (IoUs, delta_1 in [0, 1], RMSE in metres), mean H_MLC over rooms."""
+
+    iou_2d: float
+    iou_3d: float
+    rmse: float
+    delta_1: float
+    h_mlc: float
+    frames: int  # labelled frames scored
+    rooms: int
+    invalid_predictions: int
+    per_room: dict[str, dict] = field(default_factory=dict)
+
+    def summary(self) -> dict:
+        keys = ("iou_2d", "iou_3d", "rmse", "delta_1", "h_mlc", "frames", "rooms", "invalid_predictions")
+        return {key: getattr(self, key) for key in keys}
+
+
+def score_predictions(rooms: dict[str, Room], predictions: dict[str, list[np.ndarray]]) -> Evaluation:
+    """Score given predictions (per room, one (2, W) array per frame) against the rooms' labels."""
+    metrics: list[dict] = []
+    per_room: dict[str, dict] = {}
+    invalid = 0
+    for name, room in rooms.items():
+        phi = np.stack(predictions[name])
+        room_metrics = []
+        for frame, pred in zip(room.frames, phi):
+            if frame.label_path is None:
+                continue
+            scores = layout_scores(pred, read_label(frame.label_path, frame.width), frame.cam_h)
+            invalid += scores.invalid
+            room_metrics.append(scores.as_dict())
+        per_room[name] = {"h_mlc": h_mlc(phi, room.poses, room.cam_h), **_mean(room_metrics)}
+        metrics.extend(room_metrics)
+    return Evaluation(
+        **_mean(metrics),
+        h_mlc=float(np.mean([r["h_mlc"] for r in per_room.values()])) if per_room else float("nan"),
+        frames=len(metrics),
+        rooms=len(rooms),
+        invalid_predictions=invalid,
+        per_room=per_room,
+    )
+
+
+def _mean(metrics: list[dict]) -> dict[str, float]:
+    keys = ("iou_2d", "iou_3d", "rmse", "delta_1")
+    return {key: float(np.mean([m[key] for m in metrics])) if metrics else float("nan") for key in keys}
+
+
+def evaluate_rooms(model: HorizonNet, rooms: dict[str, Room], batch_size: int = 8, progress: Callable[[int], None] | None = None) -> Evaluation:
+    """Predict every frame of ``rooms`` with ``model`` and score the predictions."""
+    predictions: dict[str, list[np.ndarray]] = {}
+    done = 0
+    for name, room in rooms.items():
+        predictions[name] = predict_boundaries(model, room.frames, batch_size)
+        done += len(room.frames)
+        if progress is not None:
+            progress(done)
+    return score_predictions(rooms, predictions)

@@ -1,0 +1,43 @@
+"""Running a layout model over frames: boundaries per frame at the image's own width."""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from mlc.models.horizonnet import HorizonNet
+from mlc.scenes.dataset import LayoutDataset, LayoutSample, resample_columns
+from mlc.scenes.mvl import Frame
+
+
+def best_device() -> torch.device:
+    """A GPU when one exists, else the CPU."""
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+@torch.no_grad()
+def predict_boundaries(
+    model: HorizonNet,
+    frames: Sequence[Frame],
+    batch_size: int = 8,
+    progress: Callable[[int], None] | None = None,
+) -> list[np.ndarray]:
+    """Predicted ``phi_coords`` (2, W_frame) float32 radians for every frame, in order.
+
+    Images are resized to the model's input; boundaries are resampled back to each frame's width.
+    """
+    device = next(model.parameters()).device
+    model.eval()
+    dataset = LayoutDataset([LayoutSample(frame.image_path) for frame in frames], height=model.config.input_height)
+    predictions: list[np.ndarray] = []
+    for batch in DataLoader(dataset, batch_size=batch_size):
+        bon, _ = model(batch["image"].to(device))
+        for phi in bon.float().cpu().numpy():
+            frame = frames[len(predictions)]
+            predictions.append(resample_columns(phi, frame.width))
+        if progress is not None:
+            progress(len(predictions))
+    return predictions
