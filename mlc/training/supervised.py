@@ -25,6 +25,7 @@ from mlc.models.checkpoints import save_checkpoint
 from mlc.models.horizonnet import CPU_CONFIG, HorizonNet, HorizonNetConfig
 from mlc.scenes.dataset import Augmentation, LayoutDataset, LayoutSample
 from mlc.scenes.mvl import Room
+from mlc.training import plain_data
 
 log = logging.getLogger(__name__)
 
@@ -103,7 +104,7 @@ def pretrain(
         if val_rooms:
             entry["val"] = evaluate_rooms(model, val_rooms).summary()
         record["epochs"].append(entry)
-        meta = {**(metadata or {}), "epoch": epoch, "train": {k: v for k, v in entry.items() if k != "val"}, "val": entry.get("val"), "pretrain_config": _plain(asdict(config))}
+        meta = {**(metadata or {}), "epoch": epoch, "train": {k: v for k, v in entry.items() if k != "val"}, "val": entry.get("val"), "pretrain_config": plain_data(asdict(config))}
         save_checkpoint(model, epoch_checkpoint(out, epoch), meta)
         score = entry["val"]["iou_3d"] if val_rooms else epoch
         if score > best_score:
@@ -114,11 +115,3 @@ def pretrain(
             on_epoch(entry)
     return record
 
-
-def _plain(value: object) -> object:
-    """Tuples to lists, recursively: metadata stays plain data."""
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    return value

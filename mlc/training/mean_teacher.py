@@ -1,0 +1,131 @@
+"""The SSLayout360 baseline: a mean teacher on unlabelled panoramas (optionally with source labels).
+
+Student and teacher are the same HorizonNet; the teacher's weights are the exponential moving
+average of the student's (``t <- decay * t + (1 - decay) * s`` after every step, decay 0.999).
+On each unlabelled target image both see the same geometric augmentation (flip, rotation) but
+different photometric perturbations (gamma, luminance, sensor noise), and the student is pulled
+towards the teacher's boundaries with an L1 consistency loss. SSLayout360-ST uses no labels;
+SSLayout360 adds the supervised L1 loss on labelled source frames, one source batch per target
+batch. Selection is the same as 360-MLC's: the epoch with the lowest H_MLC on the training rooms.
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from mlc.losses import l1_loss
+from mlc.models.horizonnet import HorizonNet
+from mlc.scenes.dataset import Augmentation, LayoutDataset, LayoutSample
+from mlc.scenes.mvl import Room
+from mlc.training import plain_data
+from mlc.training.self_training import EpochScore, SelfTrainingRecord, checkpoint_epoch, select_lowest_h_mlc
+
+
+@dataclass(frozen=True)
+class MeanTeacherConfig:
+    epochs: int = 10
+    batch_size: int = 5
+    lr: float = 5e-5
+    lr_decay: float = 0.9
+    grad_clip_inf_norm: float = 3.0
+    ema_decay: float = 0.999
+    consistency_weight: float = 1.0
+    noise_std: float = 0.02  # photometric noise of the two views, in [0, 1] image units
+    gamma_range: tuple[float, float] = (0.8, 1.25)
+    seed: int = 0
+    augmentation: Augmentation = field(default_factory=lambda: Augmentation(gamma_range=(1.0, 1.0), luminance_range=(1.0, 1.0)))
+
+
+@torch.no_grad()
+def ema_update(teacher: torch.nn.Module, student: torch.nn.Module, decay: float) -> None:
+    """``teacher <- decay * teacher + (1 - decay) * student`` for parameters; buffers are copied."""
+    for t, s in zip(teacher.parameters(), student.parameters()):
+        t.mul_(decay).add_(s.detach(), alpha=1.0 - decay)
+    for t, s in zip(teacher.buffers(), student.buffers()):
+        t.copy_(s)
+
+
+def photometric(images: torch.Tensor, config: MeanTeacherConfig, generator: torch.Generator) -> torch.Tensor:
+    """A random gamma per image and Gaussian noise: a perturbed view with the same geometry."""
+    low, high = config.gamma_range
+    gamma = low + (high - low) * torch.rand(images.shape[0], 1, 1, 1, generator=generator)
+    noise = config.noise_std * torch.randn(images.shape, generator=generator)
+    return (images.clamp(min=1e-6) ** gamma.to(images.device) + noise.to(images.device)).clamp(0.0, 1.0)
+
+
+def mean_teacher_train(
+    student: HorizonNet,
+    rooms: dict[str, Room],
+    out_dir: Path,
+    config: MeanTeacherConfig,
+    source_samples: list[LayoutSample] | None = None,
+    metadata: dict | None = None,
+    on_epoch: Callable[[EpochScore], None] | None = None,
+) -> SelfTrainingRecord:
+    """Train ``student`` (in place) with a mean teacher on the unlabelled frames of ``rooms``.
+
+    ``source_samples``: labelled source frames for the SSLayout360 setting (None: SSLayout360-ST).
+    The teacher is what gets checkpointed and scored, as in mean-teacher practice.
+    """
+    out_dir = Path(out_dir)
+    device = next(student.parameters()).device
+    torch.manual_seed(config.seed)
+    generator = torch.Generator().manual_seed(config.seed)
+    teacher = copy.deepcopy(student)
+    for parameter in teacher.parameters():
+        parameter.requires_grad_(False)
+    height = student.config.input_height
+    target = LayoutDataset([LayoutSample(f.image_path) for room in rooms.values() for f in room.frames], height, config.augmentation, seed=config.seed)
+    target_loader = DataLoader(target, batch_size=config.batch_size, shuffle=True, generator=torch.Generator().manual_seed(config.seed))
+    source_loader = None
+    if source_samples:
+        source = LayoutDataset(source_samples, height, Augmentation(), seed=config.seed + 1)
+        source_loader = DataLoader(source, batch_size=config.batch_size, shuffle=True, generator=torch.Generator().manual_seed(config.seed + 1))
+    optimizer = torch.optim.Adam(student.parameters(), lr=config.lr)
+    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=config.lr_decay)
+    plain_config = plain_data(asdict(config))
+    metadata = {**(metadata or {}), "mean_teacher": plain_config}
+
+    def finish_epoch(epoch: int, loss: float, start: float) -> EpochScore:
+        entry = checkpoint_epoch(teacher, rooms, out_dir, epoch, loss, start, metadata)
+        if on_epoch is not None:
+            on_epoch(entry)
+        return entry
+
+    epochs = [finish_epoch(0, float("nan"), time.perf_counter())]
+    for epoch in range(1, config.epochs + 1):
+        start = time.perf_counter()
+        target.set_epoch(epoch)
+        student.train()
+        teacher.train()  # dropout and batch statistics as the student sees them
+        source_batches = itertools.cycle(source_loader) if source_loader is not None else None
+        losses = []
+        for batch in target_loader:
+            images = batch["image"].to(device)
+            with torch.no_grad():
+                teacher_bon, _ = teacher(photometric(images, config, generator))
+            student_bon, _ = student(photometric(images, config, generator))
+            loss = config.consistency_weight * (student_bon - teacher_bon).abs().mean()
+            if source_batches is not None:
+                labelled = next(source_batches)
+                source_bon, _ = student(labelled["image"].to(device))
+                loss = loss + l1_loss(source_bon, labelled["phi"].to(device))
+            optimizer.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(student.parameters(), config.grad_clip_inf_norm, norm_type=float("inf"))
+            optimizer.step()
+            ema_update(teacher, student, config.ema_decay)
+            losses.append(loss.item())
+        scheduler.step()
+        teacher.eval()
+        epochs.append(finish_epoch(epoch, float(np.mean(losses)), start))
+    return SelfTrainingRecord(epochs=epochs, selected_epoch=select_lowest_h_mlc(epochs), config=plain_config)

@@ -1,0 +1,182 @@
+"""360-MLC self-training: fine-tune on multi-view pseudo-labels, select the epoch by H_MLC.
+
+1. The pre-trained model predicts every frame of every (unlabelled) training room.
+2. Per room, :func:`mlc.pseudo_labels.multiview_pseudo_labels` turns the predictions into
+   pseudo-labels and their std.
+3. The model is fine-tuned with the weighted boundary consistency loss (official defaults:
+   Adam, lr 5e-5, decay 0.9 per epoch, batch 5, gradient clipping 3.0 in inf-norm, flip /
+   rotation / gamma augmentation applied to image, pseudo-label and std together).
+4. After every epoch the checkpoint is saved and scored with H_MLC over the training rooms,
+   from that checkpoint's own predictions; the selected epoch is the one with the lowest.
+
+No ground truth is read anywhere here: samples carry pseudo-labels only, and scoring uses
+poses and predictions. Our std is in radians with no blur, so columns where every view agrees
+would get a weight near ``1 / min_std^2``; ``std_floor`` bounds the weights (the official
+blur acts as a floor of about 0.03 rad).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Literal
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from mlc.entropy import h_mlc
+from mlc.inference import predict_boundaries
+from mlc.losses import DEFAULT_MIN_STD, l1_loss, wbc_loss
+from mlc.models.checkpoints import save_checkpoint
+from mlc.models.horizonnet import HorizonNet
+from mlc.pseudo_labels import Aggregate, multiview_pseudo_labels
+from mlc.scenes.dataset import Augmentation, LayoutDataset, LayoutSample
+from mlc.scenes.mvl import Room
+from mlc.training import plain_data
+
+Loss = Literal["wbc", "l1"]
+
+
+@dataclass(frozen=True)
+class SelfTrainingConfig:
+    """Fine-tuning settings; the defaults are the official 360-MLC ones."""
+
+    epochs: int = 10
+    batch_size: int = 5
+    lr: float = 5e-5
+    lr_decay: float = 0.9
+    grad_clip_inf_norm: float = 3.0
+    min_std: float = DEFAULT_MIN_STD
+    std_floor: float = 0.03  # radians; weights are at most 1 / (std_floor + min_std)^2
+    aggregate: Aggregate = "median"
+    loss: Loss = "wbc"
+    seed: int = 0
+    augmentation: Augmentation = field(default_factory=Augmentation)
+
+
+@dataclass
+class RoomPseudoLabels:
+    """One room's frames with their pseudo-labels and std, (N, 2, W) radians."""
+
+    room: Room
+    phi: np.ndarray
+    std: np.ndarray
+
+
+@dataclass
+class EpochScore:
+    epoch: int
+    loss: float
+    h_mlc: float
+    checkpoint: Path
+    seconds: float
+
+
+@dataclass
+class SelfTrainingRecord:
+    epochs: list[EpochScore]
+    selected_epoch: int
+    config: dict
+
+    @property
+    def selected(self) -> EpochScore:
+        return next(e for e in self.epochs if e.epoch == self.selected_epoch)
+
+
+def room_predictions(model: HorizonNet, rooms: dict[str, Room]) -> dict[str, np.ndarray]:
+    """Predicted boundaries (N, 2, W) of every frame, per room."""
+    return {name: np.stack(predict_boundaries(model, room.frames)) for name, room in rooms.items()}
+
+
+def dataset_h_mlc(rooms: dict[str, Room], predictions: dict[str, np.ndarray]) -> float:
+    """A dataset's H_MLC: the mean of the rooms' scores."""
+    return float(np.mean([h_mlc(predictions[name], room.poses, room.cam_h) for name, room in rooms.items()]))
+
+
+def pseudo_label_rooms(model: HorizonNet, rooms: dict[str, Room], aggregate: Aggregate = "median") -> dict[str, RoomPseudoLabels]:
+    """Predict every frame and turn each room's predictions into multi-view pseudo-labels."""
+    labelled = {}
+    for name, phi in room_predictions(model, rooms).items():
+        room = rooms[name]
+        labels = multiview_pseudo_labels(phi, room.poses, room.cam_h, aggregate)
+        labelled[name] = RoomPseudoLabels(room=room, phi=labels.phi, std=labels.std)
+    return labelled
+
+
+def pseudo_label_samples(pseudo: dict[str, RoomPseudoLabels]) -> list[LayoutSample]:
+    """Training samples: each frame's image with its pseudo-label and std (no ground truth)."""
+    return [
+        LayoutSample(image_path=frame.image_path, phi=labels.phi[i], std=labels.std[i])
+        for labels in pseudo.values()
+        for i, frame in enumerate(labels.room.frames)
+    ]
+
+
+def checkpoint_epoch(model: HorizonNet, rooms: dict[str, Room], out_dir: Path, epoch: int, loss: float, start: float, metadata: dict) -> EpochScore:
+    """Save ``model`` as ``epoch_<k>.pth`` with its H_MLC over ``rooms`` (from its own predictions)."""
+    path = Path(out_dir) / f"epoch_{epoch:03d}.pth"
+    score = dataset_h_mlc(rooms, room_predictions(model, rooms))
+    save_checkpoint(model, path, {**metadata, "epoch": epoch, "h_mlc": score})
+    return EpochScore(epoch=epoch, loss=loss, h_mlc=score, checkpoint=path, seconds=time.perf_counter() - start)
+
+
+def select_lowest_h_mlc(epochs: list[EpochScore]) -> int:
+    """The label-free selection rule: the epoch whose checkpoint has the lowest H_MLC."""
+    return min(epochs, key=lambda e: e.h_mlc).epoch
+
+
+def self_train(
+    model: HorizonNet,
+    rooms: dict[str, Room],
+    pseudo: dict[str, RoomPseudoLabels],
+    out_dir: Path,
+    config: SelfTrainingConfig,
+    metadata: dict | None = None,
+    on_epoch: Callable[[EpochScore], None] | None = None,
+) -> SelfTrainingRecord:
+    """Fine-tune ``model`` in place on ``pseudo``; checkpoint and H_MLC-score every epoch.
+
+    ``rooms`` are the rooms scored with H_MLC after every epoch (the training rooms). Returns
+    the per-epoch record; the selected epoch has the lowest H_MLC (epoch 0 is the model as
+    given, so fine-tuning that only hurts selects the starting model).
+    """
+    out_dir = Path(out_dir)
+    device = next(model.parameters()).device
+    torch.manual_seed(config.seed)
+    dataset = LayoutDataset(pseudo_label_samples(pseudo), model.config.input_height, config.augmentation, seed=config.seed)
+    loader = DataLoader(dataset, batch_size=config.batch_size, shuffle=True, generator=torch.Generator().manual_seed(config.seed))
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=config.lr_decay)
+    plain_config = plain_data(asdict(config))
+    metadata = {**(metadata or {}), "self_training": plain_config}
+
+    def finish_epoch(epoch: int, loss: float, start: float) -> EpochScore:
+        entry = checkpoint_epoch(model, rooms, out_dir, epoch, loss, start, metadata)
+        if on_epoch is not None:
+            on_epoch(entry)
+        return entry
+
+    epochs = [finish_epoch(0, float("nan"), time.perf_counter())]
+    for epoch in range(1, config.epochs + 1):
+        start = time.perf_counter()
+        dataset.set_epoch(epoch)
+        model.train()
+        losses = []
+        for batch in loader:
+            bon, _ = model(batch["image"].to(device))
+            target, std = batch["phi"].to(device), batch["std"].to(device)
+            if config.loss == "wbc":
+                loss = wbc_loss(bon, target, torch.clamp(std, min=config.std_floor), config.min_std)
+            else:
+                loss = l1_loss(bon, target, std)
+            optimizer.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip_inf_norm, norm_type=float("inf"))
+            optimizer.step()
+            losses.append(loss.item())
+        scheduler.step()
+        epochs.append(finish_epoch(epoch, float(np.mean(losses)), start))
+    return SelfTrainingRecord(epochs=epochs, selected_epoch=select_lowest_h_mlc(epochs), config=plain_config)
+

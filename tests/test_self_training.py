@@ -1,0 +1,123 @@
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mlc.models import HorizonNetConfig, HorizonNet, load_horizonnet
+from mlc.scenes import Room, load_split
+from mlc.scenes.dataset import Augmentation, LayoutSample
+from mlc.synth.generate import SynthConfig, generate_dataset
+from mlc.training.mean_teacher import MeanTeacherConfig, ema_update, mean_teacher_train
+from mlc.training.self_training import SelfTrainingConfig, pseudo_label_rooms, room_predictions, self_train
+
+TINY = HorizonNetConfig(backbone="resnet18", base_channels=8, rnn_hidden=16, input_height=64)
+
+
+@pytest.fixture(scope="module")
+def unlabelled_rooms(tmp_path_factory) -> dict[str, Room]:
+    """Two target rooms whose ground truth has been deleted: self-training must not need it."""
+    out = tmp_path_factory.mktemp("target")
+    generate_dataset(out, SynthConfig(domain="target", rooms=2, views=3, height=64, seed=4))
+    shutil.rmtree(out / "labels")
+    rooms = load_split(out).rooms
+    assert all(frame.label_path is None for room in rooms.values() for frame in room.frames)
+    return rooms
+
+
+def test_self_training_checkpoints_every_epoch_and_selects_the_lowest_h_mlc(unlabelled_rooms, tmp_path):
+    torch.manual_seed(0)
+    model = HorizonNet(TINY)
+    pseudo = pseudo_label_rooms(model, unlabelled_rooms)
+    config = SelfTrainingConfig(epochs=2, batch_size=2, lr=1e-3)
+    seen = []
+    record = self_train(model, unlabelled_rooms, pseudo, tmp_path, config, on_epoch=seen.append)
+    assert [e.epoch for e in record.epochs] == [0, 1, 2] and seen == record.epochs
+    for entry in record.epochs:
+        assert entry.checkpoint.is_file() and np.isfinite(entry.h_mlc)
+        saved = load_horizonnet(entry.checkpoint)
+        assert saved.metadata["epoch"] == entry.epoch and saved.metadata["h_mlc"] == pytest.approx(entry.h_mlc)
+    assert record.selected.h_mlc == min(e.h_mlc for e in record.epochs)
+    # The score of a checkpoint is that checkpoint's own: reloading it predicts the same.
+    last = load_horizonnet(record.epochs[-1].checkpoint)
+    again = room_predictions(last, unlabelled_rooms)
+    now = room_predictions(model, unlabelled_rooms)
+    for name in again:
+        np.testing.assert_allclose(again[name], now[name], atol=1e-5)
+    assert np.isfinite(record.epochs[1].loss) and record.epochs[1].loss > 0
+
+
+def constant_model(ceiling_rad: float, floor_rad: float) -> HorizonNet:
+    """A model that outputs the same boundaries whatever the image: its head ignores the features."""
+    model = HorizonNet(TINY)
+    with torch.no_grad():
+        model.linear.weight.zero_()
+        model.linear.bias[4:8] = ceiling_rad
+        model.linear.bias[8:12] = floor_rad
+    return model
+
+
+def test_perfect_predictions_leave_a_perfect_model_unchanged(unlabelled_rooms, tmp_path):
+    # Cameras at the centre of a round room see a constant boundary in every direction, so a
+    # constant model is perfect there, and its pseudo-labels agree with it exactly.
+    room = next(iter(unlabelled_rooms.values()))
+    frames = tuple(
+        type(frame)(**{**frame.__dict__, "geometry": type(frame.geometry)(translation=np.array([0.0, -1.5, 0.0]), quaternion=np.array([0.0, np.sin(a / 2), 0.0, np.cos(a / 2)]), cam_h=1.5)})
+        for frame, a in zip(room.frames, (0.0, 2.0, 4.0))
+    )
+    centred = {"round": Room(name="round", frames=frames)}
+    model = constant_model(-0.45, 0.6)
+    pseudo = pseudo_label_rooms(model, centred)
+    np.testing.assert_allclose(pseudo["round"].phi, np.broadcast_to(np.array([[-0.45], [0.6]]), pseudo["round"].phi.shape), atol=1e-6)
+    before = room_predictions(model, centred)["round"]
+    # Official learning rate; Adam still takes lr-sized steps on float32 round-off residuals
+    # (1e-7 rad), so "unchanged" means within a fraction of a pixel (a row is 6e-3 rad here).
+    config = SelfTrainingConfig(epochs=2, batch_size=3, augmentation=Augmentation.none())
+    record = self_train(model, centred, pseudo, tmp_path, config)
+    # WBC weighs every column by 1 / (std_floor + min_std)^2 here: undo it to read radians.
+    mean_residual_rad = max(e.loss for e in record.epochs[1:]) * (config.std_floor + config.min_std) ** 2
+    assert mean_residual_rad < 2e-4
+    np.testing.assert_allclose(room_predictions(model, centred)["round"], before, atol=5e-4)
+
+
+def test_wbc_and_l1_both_train(unlabelled_rooms, tmp_path):
+    for loss in ("wbc", "l1"):
+        torch.manual_seed(1)
+        model = HorizonNet(TINY)
+        pseudo = pseudo_label_rooms(model, unlabelled_rooms, aggregate="mean")
+        record = self_train(model, unlabelled_rooms, pseudo, tmp_path / loss, SelfTrainingConfig(epochs=1, batch_size=3, loss=loss))
+        assert record.config["loss"] == loss and np.isfinite(record.epochs[1].loss)
+
+
+def test_the_teacher_follows_the_ema_formula():
+    torch.manual_seed(2)
+    student, teacher = HorizonNet(TINY), HorizonNet(TINY)
+    before = [t.detach().clone() for t in teacher.parameters()]
+    ema_update(teacher, student, decay=0.9)
+    for t, b, s in zip(teacher.parameters(), before, student.parameters()):
+        torch.testing.assert_close(t, 0.9 * b + 0.1 * s)
+    for t, s in zip(teacher.buffers(), student.buffers()):
+        torch.testing.assert_close(t, s)
+
+
+def test_mean_teacher_runs_with_and_without_source_labels(unlabelled_rooms, tmp_path, tiny_source_samples):
+    for name, source in (("st", None), ("with_source", tiny_source_samples)):
+        torch.manual_seed(3)
+        student = HorizonNet(TINY)
+        start = [p.detach().clone() for p in student.parameters()]
+        record = mean_teacher_train(student, unlabelled_rooms, tmp_path / name, MeanTeacherConfig(epochs=1, batch_size=3, lr=1e-3), source_samples=source)
+        assert [e.epoch for e in record.epochs] == [0, 1] and record.selected.h_mlc == min(e.h_mlc for e in record.epochs)
+        assert any(not torch.equal(p, q) for p, q in zip(student.parameters(), start))
+        # What is checkpointed is the teacher: an EMA, so it moved less than the student.
+        teacher = load_horizonnet(record.epochs[1].checkpoint)
+        moved_teacher = sum((t - q).abs().sum() for t, q in zip(teacher.parameters(), start))
+        moved_student = sum((p - q).abs().sum() for p, q in zip(student.parameters(), start))
+        assert 0 < moved_teacher < moved_student
+
+
+@pytest.fixture(scope="module")
+def tiny_source_samples(tmp_path_factory):
+    out = tmp_path_factory.mktemp("source")
+    generate_dataset(out, SynthConfig(domain="source", rooms=1, views=3, height=64, seed=5))
+    return [LayoutSample.with_ground_truth(frame) for room in load_split(out).rooms.values() for frame in room.frames]
