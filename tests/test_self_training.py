@@ -10,7 +10,8 @@ from mlc.scenes import Room, load_split
 from mlc.scenes.dataset import Augmentation, LayoutSample
 from mlc.synth.generate import SynthConfig, generate_dataset
 from mlc.training.mean_teacher import MeanTeacherConfig, ema_update, mean_teacher_train
-from mlc.training.self_training import SelfTrainingConfig, pseudo_label_rooms, room_predictions, self_train
+from mlc.training.self_training import SelfTrainingConfig, pseudo_label_rooms, room_predictions, self_train, subsample_frames
+from mlc.training.tuning import Candidate, subsample_rooms, tune_without_labels
 
 TINY = HorizonNetConfig(backbone="resnet18", base_channels=8, rnn_hidden=16, input_height=64)
 
@@ -121,3 +122,39 @@ def tiny_source_samples(tmp_path_factory):
     out = tmp_path_factory.mktemp("source")
     generate_dataset(out, SynthConfig(domain="source", rooms=1, views=3, height=64, seed=5))
     return [LayoutSample.with_ground_truth(frame) for room in load_split(out).rooms.values() for frame in room.frames]
+
+
+def test_tuning_picks_the_lowest_h_mlc_over_candidates_and_epochs(unlabelled_rooms, tmp_path):
+    def fresh() -> HorizonNet:
+        torch.manual_seed(4)
+        return HorizonNet(TINY)
+
+    candidates = [
+        Candidate("lr_1e-3", SelfTrainingConfig(epochs=1, batch_size=3, lr=1e-3)),
+        Candidate("lr_1e-2_half", SelfTrainingConfig(epochs=1, batch_size=3, lr=1e-2), room_fraction=0.5),
+    ]
+    result = tune_without_labels(fresh, unlabelled_rooms, candidates, tmp_path)
+    scores = {(name, e.epoch): e.h_mlc for name, record in result.records.items() for e in record.epochs}
+    assert len(scores) == 4
+    assert (result.best_name, result.best_epoch) == min(scores, key=scores.get)
+    # Epoch 0 is the same pre-trained model for every candidate, scored on the same rooms.
+    assert scores[("lr_1e-3", 0)] == pytest.approx(scores[("lr_1e-2_half", 0)])
+
+
+def test_subsampling_keeps_at_least_two_frames_per_room(unlabelled_rooms):
+    kept = subsample_frames(unlabelled_rooms, 0.1)
+    assert all(len(room.frames) == 2 for room in kept.values())
+    assert subsample_frames(unlabelled_rooms, 1.0) == unlabelled_rooms
+    assert len(subsample_rooms(unlabelled_rooms, 0.5)) == 1
+
+
+def test_setting_1_mixes_labelled_source_frames(unlabelled_rooms, tmp_path, tiny_source_samples):
+    torch.manual_seed(5)
+    model = HorizonNet(TINY)
+    pseudo = pseudo_label_rooms(model, unlabelled_rooms)
+    with_source = self_train(model, unlabelled_rooms, pseudo, tmp_path / "s1", SelfTrainingConfig(epochs=1, batch_size=3), source_samples=tiny_source_samples)
+    torch.manual_seed(5)
+    model = HorizonNet(TINY)
+    without = self_train(model, unlabelled_rooms, pseudo, tmp_path / "s2", SelfTrainingConfig(epochs=1, batch_size=3))
+    # The source L1 term adds to the pseudo-label loss.
+    assert with_source.epochs[1].loss > without.epochs[1].loss

@@ -12,7 +12,6 @@ batch. Selection is the same as 360-MLC's: the epoch with the lowest H_MLC on th
 from __future__ import annotations
 
 import copy
-import itertools
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -27,7 +26,7 @@ from mlc.models.horizonnet import HorizonNet
 from mlc.scenes.dataset import Augmentation, LayoutDataset, LayoutSample
 from mlc.scenes.mvl import Room
 from mlc.training import plain_data
-from mlc.training.self_training import EpochScore, SelfTrainingRecord, checkpoint_epoch, select_lowest_h_mlc
+from mlc.training.self_training import EpochScore, SelfTrainingRecord, checkpoint_epoch, cycled_source_batches, select_lowest_h_mlc
 
 
 @dataclass(frozen=True)
@@ -86,10 +85,7 @@ def mean_teacher_train(
     height = student.config.input_height
     target = LayoutDataset([LayoutSample(f.image_path) for room in rooms.values() for f in room.frames], height, config.augmentation, seed=config.seed)
     target_loader = DataLoader(target, batch_size=config.batch_size, shuffle=True, generator=torch.Generator().manual_seed(config.seed))
-    source_loader = None
-    if source_samples:
-        source = LayoutDataset(source_samples, height, Augmentation(), seed=config.seed + 1)
-        source_loader = DataLoader(source, batch_size=config.batch_size, shuffle=True, generator=torch.Generator().manual_seed(config.seed + 1))
+    source_batches = cycled_source_batches(source_samples, height, config.batch_size, config.seed + 1) if source_samples else None
     optimizer = torch.optim.Adam(student.parameters(), lr=config.lr)
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=config.lr_decay)
     plain_config = plain_data(asdict(config))
@@ -107,7 +103,6 @@ def mean_teacher_train(
         target.set_epoch(epoch)
         student.train()
         teacher.train()  # dropout and batch statistics as the student sees them
-        source_batches = itertools.cycle(source_loader) if source_loader is not None else None
         losses = []
         for batch in target_loader:
             images = batch["image"].to(device)

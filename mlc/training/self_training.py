@@ -20,7 +20,7 @@ from __future__ import annotations
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Literal
+from typing import Callable, Iterator, Literal
 
 import numpy as np
 import torch
@@ -114,6 +114,30 @@ def pseudo_label_samples(pseudo: dict[str, RoomPseudoLabels]) -> list[LayoutSamp
     ]
 
 
+def subsample_frames(rooms: dict[str, Room], fraction: float, seed: int = 0) -> dict[str, Room]:
+    """Keep a random ``fraction`` of each room's frames (at least 2, the minimum for consistency)."""
+    if not 0 < fraction <= 1:
+        raise ValueError(f"fraction must be in (0, 1], got {fraction}")
+    rng = np.random.default_rng(seed)
+    kept = {}
+    for name, room in rooms.items():
+        count = min(len(room.frames), max(2, int(np.ceil(fraction * len(room.frames)))))
+        chosen = sorted(rng.choice(len(room.frames), size=count, replace=False))
+        kept[name] = Room(name=name, frames=tuple(room.frames[i] for i in chosen))
+    return kept
+
+
+def cycled_source_batches(samples: list[LayoutSample], height: int, batch_size: int, seed: int) -> Iterator[dict]:
+    """Endless shuffled batches of labelled source frames, for the settings that mix them in 1:1."""
+    dataset = LayoutDataset(samples, height, Augmentation(), seed=seed)
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=True, generator=torch.Generator().manual_seed(seed))
+    epoch = 0
+    while True:
+        epoch += 1
+        dataset.set_epoch(epoch)
+        yield from loader
+
+
 def checkpoint_epoch(model: HorizonNet, rooms: dict[str, Room], out_dir: Path, epoch: int, loss: float, start: float, metadata: dict) -> EpochScore:
     """Save ``model`` as ``epoch_<k>.pth`` with its H_MLC over ``rooms`` (from its own predictions)."""
     path = Path(out_dir) / f"epoch_{epoch:03d}.pth"
@@ -133,14 +157,17 @@ def self_train(
     pseudo: dict[str, RoomPseudoLabels],
     out_dir: Path,
     config: SelfTrainingConfig,
+    source_samples: list[LayoutSample] | None = None,
     metadata: dict | None = None,
     on_epoch: Callable[[EpochScore], None] | None = None,
 ) -> SelfTrainingRecord:
     """Fine-tune ``model`` in place on ``pseudo``; checkpoint and H_MLC-score every epoch.
 
-    ``rooms`` are the rooms scored with H_MLC after every epoch (the training rooms). Returns
-    the per-epoch record; the selected epoch has the lowest H_MLC (epoch 0 is the model as
-    given, so fine-tuning that only hurts selects the starting model).
+    ``rooms`` are the rooms scored with H_MLC after every epoch (the training rooms).
+    ``source_samples``: labelled source frames mixed in one batch per pseudo-labelled batch
+    with a plain L1 loss (the paper's Setting 1); None is Setting 2. Returns the per-epoch
+    record; the selected epoch has the lowest H_MLC (epoch 0 is the model as given, so
+    fine-tuning that only hurts selects the starting model).
     """
     out_dir = Path(out_dir)
     device = next(model.parameters()).device
@@ -158,6 +185,7 @@ def self_train(
             on_epoch(entry)
         return entry
 
+    source_batches = cycled_source_batches(source_samples, model.config.input_height, config.batch_size, config.seed + 1) if source_samples else None
     epochs = [finish_epoch(0, float("nan"), time.perf_counter())]
     for epoch in range(1, config.epochs + 1):
         start = time.perf_counter()
@@ -171,6 +199,10 @@ def self_train(
                 loss = wbc_loss(bon, target, torch.clamp(std, min=config.std_floor), config.min_std)
             else:
                 loss = l1_loss(bon, target, std)
+            if source_batches is not None:
+                labelled = next(source_batches)
+                source_bon, _ = model(labelled["image"].to(device))
+                loss = loss + l1_loss(source_bon, labelled["phi"].to(device))
             optimizer.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip_inf_norm, norm_type=float("inf"))

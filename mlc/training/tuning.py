@@ -1,0 +1,72 @@
+"""Hyper-parameter tuning without labels (360-MLC, Fig. 6): pick configuration and epoch by H_MLC.
+
+Every candidate fine-tunes a fresh copy of the pre-trained model with its own settings (for
+example its learning rate, or the share of the training rooms it sees); every epoch of every
+candidate is scored with H_MLC on the *same* rooms (all training rooms), so the scores are
+comparable, and the lowest wins. Ground truth plays no part.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from mlc.models.horizonnet import HorizonNet
+from mlc.scenes.mvl import Room
+from mlc.training.self_training import EpochScore, SelfTrainingConfig, SelfTrainingRecord, pseudo_label_rooms, self_train, subsample_frames
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One configuration to try: self-training settings and how much of the data it trains on."""
+
+    name: str
+    config: SelfTrainingConfig
+    room_fraction: float = 1.0
+    frame_fraction: float = 1.0
+
+
+@dataclass
+class TuningResult:
+    records: dict[str, SelfTrainingRecord]
+    best_name: str
+    best_epoch: int
+
+    @property
+    def best(self) -> EpochScore:
+        return next(e for e in self.records[self.best_name].epochs if e.epoch == self.best_epoch)
+
+
+def subsample_rooms(rooms: dict[str, Room], fraction: float, seed: int = 0) -> dict[str, Room]:
+    """A random ``fraction`` of the rooms (at least one), in their original order."""
+    if not 0 < fraction <= 1:
+        raise ValueError(f"fraction must be in (0, 1], got {fraction}")
+    names = list(rooms)
+    count = max(1, int(np.ceil(fraction * len(names))))
+    chosen = set(np.random.default_rng(seed).choice(len(names), size=count, replace=False).tolist())
+    return {name: rooms[name] for i, name in enumerate(names) if i in chosen}
+
+
+def tune_without_labels(
+    load_model: Callable[[], HorizonNet],
+    rooms: dict[str, Room],
+    candidates: list[Candidate],
+    out_dir: Path,
+    on_epoch: Callable[[str, EpochScore], None] | None = None,
+) -> TuningResult:
+    """Run every candidate from a fresh pre-trained model; choose the (candidate, epoch) of lowest H_MLC."""
+    if len({c.name for c in candidates}) != len(candidates):
+        raise ValueError("candidate names must be unique")
+    records: dict[str, SelfTrainingRecord] = {}
+    for candidate in candidates:
+        model = load_model()
+        seed = candidate.config.seed
+        train_rooms = subsample_frames(subsample_rooms(rooms, candidate.room_fraction, seed), candidate.frame_fraction, seed)
+        pseudo = pseudo_label_rooms(model, train_rooms, candidate.config.aggregate)
+        report = (lambda entry, name=candidate.name: on_epoch(name, entry)) if on_epoch else None
+        records[candidate.name] = self_train(model, rooms, pseudo, Path(out_dir) / candidate.name, candidate.config, metadata={"candidate": candidate.name}, on_epoch=report)
+    best_name, best = min(((name, entry) for name, record in records.items() for entry in record.epochs), key=lambda item: item[1].h_mlc)
+    return TuningResult(records=records, best_name=best_name, best_epoch=best.epoch)
