@@ -15,10 +15,12 @@ $(VENV)/.installed: pyproject.toml
 setup: $(VENV)/.installed
 
 ## The main job on the embedded data. Until the pipeline lands: generate and validate
-## synthetic target-domain rooms, and show the 360-MLC math on an analytic room.
+## synthetic target-domain rooms, evaluate the shipped source-domain model on them, and show
+## the 360-MLC math on an analytic room.
 demo: setup
-	$(BIN)/mlc synth .mlc/demo --domain target --rooms 2 --views 4 --height 128
+	$(BIN)/mlc synth .mlc/demo --domain target --rooms 2 --views 4 --height 256
 	$(BIN)/mlc validate .mlc/demo
+	$(BIN)/mlc evaluate .mlc/demo --split training
 	$(BIN)/mlc demo
 
 ## The test suite.

@@ -5,7 +5,9 @@ from __future__ import annotations
 import os
 import platform
 import re
+import resource
 import subprocess
+import threading
 import time
 from datetime import date
 from pathlib import Path
@@ -25,6 +27,32 @@ def median_seconds(run: Callable[[], object], repeats: int, warmup: int = 1) -> 
         times.append(time.perf_counter() - start)
     times.sort()
     return times[len(times) // 2]
+
+
+def resident_mib() -> float:
+    """Current resident set size of this process."""
+    with open("/proc/self/statm") as statm:
+        return int(statm.read().split()[1]) * resource.getpagesize() / 2**20
+
+
+def peak_memory_added(run: Callable[[], object], interval_s: float = 0.001) -> tuple[object, float]:
+    """Run ``run()`` while sampling resident memory; returns its result and the peak MiB above the start."""
+    before = resident_mib()
+    peak = [before]
+    done = threading.Event()
+
+    def sample() -> None:
+        while not done.wait(interval_s):
+            peak[0] = max(peak[0], resident_mib())
+
+    sampler = threading.Thread(target=sample)
+    sampler.start()
+    try:
+        result = run()
+    finally:
+        done.set()
+        sampler.join()
+    return result, max(peak[0], resident_mib()) - before
 
 
 def machine() -> str:

@@ -14,16 +14,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
-import threading
+import time
 
 import cv2
 import numpy as np
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from common import median_seconds, write_section  # noqa: E402
+from common import median_seconds, peak_memory_added, resident_mib, write_section  # noqa: E402
 
 from mlc.geometry import boundaries_to_world, invert_pose  # noqa: E402
 from mlc.pseudo_labels import multiview_pseudo_labels  # noqa: E402
@@ -69,31 +68,14 @@ def official_cost_structure(views: RoomViews) -> list[tuple[np.ndarray, np.ndarr
     return results
 
 
-def resident_mib() -> float:
-    """Current resident set size of this process."""
-    with open("/proc/self/statm") as statm:
-        return int(statm.read().split()[1]) * resource.getpagesize() / 2**20
-
-
 def memory_probe(n_frames: int, width: int) -> dict:
-    """Peak resident memory during one call at ``n_frames``, sampled every millisecond (fresh process)."""
+    """Peak resident memory added by one call at ``n_frames`` (run in a fresh process)."""
     small = noisy_room(4, width)
     multiview_pseudo_labels(small.phi_coords, small.poses, small.cam_h)  # compile before measuring
     views = noisy_room(n_frames, width)
-    before = resident_mib()
-    peak = [before]
-    done = threading.Event()
-
-    def sample() -> None:
-        while not done.wait(0.001):
-            peak[0] = max(peak[0], resident_mib())
-
-    sampler = threading.Thread(target=sample)
-    sampler.start()
-    seconds = median_seconds(lambda: multiview_pseudo_labels(views.phi_coords, views.poses, views.cam_h), repeats=1, warmup=0)
-    done.set()
-    sampler.join()
-    return {"frames": n_frames, "seconds": seconds, "peak_added_mib": peak[0] - before, "peak_rss_mib": peak[0]}
+    start = time.perf_counter()
+    _, added = peak_memory_added(lambda: multiview_pseudo_labels(views.phi_coords, views.poses, views.cam_h))
+    return {"frames": n_frames, "seconds": time.perf_counter() - start, "peak_added_mib": added, "peak_rss_mib": resident_mib()}
 
 
 def main() -> None:

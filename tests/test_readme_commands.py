@@ -1,4 +1,4 @@
-"""The shell commands of README.md's Data section work when pasted (on a smaller scale)."""
+"""The shell commands of README.md work when pasted (run in order, on a smaller scale)."""
 
 import json
 import re
@@ -8,14 +8,21 @@ from pathlib import Path
 
 README = Path(__file__).resolve().parent.parent / "README.md"
 BIN = Path(sys.executable).parent
+SMALLER = {"--height 256": "--height 32", "--rooms 20": "--rooms 3", "--epochs 30": "--epochs 1"}
 
 
-def test_data_section_commands(tmp_path):
-    commands = [line.strip() for block in re.findall(r"```bash\n(.*?)```", README.read_text(), re.DOTALL)[1:] for line in block.splitlines() if line.strip().startswith(".venv/bin/mlc")]
-    assert len(commands) == 2
+def test_readme_commands(tmp_path):
+    blocks = re.findall(r"```bash\n(.*?)```", README.read_text(), re.DOTALL)[1:]  # the first is make demo / make test
+    commands = [line.strip() for block in blocks for line in block.splitlines() if line.strip().startswith(".venv/bin/mlc")]
+    assert len(commands) == 5
+    outputs = []
     for command in commands:
-        # Same command, smaller images, run against a temporary folder.
-        command = command.replace(".venv/bin/mlc", str(BIN / "mlc")).replace("data/target", str(tmp_path / "target")).replace("--height 256", "--height 32")
-        run = subprocess.run(command, shell=True, capture_output=True, text=True, check=True)
-    report = json.loads(run.stdout)
-    assert len(report["rooms"]) == 4 and report["rejected"] == []
+        command = command.replace(".venv/bin/mlc", str(BIN / "mlc")).replace("data/", f"{tmp_path}/data/").replace("models/", f"{tmp_path}/models/")
+        for big, small in SMALLER.items():
+            command = command.replace(big, small)
+        outputs.append(subprocess.run(command, shell=True, capture_output=True, text=True, check=True).stdout)
+    validated = json.loads(outputs[1])
+    assert len(validated["rooms"]) == 4 and validated["rejected"] == []
+    assert (tmp_path / "models" / "source.pth").is_file()
+    evaluated = json.loads(outputs[-1])
+    assert evaluated["frames"] == 24 and 0 <= evaluated["iou_2d"] <= 1
