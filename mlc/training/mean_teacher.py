@@ -21,12 +21,11 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from mlc.losses import l1_loss
 from mlc.models.horizonnet import HorizonNet
 from mlc.scenes.dataset import Augmentation, LayoutDataset, LayoutSample
 from mlc.scenes.mvl import Room
 from mlc.training import plain_data
-from mlc.training.self_training import EpochScore, SelfTrainingRecord, checkpoint_epoch, cycled_source_batches, select_lowest_h_mlc
+from mlc.training.self_training import EpochScore, SelfTrainingRecord, checkpoint_epoch, cycled_source_batches, optimise, select_lowest_h_mlc, source_loss
 
 
 @dataclass(frozen=True)
@@ -111,15 +110,9 @@ def mean_teacher_train(
             student_bon, _ = student(photometric(images, config, generator))
             loss = config.consistency_weight * (student_bon - teacher_bon).abs().mean()
             if source_batches is not None:
-                labelled = next(source_batches)
-                source_bon, _ = student(labelled["image"].to(device))
-                loss = loss + l1_loss(source_bon, labelled["phi"].to(device))
-            optimizer.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(student.parameters(), config.grad_clip_inf_norm, norm_type=float("inf"))
-            optimizer.step()
+                loss = loss + source_loss(student, source_batches, device)
+            losses.append(optimise(optimizer, loss, student.parameters(), config.grad_clip_inf_norm))
             ema_update(teacher, student, config.ema_decay)
-            losses.append(loss.item())
         scheduler.step()
         teacher.eval()
         epochs.append(finish_epoch(epoch, float(np.mean(losses)), start))

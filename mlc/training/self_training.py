@@ -138,6 +138,22 @@ def cycled_source_batches(samples: list[LayoutSample], height: int, batch_size: 
         yield from loader
 
 
+def source_loss(model: HorizonNet, source_batches: Iterator[dict], device: torch.device) -> torch.Tensor:
+    """Supervised L1 on the next labelled source batch (the settings that mix source labels in)."""
+    labelled = next(source_batches)
+    bon, _ = model(labelled["image"].to(device))
+    return l1_loss(bon, labelled["phi"].to(device))
+
+
+def optimise(optimizer: torch.optim.Optimizer, loss: torch.Tensor, parameters, clip_inf_norm: float) -> float:
+    """One step: backward, gradient clipping in inf-norm (as the official code), update; returns the loss."""
+    optimizer.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(parameters, clip_inf_norm, norm_type=float("inf"))
+    optimizer.step()
+    return loss.item()
+
+
 def checkpoint_epoch(model: HorizonNet, rooms: dict[str, Room], out_dir: Path, epoch: int, loss: float, start: float, metadata: dict) -> EpochScore:
     """Save ``model`` as ``epoch_<k>.pth`` with its H_MLC over ``rooms`` (from its own predictions)."""
     path = Path(out_dir) / f"epoch_{epoch:03d}.pth"
@@ -200,14 +216,8 @@ def self_train(
             else:
                 loss = l1_loss(bon, target, std)
             if source_batches is not None:
-                labelled = next(source_batches)
-                source_bon, _ = model(labelled["image"].to(device))
-                loss = loss + l1_loss(source_bon, labelled["phi"].to(device))
-            optimizer.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip_inf_norm, norm_type=float("inf"))
-            optimizer.step()
-            losses.append(loss.item())
+                loss = loss + source_loss(model, source_batches, device)
+            losses.append(optimise(optimizer, loss, model.parameters(), config.grad_clip_inf_norm))
         scheduler.step()
         epochs.append(finish_epoch(epoch, float(np.mean(losses)), start))
     return SelfTrainingRecord(epochs=epochs, selected_epoch=select_lowest_h_mlc(epochs), config=plain_config)
