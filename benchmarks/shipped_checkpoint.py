@@ -15,7 +15,6 @@ import argparse
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
@@ -51,15 +50,10 @@ def main() -> None:
         f"mlc synth {tests} --domain source --rooms {args.test_rooms} --views 4 --height 256 --seed 200 --split source",
         f"mlc synth {tests} --domain target --rooms {args.test_rooms} --views 4 --height 256 --seed 300 --split target",
     ]
-    timings = {}
     if not args.evaluate_only:
         for command in commands[:3]:
-            start = time.perf_counter()
             result = mlc(*command.split()[1:])
-            timings[command.split()[1]] = timings.get(command.split()[1], 0.0) + time.perf_counter() - start
-            if command.startswith("mlc pretrain"):
-                pretrain_result = result
-                (args.work / "pretrain.json").write_text(json.dumps(result, indent=1))
+        (args.work / "pretrain.json").write_text(json.dumps(result, indent=1))  # the pretrain record
     for command in commands[3:]:
         mlc(*command.split()[1:])
     results = {domain: mlc("evaluate", str(tests), "--split", domain) for domain in ("source", "target")}

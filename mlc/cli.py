@@ -60,14 +60,7 @@ def validate(
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Check every frame and room of a split; report valid frames per room and every rejection with its reason."""
-    from mlc.scenes import DataDirError, load_split
-
-    try:
-        scenes = load_split(data_dir, split)
-    except DataDirError as error:
-        typer.echo(f"error: {error}", err=True)
-        raise typer.Exit(code=2) from error
-    report = scenes.report()
+    report = _read_split_or_exit(data_dir, split).report()
     if as_json:
         emit(report, as_json=True)
         return
@@ -109,15 +102,20 @@ def synth(
     emit(result, as_json)
 
 
-def _load_split_or_exit(data_dir: Path, split: str):
-    """Load a split, reporting rejections on stderr; exit 2 if the folder is unusable."""
+def _read_split_or_exit(data_dir: Path, split: str):
+    """Load and validate a split; exit 2 when the folder itself cannot be used."""
     from mlc.scenes import DataDirError, load_split
 
     try:
-        scenes = load_split(data_dir, split)
+        return load_split(data_dir, split)
     except DataDirError as error:
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(code=2) from error
+
+
+def _load_split_or_exit(data_dir: Path, split: str):
+    """A split to work on: rejections reported on stderr; exit 2 if no valid room is left."""
+    scenes = _read_split_or_exit(data_dir, split)
     for rejection in scenes.rejected:
         typer.echo(f"rejected {rejection.path}: {rejection.reason}", err=True)
     if not scenes.rooms:

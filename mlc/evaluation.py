@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable
-
 import numpy as np
 
 from mlc.entropy import h_mlc
-from mlc.inference import predict_boundaries
+from mlc.inference import room_predictions
 from mlc.metrics import layout_scores
 from mlc.models.horizonnet import HorizonNet
 from mlc.scenes.mvl import Room, read_label
@@ -33,13 +31,13 @@ class Evaluation:
         return {key: getattr(self, key) for key in keys}
 
 
-def score_predictions(rooms: dict[str, Room], predictions: dict[str, list[np.ndarray]]) -> Evaluation:
-    """Score given predictions (per room, one (2, W) array per frame) against the rooms' labels."""
+def score_predictions(rooms: dict[str, Room], predictions: dict[str, np.ndarray]) -> Evaluation:
+    """Score given predictions (per room, (N, 2, W)) against the rooms' labels."""
     metrics: list[dict] = []
     per_room: dict[str, dict] = {}
     invalid = 0
     for name, room in rooms.items():
-        phi = np.stack(predictions[name])
+        phi = predictions[name]
         room_metrics = []
         for frame, pred in zip(room.frames, phi):
             if frame.label_path is None:
@@ -64,13 +62,6 @@ def _mean(metrics: list[dict]) -> dict[str, float]:
     return {key: float(np.mean([m[key] for m in metrics])) if metrics else float("nan") for key in keys}
 
 
-def evaluate_rooms(model: HorizonNet, rooms: dict[str, Room], batch_size: int = 8, progress: Callable[[int], None] | None = None) -> Evaluation:
+def evaluate_rooms(model: HorizonNet, rooms: dict[str, Room], batch_size: int = 8) -> Evaluation:
     """Predict every frame of ``rooms`` with ``model`` and score the predictions."""
-    predictions: dict[str, list[np.ndarray]] = {}
-    done = 0
-    for name, room in rooms.items():
-        predictions[name] = predict_boundaries(model, room.frames, batch_size)
-        done += len(room.frames)
-        if progress is not None:
-            progress(done)
-    return score_predictions(rooms, predictions)
+    return score_predictions(rooms, room_predictions(model, rooms, batch_size))

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -10,7 +10,7 @@ from torch.utils.data import DataLoader
 
 from mlc.models.horizonnet import HorizonNet
 from mlc.scenes.dataset import LayoutDataset, LayoutSample, resample_columns
-from mlc.scenes.mvl import Frame
+from mlc.scenes.mvl import Frame, Room
 
 
 def best_device() -> torch.device:
@@ -23,7 +23,6 @@ def predict_boundaries(
     model: HorizonNet,
     frames: Sequence[Frame],
     batch_size: int = 8,
-    progress: Callable[[int], None] | None = None,
 ) -> list[np.ndarray]:
     """Predicted ``phi_coords`` (2, W_frame) float32 radians for every frame, in order.
 
@@ -38,6 +37,9 @@ def predict_boundaries(
         for phi in bon.float().cpu().numpy():
             frame = frames[len(predictions)]
             predictions.append(resample_columns(phi, frame.width))
-        if progress is not None:
-            progress(len(predictions))
     return predictions
+
+
+def room_predictions(model: HorizonNet, rooms: dict[str, Room], batch_size: int = 8) -> dict[str, np.ndarray]:
+    """Predicted boundaries (N, 2, W) of every frame, per room."""
+    return {name: np.stack(predict_boundaries(model, room.frames, batch_size)) for name, room in rooms.items()}

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
-from mlc.geometry import CEILING, FLOOR, ceiling_heights, column_longitudes, row_latitudes
+from mlc.geometry import FLOOR, ceiling_heights, column_longitudes, row_latitudes
 
 DELTA_1_THRESHOLD = 1.25
 MAX_DEPTH_FACTOR = 50.0

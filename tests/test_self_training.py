@@ -1,5 +1,4 @@
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,7 +9,8 @@ from mlc.scenes import Room, load_split
 from mlc.scenes.dataset import Augmentation, LayoutSample
 from mlc.synth.generate import SynthConfig, generate_dataset
 from mlc.training.mean_teacher import MeanTeacherConfig, ema_update, mean_teacher_train
-from mlc.training.self_training import SelfTrainingConfig, pseudo_label_rooms, room_predictions, self_train, subsample_frames
+from mlc.inference import room_predictions
+from mlc.training.self_training import SelfTrainingConfig, pseudo_label_rooms, self_train, subsample_frames
 from mlc.training.tuning import Candidate, subsample_rooms, tune_without_labels
 
 TINY = HorizonNetConfig(backbone="resnet18", base_channels=8, rnn_hidden=16, input_height=64)

@@ -90,13 +90,7 @@ def mean_teacher_train(
     plain_config = plain_data(asdict(config))
     metadata = {**(metadata or {}), "mean_teacher": plain_config}
 
-    def finish_epoch(epoch: int, loss: float, start: float) -> EpochScore:
-        entry = checkpoint_epoch(teacher, rooms, out_dir, epoch, loss, start, metadata)
-        if on_epoch is not None:
-            on_epoch(entry)
-        return entry
-
-    epochs = [finish_epoch(0, float("nan"), time.perf_counter())]
+    epochs = [checkpoint_epoch(teacher, rooms, out_dir, 0, float("nan"), time.perf_counter(), metadata, on_epoch)]
     for epoch in range(1, config.epochs + 1):
         start = time.perf_counter()
         target.set_epoch(epoch)
@@ -115,5 +109,5 @@ def mean_teacher_train(
             ema_update(teacher, student, config.ema_decay)
         scheduler.step()
         teacher.eval()
-        epochs.append(finish_epoch(epoch, float(np.mean(losses)), start))
+        epochs.append(checkpoint_epoch(teacher, rooms, out_dir, epoch, float(np.mean(losses)), start, metadata, on_epoch))
     return SelfTrainingRecord(epochs=epochs, selected_epoch=select_lowest_h_mlc(epochs), config=plain_config)

@@ -27,7 +27,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from mlc.entropy import h_mlc
-from mlc.inference import predict_boundaries
+from mlc.inference import room_predictions
 from mlc.losses import DEFAULT_MIN_STD, l1_loss, wbc_loss
 from mlc.models.checkpoints import save_checkpoint
 from mlc.models.horizonnet import HorizonNet
@@ -83,11 +83,6 @@ class SelfTrainingRecord:
     @property
     def selected(self) -> EpochScore:
         return next(e for e in self.epochs if e.epoch == self.selected_epoch)
-
-
-def room_predictions(model: HorizonNet, rooms: dict[str, Room]) -> dict[str, np.ndarray]:
-    """Predicted boundaries (N, 2, W) of every frame, per room."""
-    return {name: np.stack(predict_boundaries(model, room.frames)) for name, room in rooms.items()}
 
 
 def dataset_h_mlc(rooms: dict[str, Room], predictions: dict[str, np.ndarray]) -> float:
@@ -154,12 +149,24 @@ def optimise(optimizer: torch.optim.Optimizer, loss: torch.Tensor, parameters, c
     return loss.item()
 
 
-def checkpoint_epoch(model: HorizonNet, rooms: dict[str, Room], out_dir: Path, epoch: int, loss: float, start: float, metadata: dict) -> EpochScore:
-    """Save ``model`` as ``epoch_<k>.pth`` with its H_MLC over ``rooms`` (from its own predictions)."""
+def checkpoint_epoch(
+    model: HorizonNet,
+    rooms: dict[str, Room],
+    out_dir: Path,
+    epoch: int,
+    loss: float,
+    start: float,
+    metadata: dict,
+    on_epoch: Callable[[EpochScore], None] | None = None,
+) -> EpochScore:
+    """Save ``model`` as ``epoch_<k>.pth`` with its H_MLC over ``rooms`` (from its own predictions); report it to ``on_epoch``."""
     path = Path(out_dir) / f"epoch_{epoch:03d}.pth"
     score = dataset_h_mlc(rooms, room_predictions(model, rooms))
     save_checkpoint(model, path, {**metadata, "epoch": epoch, "h_mlc": score})
-    return EpochScore(epoch=epoch, loss=loss, h_mlc=score, checkpoint=path, seconds=time.perf_counter() - start)
+    entry = EpochScore(epoch=epoch, loss=loss, h_mlc=score, checkpoint=path, seconds=time.perf_counter() - start)
+    if on_epoch is not None:
+        on_epoch(entry)
+    return entry
 
 
 def select_lowest_h_mlc(epochs: list[EpochScore]) -> int:
@@ -195,14 +202,8 @@ def self_train(
     plain_config = plain_data(asdict(config))
     metadata = {**(metadata or {}), "self_training": plain_config}
 
-    def finish_epoch(epoch: int, loss: float, start: float) -> EpochScore:
-        entry = checkpoint_epoch(model, rooms, out_dir, epoch, loss, start, metadata)
-        if on_epoch is not None:
-            on_epoch(entry)
-        return entry
-
     source_batches = cycled_source_batches(source_samples, model.config.input_height, config.batch_size, config.seed + 1) if source_samples else None
-    epochs = [finish_epoch(0, float("nan"), time.perf_counter())]
+    epochs = [checkpoint_epoch(model, rooms, out_dir, 0, float("nan"), time.perf_counter(), metadata, on_epoch)]
     for epoch in range(1, config.epochs + 1):
         start = time.perf_counter()
         dataset.set_epoch(epoch)
@@ -219,6 +220,6 @@ def self_train(
                 loss = loss + source_loss(model, source_batches, device)
             losses.append(optimise(optimizer, loss, model.parameters(), config.grad_clip_inf_norm))
         scheduler.step()
-        epochs.append(finish_epoch(epoch, float(np.mean(losses)), start))
+        epochs.append(checkpoint_epoch(model, rooms, out_dir, epoch, float(np.mean(losses)), start, metadata, on_epoch))
     return SelfTrainingRecord(epochs=epochs, selected_epoch=select_lowest_h_mlc(epochs), config=plain_config)
 

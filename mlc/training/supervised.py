@@ -8,7 +8,6 @@ targets); only ``bon`` is used downstream.
 
 from __future__ import annotations
 
-import logging
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -26,8 +25,6 @@ from mlc.models.horizonnet import CPU_CONFIG, HorizonNet, HorizonNetConfig
 from mlc.scenes.dataset import Augmentation, LayoutDataset, LayoutSample
 from mlc.scenes.mvl import Room
 from mlc.training import plain_data
-
-log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -100,7 +97,8 @@ def pretrain(
             optimizer.step()
             losses.append(loss.item())
         scheduler.step()
-        entry = {"epoch": epoch, "loss": float(np.mean(losses)), "seconds": time.perf_counter() - start, "images_per_second": len(losses) * config.batch_size / (time.perf_counter() - start)}
+        seconds = time.perf_counter() - start
+        entry = {"epoch": epoch, "loss": float(np.mean(losses)), "seconds": seconds, "images_per_second": len(losses) * config.batch_size / seconds}
         if val_rooms:
             entry["val"] = evaluate_rooms(model, val_rooms).summary()
         record["epochs"].append(entry)
