@@ -27,7 +27,9 @@ import numpy as np
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from common import peak_memory_added, write_section  # noqa: E402
 
+from mlc.entropy import h_mlc_scale_free  # noqa: E402
 from mlc.evaluation import evaluate_rooms  # noqa: E402
+from mlc.inference import room_predictions  # noqa: E402
 from mlc.inference import best_device  # noqa: E402
 from mlc.models.checkpoints import SHIPPED_CHECKPOINT, load_horizonnet  # noqa: E402
 from mlc.scenes import load_split, read_label  # noqa: E402
@@ -75,12 +77,15 @@ def fresh_model():
     return load_horizonnet(SHIPPED_CHECKPOINT).to(best_device())
 
 
-def score_run(record, test_rooms) -> list[dict]:
-    """Per epoch: H_MLC on the training rooms and GT metrics on the test rooms."""
+def score_run(record, train_rooms, test_rooms) -> list[dict]:
+    """Per epoch: H_MLC (official, and scale-free as a diagnostic) on the training rooms, GT metrics on the test rooms."""
     rows = []
     for entry in record.epochs:
-        metrics = evaluate_rooms(load_horizonnet(entry.checkpoint), test_rooms).summary()
-        rows.append({"epoch": entry.epoch, "h_mlc_train": entry.h_mlc, **{k: metrics[k] for k in ("iou_2d", "iou_3d", "rmse", "delta_1", "h_mlc")}})
+        model = load_horizonnet(entry.checkpoint)
+        predictions = room_predictions(model, train_rooms)
+        scale_free = float(np.mean([h_mlc_scale_free(predictions[n], room.poses, room.cam_h) for n, room in train_rooms.items()]))
+        metrics = evaluate_rooms(model, test_rooms).summary()
+        rows.append({"epoch": entry.epoch, "h_mlc_train": entry.h_mlc, "h_mlc_scale_free_train": scale_free, **{k: metrics[k] for k in ("iou_2d", "iou_3d", "rmse", "delta_1", "h_mlc")}})
     return rows
 
 
@@ -156,14 +161,15 @@ def main() -> None:
         mt_config = MeanTeacherConfig(epochs=scale.epochs, seed=seed)
         for method in METHODS + ABLATIONS[1:]:
             record = run_method(method, data, work / "runs" / f"seed{seed}" / method.replace(" ", "_").replace("%", "pct"), config, mt_config)
-            results.setdefault(method, {})[seed] = score_run(record, data["test"])
+            results.setdefault(method, {})[seed] = score_run(record, data["train"], data["test"])
             print(f"[{time.perf_counter() - start:6.0f} s] seed {seed} {method}: selected epoch {record.selected_epoch}", file=sys.stderr, flush=True)
     summary = summarise(results)
     memory = {m: json.loads(subprocess.run([sys.executable, __file__, "--memory-probe", m] + (["--quick"] if args.quick else []), capture_output=True, text=True, check=True).stdout)["peak_added_mib"] for m in ("360-MLC", "mean-teacher")}
     tuning = tuning_experiment(work, scale)
-    report = {"summary": summary, "memory_mib": memory, "tuning": tuning, "seconds": time.perf_counter() - start, "raw": results}
+    std_floor = std_floor_experiment(work, scale)
+    report = {"summary": summary, "memory_mib": memory, "tuning": tuning, "std_floor": std_floor, "seconds": time.perf_counter() - start, "raw": results}
     (work / "report.json").write_text(json.dumps(report, indent=1))
-    print(json.dumps({k: report[k] for k in ("summary", "memory_mib", "tuning", "seconds")}, indent=1))
+    print(json.dumps({k: report[k] for k in ("summary", "memory_mib", "tuning", "std_floor", "seconds")}, indent=1))
     if args.write and not args.quick:
         write_section("adaptation", render(report, scale))
 
@@ -172,40 +178,64 @@ def summarise(results: dict[str, dict[int, list[dict]]]) -> dict:
     """Per method: selected and oracle metrics (mean, std over seeds) and the H_MLC-IoU rank correlation."""
     summary = {}
     for method, by_seed in results.items():
-        selected, oracle, pretrained, correlations = [], [], [], []
+        selected, scale_free, oracle, pretrained, correlations, scale_free_correlations = [], [], [], [], [], []
         for rows in by_seed.values():
             selected.append(min(rows, key=lambda r: r["h_mlc_train"]))
+            scale_free.append(min(rows, key=lambda r: r["h_mlc_scale_free_train"]))
             oracle.append(max(rows, key=lambda r: r["iou_2d"]))
             pretrained.append(rows[0])
             correlations.append(spearman([r["h_mlc_train"] for r in rows], [r["iou_2d"] for r in rows]))
+            scale_free_correlations.append(spearman([r["h_mlc_scale_free_train"] for r in rows], [r["iou_2d"] for r in rows]))
 
         def stats(rows: list[dict]) -> dict:
             return {k: (float(np.mean([r[k] for r in rows])), float(np.std([r[k] for r in rows]))) for k in ("iou_2d", "iou_3d", "rmse", "delta_1", "h_mlc")}
 
-        summary[method] = {"selected": stats(selected), "oracle": stats(oracle), "pretrained": stats(pretrained), "spearman": float(np.nanmean(correlations)) if correlations else float("nan")}
+        summary[method] = {
+            "selected": stats(selected),
+            "selected_scale_free": stats(scale_free),
+            "oracle": stats(oracle),
+            "pretrained": stats(pretrained),
+            "spearman": float(np.nanmean(correlations)),
+            "spearman_scale_free": float(np.nanmean(scale_free_correlations)),
+        }
     return summary
 
 
-def tuning_experiment(work: Path, scale: Scale) -> dict:
-    """Learning rates x training-set sizes, chosen by H_MLC; compared with the choice ground truth would make."""
+def label_free_choice(work: Path, scale: Scale, candidates: list[Candidate]) -> dict:
+    """Run ``candidates`` and choose (candidate, epoch) by H_MLC; compare with the choice ground truth would make."""
     data = make_data(work / "data", scale, scale.seeds[0])
-    candidates = [
-        Candidate(f"lr{lr:g}_rooms{int(100 * fraction)}", SelfTrainingConfig(epochs=scale.epochs, lr=lr, seed=scale.seeds[0]), room_fraction=fraction)
-        for lr in ((5e-5, 1e-4) if scale is QUICK else (1e-5, 5e-5, 1e-4))
-        for fraction in ((1.0,) if scale is QUICK else (0.5, 1.0))
-    ]
     result = tune_without_labels(fresh_model, data["train"], candidates, work / "tuning")
-    scored = {(name, row["epoch"]): row for name, record in result.records.items() for row in score_run(record, data["test"])}
+    scored = {(name, row["epoch"]): row for name, record in result.records.items() for row in score_run(record, data["train"], data["test"])}
     by_gt = max(scored, key=lambda key: scored[key]["iou_2d"])
+    by_scale_free = min(scored, key=lambda key: scored[key]["h_mlc_scale_free_train"])
     picked = (result.best_name, result.best_epoch)
     return {
         "picked_by_h_mlc": list(picked),
+        "picked_by_scale_free_h_mlc": list(by_scale_free),
         "picked_by_gt": list(by_gt),
         "iou_2d_of_h_mlc_pick": scored[picked]["iou_2d"],
+        "iou_2d_of_scale_free_pick": scored[by_scale_free]["iou_2d"],
         "iou_2d_of_gt_pick": scored[by_gt]["iou_2d"],
         "points_lost": 100 * (scored[by_gt]["iou_2d"] - scored[picked]["iou_2d"]),
         "spearman": spearman([r["h_mlc_train"] for r in scored.values()], [r["iou_2d"] for r in scored.values()]),
+        "spearman_scale_free": spearman([r["h_mlc_scale_free_train"] for r in scored.values()], [r["iou_2d"] for r in scored.values()]),
+        "candidates": {name: {"selected_epoch": record.selected_epoch, "h_mlc": record.selected.h_mlc, "iou_2d": scored[(name, record.selected_epoch)]["iou_2d"]} for name, record in result.records.items()},
     }
+
+
+def tuning_experiment(work: Path, scale: Scale) -> dict:
+    """The paper's Fig. 6: learning rates x training-set sizes, chosen by H_MLC."""
+    return label_free_choice(work, scale, [
+        Candidate(f"lr{lr:g}_rooms{int(100 * fraction)}", SelfTrainingConfig(epochs=scale.epochs, lr=lr, seed=scale.seeds[0]), room_fraction=fraction)
+        for lr in ((5e-5, 1e-4) if scale is QUICK else (1e-5, 5e-5, 1e-4))
+        for fraction in ((1.0,) if scale is QUICK else (0.5, 1.0))
+    ])
+
+
+def std_floor_experiment(work: Path, scale: Scale) -> dict:
+    """The WBC weight bound: the std floor chosen by H_MLC on the training rooms (never by ground truth)."""
+    floors = (0.03, 0.1) if scale is QUICK else (0.01, 0.03, 0.1)
+    return label_free_choice(work, scale, [Candidate(f"std_floor{floor:g}", SelfTrainingConfig(epochs=scale.epochs, std_floor=floor, seed=scale.seeds[0])) for floor in floors])
 
 
 def render(report: dict, scale: Scale) -> str:
@@ -226,8 +256,13 @@ def render(report: dict, scale: Scale) -> str:
         key = "360-MLC (Setting 2)" if method.startswith("median") else method
         s = summary[key]["selected"]
         ablation_rows.append(f"| {method} | {cell(s, 'iou_2d')} | {cell(s, 'iou_3d')} | {cell(s, 'rmse', False)} |")
-    oracle_rows = [f"| {m} | {cell(summary[m]['selected'], 'iou_2d')} | {cell(summary[m]['oracle'], 'iou_2d')} | {summary[m]['spearman']:.2f} |" for m in METHODS]
-    tuning = report["tuning"]
+    oracle_rows = [
+        f"| {m} | {cell(summary[m]['selected'], 'iou_2d')} | {cell(summary[m]['oracle'], 'iou_2d')} | {summary[m]['spearman']:.2f} "
+        f"| {cell(summary[m]['selected_scale_free'], 'iou_2d')} | {summary[m]['spearman_scale_free']:.2f} |"
+        for m in METHODS
+    ]
+    tuning, std_floor = report["tuning"], report["std_floor"]
+    floor_rows = [f"| {name.removeprefix('std_floor')} | {c['selected_epoch']} | {c['h_mlc']:.3f} | {100 * c['iou_2d']:.1f} |" for name, c in std_floor["candidates"].items()]
     return "\n".join(
         [
             "## Domain adaptation (360-MLC, SSLayout360, supervised bound)",
@@ -247,12 +282,19 @@ def render(report: dict, scale: Scale) -> str:
             "",
             "H_MLC selection against the oracle (best test 2D IoU epoch), and the Spearman rank correlation of H_MLC and test 2D IoU across a run's checkpoints:",
             "",
-            "| method | 2D IoU, H_MLC pick (%) | 2D IoU, oracle (%) | Spearman |\n|---|---:|---:|---:|",
+            "| method | 2D IoU, H_MLC pick (%) | 2D IoU, oracle (%) | Spearman | 2D IoU, scale-free H_MLC pick (%) | Spearman, scale-free |\n|---|---:|---:|---:|---:|---:|",
             *oracle_rows,
             "",
             f"Hyper-parameter tuning without labels (learning rate x share of training rooms, seed {scale.seeds[0]}): H_MLC picks `{tuning['picked_by_h_mlc']}`, "
             f"ground truth would pick `{tuning['picked_by_gt']}`; the H_MLC pick is {tuning['points_lost']:.1f} points of 2D IoU below. Spearman over all "
-            f"candidate checkpoints: {tuning['spearman']:.2f}.",
+            f"candidate checkpoints: {tuning['spearman']:.2f} (scale-free H_MLC: {tuning['spearman_scale_free']:.2f}, whose pick `{tuning['picked_by_scale_free_h_mlc']}` "
+            f"scores {100 * tuning['iou_2d_of_scale_free_pick']:.1f}% against {100 * tuning['iou_2d_of_gt_pick']:.1f}% for the ground-truth pick).",
+            "",
+            f"The WBC std floor, chosen by H_MLC on the training rooms (seed {scale.seeds[0]}): H_MLC picks `{std_floor['picked_by_h_mlc']}`, ground truth would pick "
+            f"`{std_floor['picked_by_gt']}` ({std_floor['points_lost']:.1f} points apart).",
+            "",
+            "| std floor (rad) | H_MLC-selected epoch | H_MLC train (bits) | 2D IoU test (%) |\n|---|---:|---:|---:|",
+            *floor_rows,
             "",
             f"Peak memory added by one epoch of fine-tuning: 360-MLC {report['memory_mib']['360-MLC']:.0f} MiB, mean teacher {report['memory_mib']['mean-teacher']:.0f} MiB "
             f"(ratio {report['memory_mib']['360-MLC'] / max(report['memory_mib']['mean-teacher'], 1e-9):.2f}).",

@@ -15,6 +15,7 @@ import numpy as np
 from mlc.geometry import FLOOR, boundaries_to_world
 
 DEFAULT_GRID_SIZE = 0.025
+DEFAULT_RELATIVE_GRID = 0.01
 GRID_PADDING_CELLS = 20
 OUTLIER_QUANTILE = 0.99
 
@@ -58,6 +59,25 @@ def h_mlc(phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.ndarray, grid_siz
     ``phi_coords``: (N, 2, W) radians; ``poses``: (N, 4, 4) camera-to-world; ``cam_h``: (N,).
     A dataset's H_MLC is the mean of this over its rooms.
     """
-    cells = top_view_cells(floor_points_world(phi_coords, poses, cam_h), grid_size)
-    _, counts = np.unique(cells, axis=0, return_counts=True)
+    return _top_view_entropy(floor_points_world(phi_coords, poses, cam_h), grid_size)
+
+
+def h_mlc_scale_free(phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.ndarray, relative_grid: float = DEFAULT_RELATIVE_GRID) -> float:
+    """H_MLC with cells sized to the predicted room: a diagnostic without the room-size bias.
+
+    With fixed cells, a room predicted smaller occupies fewer cells and scores lower whatever
+    its consistency (about ``log2`` of the size ratio, in bits). Here the cell side is
+    ``relative_grid`` times the room's scale, the median top-view distance of its floor
+    points from the cameras' median position, so scaling a prediction leaves the score as it was.
+    """
+    points = floor_points_world(phi_coords, poses, cam_h)
+    centre = np.median(poses[:, :3, 3], axis=0)
+    scale = float(np.median(np.linalg.norm((points - centre)[:, [0, 2]], axis=1)))
+    if not scale > 0:
+        raise ValueError("the floor points have no spread; the room's scale is undefined")
+    return _top_view_entropy(points, relative_grid * scale)
+
+
+def _top_view_entropy(points_world: np.ndarray, grid_size: float) -> float:
+    _, counts = np.unique(top_view_cells(points_world, grid_size), axis=0, return_counts=True)
     return histogram_entropy(counts)

@@ -1,5 +1,6 @@
 """The adaptation benchmark's --quick mode runs end to end (real training, tiny scale)."""
 
+import importlib.util
 import json
 import subprocess
 import sys
@@ -25,3 +26,13 @@ def test_quick_adaptation_benchmark(tmp_path):
             assert 0 <= iou <= 1, (method, which)
         assert stats["oracle"]["iou_2d"][0] >= stats["selected"]["iou_2d"][0]
     assert report["memory_mib"]["360-MLC"] >= 0 and report["tuning"]["picked_by_h_mlc"]
+    assert report["std_floor"]["picked_by_h_mlc"][0].startswith("std_floor")
+    for stats in report["summary"].values():
+        assert stats["selected_scale_free"]["iou_2d"][0] <= stats["oracle"]["iou_2d"][0]
+
+    spec = importlib.util.spec_from_file_location("adaptation_benchmark", SCRIPT)
+    benchmark = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = benchmark  # dataclasses look their module up there
+    spec.loader.exec_module(benchmark)
+    tables = benchmark.render(report, benchmark.QUICK)
+    assert "| 360-MLC (Setting 2) |" in tables and "| std floor (rad) |" in tables

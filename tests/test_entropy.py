@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from mlc.entropy import h_mlc, histogram_entropy, top_view_cells
+from mlc.entropy import h_mlc, h_mlc_scale_free, histogram_entropy, top_view_cells
 
 from conftest import BOX, L_SHAPE, PENTAGON, room
 
@@ -56,3 +56,22 @@ def test_no_liftable_floor_is_an_error(box_room):
         h_mlc(phi, box_room.poses, box_room.cam_h)
     with pytest.raises(ValueError, match="grid_size"):
         h_mlc(box_room.phi_coords, box_room.poses, box_room.cam_h, grid_size=0)
+
+
+def scaled(views, factor):
+    """The same boundaries seen from a room ``factor`` times larger (positions and heights scaled)."""
+    poses = views.poses.copy()
+    poses[:, :3, 3] *= factor
+    return views.phi_coords, poses, views.cam_h * factor
+
+
+def test_official_h_mlc_scores_a_smaller_room_lower_whatever_its_consistency(box_room):
+    # The size bias: the same perfectly consistent layout at 0.7x scale occupies fewer fixed cells.
+    assert h_mlc(*scaled(box_room, 0.7)) < h_mlc(*scaled(box_room, 1.0)) - 0.3
+
+
+def test_scale_free_h_mlc_ignores_room_size_and_grows_with_noise(box_room):
+    base = h_mlc_scale_free(*scaled(box_room, 1.0))
+    assert h_mlc_scale_free(*scaled(box_room, 0.7)) == pytest.approx(base, abs=0.02)
+    noisy = box_room.phi_coords + np.random.default_rng(0).normal(0.0, 0.02, box_room.phi_coords.shape)
+    assert h_mlc_scale_free(noisy, box_room.poses, box_room.cam_h) > base + 0.2
