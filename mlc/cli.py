@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -124,15 +125,26 @@ def _load_split_or_exit(data_dir: Path, split: str):
     return scenes
 
 
-def _load_model_or_exit(checkpoint: str | None):
+def _load_model_or_exit(checkpoint: str | None, workdir: Path = Path(".mlc")):
+    """The model a ``--checkpoint`` names: a file, the shipped one, or ``models:/name@alias`` from the registry."""
     from mlc.inference import best_device
     from mlc.models.checkpoints import CheckpointError, load_horizonnet, resolve_checkpoint
 
     try:
-        path = resolve_checkpoint(checkpoint)
+        if checkpoint is not None and checkpoint.startswith("models:/"):
+            # The registry belongs to the pipeline; the library never imports MLflow.
+            from flows.adapt import local_checkpoint
+            from flows.tracking import tracking_uri
+
+            path = local_checkpoint(checkpoint, tracking_uri(workdir), workdir.resolve())
+        else:
+            path = resolve_checkpoint(checkpoint)
         return path, load_horizonnet(path).to(best_device())
-    except CheckpointError as error:
+    except (CheckpointError, FileNotFoundError) as error:
         typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(code=2) from error
+    except Exception as error:  # the registry: MlflowException (no such model or alias, unreachable server)
+        typer.echo(f"error: cannot load {checkpoint}: {error}", err=True)
         raise typer.Exit(code=2) from error
 
 
@@ -171,16 +183,56 @@ def pretrain(
 @app.command()
 def evaluate(
     data_dir: Annotated[Path, typer.Argument(help="Data in the MVL layout; GT metrics use the frames that have labels.")],
-    checkpoint: Annotated[str | None, typer.Option(help="Checkpoint file (default: the shipped source-domain model).")] = None,
+    checkpoint: Annotated[str | None, typer.Option(help="Checkpoint file or models:/name@alias (default: the shipped source-domain model).")] = None,
     split: Annotated[str, typer.Option()] = "testing",
+    workdir: Annotated[Path, typer.Option(help="Work directory whose MLflow store resolves models:/ URIs (unless MLFLOW_TRACKING_URI is set).")] = Path(".mlc"),
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """GT metrics (2D/3D IoU, RMSE, delta_1) over labelled frames and H_MLC over rooms."""
     from mlc.evaluation import evaluate_rooms
 
     scenes = _load_split_or_exit(data_dir, split)
-    path, model = _load_model_or_exit(checkpoint)
+    path, model = _load_model_or_exit(checkpoint, workdir)
     typer.echo(f"evaluating {path} on {sum(len(r.frames) for r in scenes.rooms.values())} frames of {len(scenes.rooms)} rooms", err=True)
     result = evaluate_rooms(model, scenes.rooms).summary()
     result["rejected"] = len(scenes.rejected)
     emit(result, as_json)
+
+
+@app.command()
+def adapt(
+    data_dir: Annotated[Path, typer.Argument(help="Unlabelled rooms in the MVL layout (registered 360 images).")],
+    checkpoint: Annotated[str | None, typer.Option(help="Model to adapt: a .pth file or models:/name@alias (default: the shipped model).")] = None,
+    split: Annotated[str, typer.Option(help="Which scene_list__<split>.json to adapt on.")] = "training",
+    epochs: Annotated[int, typer.Option(min=0, help="Fine-tuning epochs per configuration.")] = 10,
+    lr: Annotated[list[float] | None, typer.Option(help="Learning rate; repeat for several fine-tunes in parallel (default 5e-5).")] = None,
+    batch_size: Annotated[int, typer.Option(min=1)] = 5,
+    workdir: Annotated[Path, typer.Option(help="Where tables, caches, checkpoints and the embedded MLflow store live.")] = Path(".mlc"),
+    task_runner: Annotated[str, typer.Option(help="thread (this machine) or dask.")] = "thread",
+    dask_address: Annotated[str | None, typer.Option(help="Scheduler of an existing Dask cluster, e.g. tcp://HOST:8786 (with --task-runner dask).")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """Run the Prefect flow `adapt`: pseudo-label, fine-tune, select by H_MLC and register the winner in MLflow."""
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")  # no telemetry from an offline machine
+    from flows.adapt import run_adapt
+    from mlc.models.checkpoints import CheckpointError
+    from mlc.scenes import DataDirError
+
+    if task_runner not in ("thread", "dask"):
+        typer.echo(f"error: --task-runner must be thread or dask, got {task_runner!r}", err=True)
+        raise typer.Exit(code=2)
+    try:
+        summary = run_adapt(
+            task_runner, dask_address, data_dir=str(data_dir), checkpoint=checkpoint, split=split, epochs=epochs,
+            learning_rates=lr or None, batch_size=batch_size, workdir=str(workdir),
+        )
+    except (DataDirError, CheckpointError, FileNotFoundError) as error:
+        typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(code=2) from error
+    emit(summary, as_json)
+    if summary["registered_version"] is None:
+        raise typer.Exit(code=1)
+
+
+if __name__ == "__main__":
+    app()

@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
 from mlc.synth.layout import RoomViews, render_room_views
+
+# Prefect's server would try to send telemetry out of a machine that cannot reach the internet.
+os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 
 BOX = np.array([[0.0, 0.0], [5.0, 0.0], [5.0, 4.0], [0.0, 4.0]])
 # Convex, not Manhattan: no two walls meet at a right angle.

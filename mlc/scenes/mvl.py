@@ -21,6 +21,7 @@ the floor being the world plane y = 0, and ``cam_h = scale * camera_height``.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import re
@@ -294,33 +295,79 @@ def _rejected_path(data_dir: Path, name: object) -> str:
     return f"{data_dir}/img/{name!r}"
 
 
+def first_listing(scenes: dict) -> dict[str, str]:
+    """The room that lists each frame name first; a later listing elsewhere is a duplicate."""
+    owner: dict[str, str] = {}
+    for room_name, names in scenes.items():
+        for name in names if isinstance(names, list) else []:
+            if isinstance(name, str):
+                owner.setdefault(name, room_name)
+    return owner
+
+
+def load_room(
+    data_dir: Path, split: str, room_name: str, names: object, owner: dict[str, str], decode_images: bool = True
+) -> tuple[Room | None, list[Rejection]]:
+    """Validate one room of a split's scene list; ``owner`` is :func:`first_listing` of the whole list.
+
+    Returns the room (None when fewer than two frames are valid, the room then being rejected
+    too) and the rejections on the way.
+    """
+    data_dir = Path(data_dir)
+    list_path = str(scene_list_path(data_dir, split))
+    if not isinstance(names, list):
+        return None, [Rejection(room_name, list_path, "room entry must be a list of frame names")]
+    frames: list[Frame] = []
+    rejected: list[Rejection] = []
+    taken: set[str] = set()
+    for name in names:
+        if isinstance(name, str) and (name in taken or owner.get(name, room_name) != room_name):
+            rejected.append(Rejection(name, _rejected_path(data_dir, name), f"duplicate frame (already listed in room {owner.get(name) if name not in taken else room_name})"))
+            continue
+        try:
+            frames.append(validate_frame(data_dir, room_name, name, decode_images))
+            taken.add(name)
+        except InvalidInput as error:
+            rejected.append(Rejection(str(name), _rejected_path(data_dir, name), str(error)))
+    if len(frames) < MIN_FRAMES_PER_ROOM:
+        reason = f"room has {len(frames)} valid frame(s); multi-view consistency needs at least {MIN_FRAMES_PER_ROOM}"
+        return None, [*rejected, Rejection(room_name, list_path, reason)]
+    return Room(name=room_name, frames=tuple(frames)), rejected
+
+
 def load_split(data_dir: Path, split: str = "training", decode_images: bool = True) -> SceneSplit:
     """Validate and load one split. Bad frames and rooms are rejected with reasons; the rest loads."""
     data_dir = Path(data_dir)
     scenes = read_scene_list(data_dir, split)
+    owner = first_listing(scenes)
     result = SceneSplit(data_dir=data_dir, split=split)
-    list_path = str(scene_list_path(data_dir, split))
-    seen: dict[str, str] = {}
     for room_name, names in scenes.items():
-        if not isinstance(names, list):
-            result.rejected.append(Rejection(room_name, list_path, "room entry must be a list of frame names"))
-            continue
-        frames = []
-        for name in names:
-            if isinstance(name, str) and name in seen:
-                result.rejected.append(Rejection(name, _rejected_path(data_dir, name), f"duplicate frame (already listed in room {seen[name]})"))
-                continue
-            try:
-                frames.append(validate_frame(data_dir, room_name, name, decode_images))
-                seen[name] = room_name
-            except InvalidInput as error:
-                result.rejected.append(Rejection(str(name), _rejected_path(data_dir, name), str(error)))
-        if len(frames) < MIN_FRAMES_PER_ROOM:
-            reason = f"room has {len(frames)} valid frame(s); multi-view consistency needs at least {MIN_FRAMES_PER_ROOM}"
-            result.rejected.append(Rejection(room_name, list_path, reason))
-            continue
-        result.rooms[room_name] = Room(name=room_name, frames=tuple(frames))
+        room, rejected = load_room(data_dir, split, room_name, names, owner, decode_images)
+        result.rejected.extend(rejected)
+        if room is not None:
+            result.rooms[room_name] = room
     return result
+
+
+def room_fingerprint(data_dir: Path, names: object) -> str:
+    """SHA-256 of everything validation reads for a room: the names and each frame's image, geometry and label bytes.
+
+    A file that is missing or unreadable contributes a marker instead, so the fingerprint is
+    defined for any scene-list entry (and changes when the file appears).
+    """
+    root = Path(data_dir)
+    digest = hashlib.sha256(json.dumps(names, sort_keys=True).encode())
+    for name in names if isinstance(names, list) else []:
+        if not isinstance(name, str) or not FRAME_NAME.fullmatch(name):
+            continue
+        candidates = [root / "img" / f"{name}{suffix}" for suffix in IMAGE_SUFFIXES]
+        for path in [*candidates, root / "geometry_info" / f"{name}.json", root / "labels" / "gt" / f"{name}.npz"]:
+            digest.update(str(path.relative_to(root)).encode())
+            try:
+                digest.update(hashlib.sha256(path.read_bytes()).digest())
+            except OSError:
+                digest.update(b"missing")
+    return digest.hexdigest()
 
 
 def write_frame(

@@ -67,11 +67,14 @@ class RoomPseudoLabels:
 
 @dataclass
 class EpochScore:
+    """One epoch's checkpoint: its mean training loss, and H_MLC over the scored rooms (mean and per room)."""
+
     epoch: int
     loss: float
     h_mlc: float
     checkpoint: Path
     seconds: float
+    room_h_mlc: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -85,9 +88,14 @@ class SelfTrainingRecord:
         return next(e for e in self.epochs if e.epoch == self.selected_epoch)
 
 
+def rooms_h_mlc(rooms: dict[str, Room], predictions: dict[str, np.ndarray]) -> dict[str, float]:
+    """Each room's H_MLC from ``predictions``; a dataset's H_MLC is their mean."""
+    return {name: h_mlc(predictions[name], room.poses, room.cam_h) for name, room in rooms.items()}
+
+
 def dataset_h_mlc(rooms: dict[str, Room], predictions: dict[str, np.ndarray]) -> float:
     """A dataset's H_MLC: the mean of the rooms' scores."""
-    return float(np.mean([h_mlc(predictions[name], room.poses, room.cam_h) for name, room in rooms.items()]))
+    return float(np.mean(list(rooms_h_mlc(rooms, predictions).values())))
 
 
 def pseudo_label_rooms(model: HorizonNet, rooms: dict[str, Room], aggregate: Aggregate = "median") -> dict[str, RoomPseudoLabels]:
@@ -161,9 +169,10 @@ def checkpoint_epoch(
 ) -> EpochScore:
     """Save ``model`` as ``epoch_<k>.pth`` with its H_MLC over ``rooms`` (from its own predictions); report it to ``on_epoch``."""
     path = Path(out_dir) / f"epoch_{epoch:03d}.pth"
-    score = dataset_h_mlc(rooms, room_predictions(model, rooms))
+    per_room = rooms_h_mlc(rooms, room_predictions(model, rooms))
+    score = float(np.mean(list(per_room.values())))
     save_checkpoint(model, path, {**metadata, "epoch": epoch, "h_mlc": score})
-    entry = EpochScore(epoch=epoch, loss=loss, h_mlc=score, checkpoint=path, seconds=time.perf_counter() - start)
+    entry = EpochScore(epoch=epoch, loss=loss, h_mlc=score, checkpoint=path, seconds=time.perf_counter() - start, room_h_mlc=per_room)
     if on_epoch is not None:
         on_epoch(entry)
     return entry

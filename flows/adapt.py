@@ -1,0 +1,397 @@
+"""The Prefect flow ``adapt``: ingest -> infer -> pseudo-label -> fine-tune -> score -> register.
+
+Every stage but register is a task per room (fine-tune: per configuration), fanned out with
+``.submit`` and cached across flow runs on the content hash of what it reads (DESIGN 7, 10):
+ingest on the room's file bytes, infer on the images and the checkpoint bytes, pseudo-label
+on that and the poses, fine-tune on all of it and its settings, score on the checkpoints. A
+re-run with nothing new computes nothing; a new room computes its own ingest, infer and
+pseudo-label tasks (and the fine-tune, whose data changed). Transient errors (I/O, a tracking
+server that does not answer) retry with backoff; a room that fails validation is reported and
+set aside, never retried, and does not fail the run.
+
+Results and cache records live under the work directory, next to the Parquet tables, the
+fine-tuning checkpoints and the embedded MLflow store.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from prefect import flow, get_run_logger, task
+from prefect.artifacts import create_markdown_artifact, create_table_artifact
+from prefect.cache_policies import TASK_SOURCE, CachePolicy
+from prefect.context import TaskRunContext
+from prefect.futures import PrefectFuture, wait
+from prefect.states import State
+from prefect.task_runners import ThreadPoolTaskRunner
+from prefect.tasks import exponential_backoff
+
+from flows import tracking
+from mlc.evaluation import evaluate_rooms
+from mlc.inference import best_device, predict_boundaries, room_predictions
+from mlc.models.checkpoints import file_sha256, load_horizonnet, resolve_checkpoint
+from mlc.pseudo_labels import multiview_pseudo_labels
+from mlc.scenes.mvl import InvalidInput, Rejection, Room, first_listing, load_room, read_scene_list, room_fingerprint
+from mlc.tables import SCORE_METRICS, boundaries_table, frames_table, pseudo_labels_table, read_partition, scores_table, vector_column, write_partition
+from mlc.training.self_training import EpochScore, RoomPseudoLabels, SelfTrainingConfig, dataset_h_mlc, self_train
+
+STAGES = ("ingest", "infer", "pseudo_labels", "fine_tune", "score", "register")
+
+
+def _content_key(context: TaskRunContext, inputs: dict[str, Any]) -> str:
+    return inputs["content_key"]
+
+
+# The cache key is what the task reads (passed in as ``content_key``) plus the task's source;
+# never the run id, so a new flow run hits the cache of the last one.
+CONTENT = CachePolicy.from_cache_key_fn(_content_key) + TASK_SOURCE
+
+
+def is_transient(task, task_run, state: State) -> bool:
+    """Retry I/O and connection errors; a validation failure would fail again, so it is not retried."""
+    error = state.result(raise_on_failure=False)
+    return isinstance(error, (OSError, ConnectionError, TimeoutError)) and not isinstance(error, InvalidInput)
+
+
+RETRIES = dict(retries=3, retry_delay_seconds=exponential_backoff(backoff_factor=2), retry_jitter_factor=0.5, retry_condition_fn=is_transient)
+
+
+def digest(*parts: object) -> str:
+    """SHA-256 of JSON-encodable parts, for cache keys."""
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
+
+
+class RoomRejected(InvalidInput):
+    """A room with fewer than two valid frames."""
+
+
+@dataclass(frozen=True)
+class IngestedRoom:
+    """What ingest hands on: the valid frames (by name) and the keys of what later stages read."""
+
+    room: str
+    frames: tuple[str, ...]
+    rejected: tuple[Rejection, ...]
+    files_key: str
+    images_key: str
+    poses_key: str
+    has_gt: bool
+
+
+def reload_room(data_dir: str, split: str, room: str, frames: tuple[str, ...]) -> Room:
+    """The validated room again from its frame names (headers only: ingest decoded the images)."""
+    loaded, rejected = load_room(Path(data_dir), split, room, list(frames), {name: room for name in frames}, decode_images=False)
+    if loaded is None or rejected:
+        raise InvalidInput(f"room {room} changed on disk since ingest: {[asdict(r) for r in rejected]}")
+    return loaded
+
+
+@task(task_run_name="ingest-{room}", cache_policy=CONTENT, **RETRIES)
+def ingest_room(data_dir: str, split: str, room: str, names: list, owner: dict[str, str], tables: str, content_key: str) -> IngestedRoom:
+    """Validate one room and write its ``frames`` rows (rejected frames with their reasons)."""
+    loaded, rejected = load_room(Path(data_dir), split, room, names, owner)
+    frames = list(loaded.frames) if loaded else []
+    image_sha = {f.name: file_sha256(f.image_path) for f in frames}
+    write_partition(Path(tables), "frames", room, frames_table(room, frames, [r for r in rejected if r.frame != room], image_sha))
+    if loaded is None:
+        raise RoomRejected(rejected[-1].reason)
+    for rejection in rejected:
+        get_run_logger().warning("rejected %s (%s): %s", rejection.frame, rejection.path, rejection.reason)
+    return IngestedRoom(
+        room=room,
+        frames=tuple(f.name for f in frames),
+        rejected=tuple(rejected),
+        files_key=content_key,
+        images_key=digest([(f.name, image_sha[f.name]) for f in frames]),
+        poses_key=digest([(f.name, f.geometry.to_json()) for f in frames]),
+        has_gt=any(f.label_path is not None for f in frames),
+    )
+
+
+@task(task_run_name="infer-{room}", cache_policy=CONTENT, **RETRIES)
+def infer_room(data_dir: str, split: str, room: str, frames: tuple[str, ...], checkpoint: str, checkpoint_sha: str, tables: str, content_key: str) -> str:
+    """Predict the room's boundaries with one checkpoint; write its ``boundaries`` rows."""
+    loaded = reload_room(data_dir, split, room, frames)
+    model = load_horizonnet(Path(checkpoint)).to(best_device())
+    phi = np.stack(predict_boundaries(model, loaded.frames))
+    return str(write_partition(Path(tables), "boundaries", room, boundaries_table(room, list(frames), phi, checkpoint_sha)))
+
+
+def read_boundaries(tables: str, room: str) -> np.ndarray:
+    rows = read_partition(Path(tables), "boundaries", room)
+    return np.stack([vector_column(rows, "phi_ceiling"), vector_column(rows, "phi_floor")], axis=1)
+
+
+@task(task_run_name="pseudo-labels-{room}", cache_policy=CONTENT, **RETRIES)
+def pseudo_label_room(data_dir: str, split: str, room: str, frames: tuple[str, ...], aggregate: str, tables: str, content_key: str) -> str:
+    """Multi-view pseudo-labels of one room from its boundaries; write its ``pseudo_labels`` rows."""
+    loaded = reload_room(data_dir, split, room, frames)
+    labels = multiview_pseudo_labels(read_boundaries(tables, room), loaded.poses, loaded.cam_h, aggregate)
+    rows = pseudo_labels_table(room, list(frames), labels.phi, labels.std, labels.support, digest(aggregate))
+    return str(write_partition(Path(tables), "pseudo_labels", room, rows))
+
+
+def read_pseudo_labels(tables: str, room: Room) -> RoomPseudoLabels:
+    rows = read_partition(Path(tables), "pseudo_labels", room.name)
+    if rows.column("frame").to_pylist() != [f.name for f in room.frames]:
+        raise InvalidInput(f"pseudo-labels of room {room.name} do not match its frames")
+    phi = np.stack([vector_column(rows, "phi_ceiling"), vector_column(rows, "phi_floor")], axis=1)
+    std = np.stack([vector_column(rows, "std_ceiling"), vector_column(rows, "std_floor")], axis=1)
+    return RoomPseudoLabels(room=room, phi=phi, std=std)
+
+
+@dataclass(frozen=True)
+class FineTune:
+    """A finished fine-tune: its MLflow run, per-epoch scores and the lowest-H_MLC epoch."""
+
+    key: str
+    run_id: str
+    lr: float
+    epochs: list[dict]
+    selected_epoch: int
+
+    @property
+    def selected(self) -> dict:
+        return next(e for e in self.epochs if e["epoch"] == self.selected_epoch)
+
+
+@task(task_run_name="fine-tune-lr{lr}", cache_policy=CONTENT, **RETRIES)
+def fine_tune(
+    data_dir: str, split: str, rooms: dict[str, tuple[str, ...]], checkpoint: str, settings: dict, lr: float, tables: str, out_dir: str, uri: str, experiment: str, content_key: str
+) -> FineTune:
+    """360-MLC self-training of one configuration, logged as an MLflow run (epoch by epoch)."""
+    logger = get_run_logger()
+    mlflow = tracking.client(uri)
+    loaded = {name: reload_room(data_dir, split, name, frames) for name, frames in rooms.items()}
+    pseudo = {name: read_pseudo_labels(tables, room) for name, room in loaded.items()}
+    config = SelfTrainingConfig(**{**settings, "lr": lr})
+    run = mlflow.create_run(experiment, tags={"fine_tune_key": content_key, "mlflow.runName": f"adapt-lr{lr:g}", "data_dir": data_dir, "split": split})
+    run_id = run.info.run_id
+    params = {**{k: v for k, v in asdict(config).items() if k != "augmentation"}, "checkpoint": checkpoint, "rooms": len(rooms), "frames": sum(map(len, rooms.values()))}
+    for name, value in params.items():
+        mlflow.log_param(run_id, name, value)
+
+    def log_epoch(entry: EpochScore) -> None:
+        if np.isfinite(entry.loss):
+            mlflow.log_metric(run_id, "loss", entry.loss, step=entry.epoch)
+        mlflow.log_metric(run_id, "h_mlc", entry.h_mlc, step=entry.epoch)
+        mlflow.log_artifact(run_id, str(entry.checkpoint), "checkpoints")
+        logger.info("lr %g epoch %d/%d: loss %.4f, H_MLC %.4f bits (%.0f s)", lr, entry.epoch, config.epochs, entry.loss, entry.h_mlc, entry.seconds)
+
+    try:
+        model = load_horizonnet(Path(checkpoint)).to(best_device())
+        record = self_train(model, loaded, pseudo, Path(out_dir), config, metadata={"parent": checkpoint}, on_epoch=log_epoch)
+    except BaseException:
+        mlflow.set_terminated(run_id, "FAILED")
+        raise
+    mlflow.set_tag(run_id, "selected_epoch", str(record.selected_epoch))
+    mlflow.set_terminated(run_id)
+    epochs = [{"epoch": e.epoch, "loss": e.loss, "h_mlc": e.h_mlc, "checkpoint": str(e.checkpoint), "room_h_mlc": e.room_h_mlc} for e in record.epochs]
+    return FineTune(key=content_key, run_id=run_id, lr=lr, epochs=epochs, selected_epoch=record.selected_epoch)
+
+
+@task(task_run_name="score-{room}", cache_policy=CONTENT, **RETRIES)
+def score_room(data_dir: str, split: str, room: str, frames: tuple[str, ...], has_gt: bool, fine_tunes: list[FineTune], tables: str, content_key: str) -> str:
+    """The ``scores`` rows of one room: H_MLC of every checkpoint, and GT metrics where labels exist."""
+    loaded = reload_room(data_dir, split, room, frames) if has_gt else None
+    rows = []
+    for run in fine_tunes:
+        for entry in run.epochs:
+            metrics: dict = {}
+            if loaded is not None:
+                summary = evaluate_rooms(load_horizonnet(Path(entry["checkpoint"])), {room: loaded}).summary()
+                metrics = {k: summary[k] for k in SCORE_METRICS if summary.get("frames")}
+            rows.append({"run_id": run.run_id, "checkpoint": entry["checkpoint"], "epoch": entry["epoch"], "room": room, "h_mlc": entry["room_h_mlc"][room], **metrics})
+    return str(write_partition(Path(tables), "scores", room, scores_table(rows)))
+
+
+@task(task_run_name="register", **RETRIES)
+def register(data_dir: str, split: str, rooms: dict[str, tuple[str, ...]], winner: FineTune, parent: str, parent_sha: str, rooms_key: str, uri: str, workdir: str, model_name: str) -> dict:
+    """Register the lowest-H_MLC checkpoint; ``champion`` moves only for a lower H_MLC on the same rooms."""
+    best = winner.selected
+    current = tracking.champion_version(uri, model_name)
+    champion_h = None
+    if current is not None:
+        version = tracking.client(uri).get_model_version(model_name, current)
+        if version.tags.get("rooms_key") == rooms_key:
+            champion_h = float(version.tags["h_mlc"])
+        else:  # scored on other rooms: score the champion on these
+            path = tracking.download_model(uri, f"models:/{model_name}/{current}", Path(workdir) / "models" / model_name / current)
+            loaded = {name: reload_room(data_dir, split, name, frames) for name, frames in rooms.items()}
+            champion_h = dataset_h_mlc(loaded, room_predictions(load_horizonnet(path).to(best_device()), loaded))
+    tags = {"data_dir": data_dir, "split": split, "rooms": ",".join(sorted(rooms)), "rooms_key": rooms_key, "parent_checkpoint": parent, "parent_sha256": parent_sha, "epoch": str(best["epoch"]), "lr": f"{winner.lr:g}"}
+    result = tracking.register_winner(uri, winner.run_id, Path(best["checkpoint"]), tags, best["h_mlc"], champion_h, model_name)
+    return asdict(result)
+
+
+@dataclass
+class StageCounts:
+    computed: int = 0
+    cached: int = 0
+    failed: int = 0
+
+    def add(self, state: State) -> None:
+        if state.is_failed() or state.is_crashed():
+            self.failed += 1
+        elif state.name == "Cached":
+            self.cached += 1
+        else:
+            self.computed += 1
+
+
+@dataclass
+class Progress:
+    stages: dict[str, StageCounts] = field(default_factory=lambda: {stage: StageCounts() for stage in STAGES})
+    failed_rooms: dict[str, str] = field(default_factory=dict)
+
+    def settle(self, stage: str, futures: dict[str, PrefectFuture]) -> dict[str, Any]:
+        """Wait for one stage; count its states; return the results of the rooms that succeeded."""
+        wait(list(futures.values()))
+        results = {}
+        for name, future in futures.items():
+            state = future.state
+            self.stages[stage].add(state)
+            if state.is_completed():
+                results[name] = future.result()
+            else:
+                error = future.result(raise_on_failure=False)
+                self.failed_rooms[name] = f"{stage}: {error}"
+        return results
+
+
+def configured(stage_task, workdir: Path):
+    """The task with its results and cache records stored in the work directory."""
+    return stage_task.with_options(
+        result_storage=workdir / "prefect" / "results",
+        cache_policy=stage_task.cache_policy.configure(key_storage=str(workdir / "prefect" / "cache")) if isinstance(stage_task.cache_policy, CachePolicy) else stage_task.cache_policy,
+    )
+
+
+@flow(name="adapt", log_prints=True)
+def adapt(
+    data_dir: str,
+    checkpoint: str | None = None,
+    split: str = "training",
+    epochs: int = 10,
+    learning_rates: list[float] | None = None,
+    batch_size: int = 5,
+    aggregate: str = "median",
+    std_floor: float = 0.03,
+    workdir: str = ".mlc",
+    model_name: str = tracking.MODEL_NAME,
+) -> dict:
+    """Adapt a layout model to the rooms of ``data_dir`` without labels; register the lowest-H_MLC checkpoint.
+
+    ``checkpoint``: a ``.pth`` path or ``models:/name@alias`` (default: the shipped checkpoint).
+    ``learning_rates``: one fine-tune per rate, run in parallel (default: the official 5e-5);
+    the winner is the lowest H_MLC over all of their epochs. Returns the JSON summary of ``mlc adapt``.
+    """
+    learning_rates = learning_rates or [SelfTrainingConfig.lr]
+    logger = get_run_logger()
+    work = Path(workdir).resolve()
+    tables = str(work / "tables")
+    data = str(Path(data_dir).resolve())
+    uri = tracking.tracking_uri(work)
+    experiment = tracking.experiment_id(uri, work)  # created here, once, before any task writes
+    parent = local_checkpoint(checkpoint, uri, work)
+    parent_sha = file_sha256(parent)
+    tasks = {name: configured(t, work) for name, t in (("ingest", ingest_room), ("infer", infer_room), ("pseudo_labels", pseudo_label_room), ("fine_tune", fine_tune), ("score", score_room))}
+    progress = Progress()
+
+    scenes = read_scene_list(Path(data), split)
+    owner = first_listing(scenes)
+    logger.info("%d rooms in %s (split %s); checkpoint %s", len(scenes), data, split, parent)
+    ingested = progress.settle("ingest", {
+        room: tasks["ingest"].submit(data, split, room, names, owner, tables, content_key=digest("ingest", split, room, listed_elsewhere(names, owner, room), room_fingerprint(Path(data), names)))
+        for room, names in scenes.items()
+    })
+    inferred = progress.settle("infer", {
+        room: tasks["infer"].submit(data, split, room, r.frames, str(parent), parent_sha, tables, content_key=digest("infer", r.images_key, parent_sha))
+        for room, r in ingested.items()
+    })
+    labelled = progress.settle("pseudo_labels", {
+        room: tasks["pseudo_labels"].submit(data, split, room, ingested[room].frames, aggregate, tables, content_key=digest("pseudo_labels", ingested[room].images_key, ingested[room].poses_key, parent_sha, aggregate))
+        for room in inferred
+    })
+    rooms = {room: ingested[room].frames for room in sorted(labelled)}
+    summary: dict[str, Any] = {"run_id": None, "selected_epoch": None, "h_mlc": None, "registered_version": None, "champion_version": tracking.champion_version(uri, model_name)}
+    if len(rooms) == 0:
+        logger.error("no room could be used; nothing to fine-tune")
+        return finish(summary, progress, ingested, uri, work)
+
+    settings = {"epochs": epochs, "batch_size": batch_size, "aggregate": aggregate, "std_floor": std_floor}
+    data_key = digest([(room, ingested[room].images_key, ingested[room].poses_key) for room in rooms], parent_sha, aggregate)
+    runs = progress.settle("fine_tune", {
+        f"lr={lr:g}": tasks["fine_tune"].submit(data, split, rooms, str(parent), settings, lr, tables, str(work / "runs" / digest(data_key, settings, lr)[:16]), uri, experiment, content_key=digest("fine_tune", data_key, settings, lr))
+        for lr in learning_rates
+    })
+    if not runs:
+        logger.error("every fine-tune failed")
+        return finish(summary, progress, ingested, uri, work)
+    fine_tunes = list(runs.values())
+    checkpoints_key = digest([run.key for run in fine_tunes])
+    progress.settle("score", {
+        room: tasks["score"].submit(data, split, room, frames, ingested[room].has_gt, fine_tunes, tables, content_key=digest("score", ingested[room].files_key, checkpoints_key))
+        for room, frames in rooms.items()
+    })
+    winner = min(fine_tunes, key=lambda run: run.selected["h_mlc"])
+    registered = progress.settle("register", {"register": register.submit(data, split, rooms, winner, str(parent), parent_sha, data_key, uri, str(work), model_name)})
+    summary.update(run_id=winner.run_id, selected_epoch=winner.selected_epoch, h_mlc=winner.selected["h_mlc"], lr=winner.lr)
+    if "register" in registered:
+        summary.update(registered_version=registered["register"]["registered_version"], champion_version=registered["register"]["champion_version"], champion_moved=registered["register"]["champion_moved"])
+    return finish(summary, progress, ingested, uri, work)
+
+
+def listed_elsewhere(names: object, owner: dict[str, str], room: str) -> list[str]:
+    """This room's frame names that another room lists first (its duplicates, part of what ingest decides on)."""
+    return sorted(name for name in names if isinstance(name, str) and owner.get(name) != room) if isinstance(names, list) else []
+
+
+def local_checkpoint(checkpoint: str | None, uri: str, work: Path) -> Path:
+    """A checkpoint file for ``--checkpoint``: a path, None (shipped) or ``models:/`` (downloaded into the work directory)."""
+    if checkpoint is not None and checkpoint.startswith("models:/"):
+        return tracking.download_model(uri, checkpoint, work / "models" / digest(checkpoint)[:16])
+    return resolve_checkpoint(checkpoint).resolve()
+
+
+def run_adapt(task_runner: str = "thread", dask_address: str | None = None, **parameters: Any) -> dict:
+    """Run the flow with per-room tasks on threads, or on a Dask cluster (``dask_address``; a local one if None)."""
+    if task_runner == "dask":
+        from prefect_dask import DaskTaskRunner
+
+        runner = DaskTaskRunner(address=dask_address) if dask_address else DaskTaskRunner()
+    elif task_runner == "thread":
+        runner = ThreadPoolTaskRunner(max_workers=4)
+    else:
+        raise ValueError(f"task runner must be 'thread' or 'dask', got {task_runner!r}")
+    return adapt.with_options(task_runner=runner)(**parameters)
+
+
+def finish(summary: dict, progress: Progress, ingested: dict[str, IngestedRoom], uri: str, work: Path) -> dict:
+    """Complete the summary and publish the Prefect artifacts (a per-room table and a markdown summary)."""
+    rejected = [asdict(r) for room in ingested.values() for r in room.rejected]
+    summary.update(
+        stages={stage: asdict(counts) for stage, counts in progress.stages.items()},
+        failed_rooms=[{"room": room, "reason": reason} for room, reason in progress.failed_rooms.items()],
+        rejected=rejected,
+        tracking_uri=uri,
+        workdir=str(work),
+    )
+    room_rows = [{"room": room, "status": "ok", "frames": len(r.frames), "rejected_frames": len(r.rejected), "reason": ""} for room, r in ingested.items() if room not in progress.failed_rooms]
+    room_rows += [{"room": room, "status": "failed", "frames": 0, "rejected_frames": 0, "reason": reason} for room, reason in progress.failed_rooms.items()]
+    create_table_artifact(key="adapt-rooms", table=room_rows, description="Rooms of this adaptation run")
+    stage_lines = "\n".join(f"| {stage} | {c['computed']} | {c['cached']} | {c['failed']} |" for stage, c in summary["stages"].items())
+    create_markdown_artifact(
+        key="adapt-summary",
+        markdown=(
+            f"# Adaptation\n\nMLflow run `{summary['run_id']}` (tracking `{uri}`), selected epoch {summary['selected_epoch']}, "
+            f"H_MLC {summary['h_mlc']}, registered version {summary['registered_version']}, champion {summary['champion_version']}.\n\n"
+            f"| stage | computed | cached | failed |\n|---|---:|---:|---:|\n{stage_lines}\n"
+        ),
+    )
+    return summary

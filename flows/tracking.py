@@ -1,0 +1,117 @@
+"""MLflow for the pipeline (DESIGN section 8): runs per fine-tune, the `room-layout` registry, aliases.
+
+Only ``MlflowClient`` is used, never the thread-local active run, so that tasks on any thread
+or Dask worker log to the run whose id they are given.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from mlflow import MlflowClient
+from mlflow.artifacts import download_artifacts
+from mlflow.entities.model_registry import ModelVersion
+from mlflow.exceptions import MlflowException
+
+from mlc.models.checkpoints import file_sha256
+
+EXPERIMENT = "adapt"
+MODEL_NAME = "room-layout"
+CHAMPION, CANDIDATE = "champion", "candidate"
+MODEL_ARTIFACT = "model"
+MODEL_FILE = "model.pth"
+
+
+def tracking_uri(workdir: Path) -> str:
+    """``MLFLOW_TRACKING_URI`` when set, else the embedded SQLite store in the work directory."""
+    return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{(Path(workdir) / 'mlflow.db').resolve()}"
+
+
+def client(uri: str) -> MlflowClient:
+    return MlflowClient(tracking_uri=uri, registry_uri=uri)
+
+
+def experiment_id(uri: str, workdir: Path) -> str:
+    """The ``adapt`` experiment, created on first use with its artifacts in the work directory
+    (for the embedded store; a server keeps its own artifact root)."""
+    mlflow = client(uri)
+    found = mlflow.get_experiment_by_name(EXPERIMENT)
+    if found is not None:
+        return found.experiment_id
+    location = (Path(workdir) / "mlartifacts").resolve().as_uri() if uri.startswith("sqlite:") else None
+    return mlflow.create_experiment(EXPERIMENT, artifact_location=location)
+
+
+@dataclass(frozen=True)
+class Registration:
+    registered_version: str
+    champion_version: str
+    champion_moved: bool
+    previous_champion_h_mlc: float | None
+
+
+def register_winner(uri: str, run_id: str, checkpoint: Path, tags: dict[str, str], h_mlc: float, champion_h_mlc: float | None, name: str = MODEL_NAME) -> Registration:
+    """Register ``checkpoint`` (the winner of ``run_id``) as a version of ``name``; move the aliases.
+
+    The same checkpoint bytes are registered once: a re-run that picks them again gets the
+    existing version. ``candidate`` points to the newest version; ``champion`` moves only when
+    ``h_mlc`` is lower than ``champion_h_mlc``, the current champion's H_MLC on the same rooms
+    (None: there is no champion yet).
+    """
+    mlflow = client(uri)
+    try:
+        mlflow.get_registered_model(name)
+    except MlflowException:
+        mlflow.create_registered_model(name, description="360-MLC adapted room-layout models (HorizonNet); champion = lowest H_MLC")
+    sha = file_sha256(checkpoint)
+    existing = mlflow.search_model_versions(f"name = '{name}' and tags.checkpoint_sha256 = '{sha}'")
+    if existing:
+        version = str(existing[0].version)
+    else:
+        with tempfile.TemporaryDirectory() as staging:
+            (Path(staging) / MODEL_FILE).write_bytes(Path(checkpoint).read_bytes())
+            mlflow.log_artifacts(run_id, staging, MODEL_ARTIFACT)
+        source = f"runs:/{run_id}/{MODEL_ARTIFACT}"
+        version = mlflow.create_model_version(name, source, run_id=run_id, tags={**tags, "checkpoint_sha256": sha, "h_mlc": repr(float(h_mlc))}).version
+        version = str(version)
+        mlflow.set_registered_model_alias(name, CANDIDATE, version)
+    moved = champion_h_mlc is None or h_mlc < champion_h_mlc
+    if moved:
+        mlflow.set_registered_model_alias(name, CHAMPION, version)
+    champion = str(mlflow.get_model_version_by_alias(name, CHAMPION).version)
+    return Registration(registered_version=str(version), champion_version=str(champion), champion_moved=moved, previous_champion_h_mlc=champion_h_mlc)
+
+
+def champion_version(uri: str, name: str = MODEL_NAME) -> str | None:
+    """The version the ``champion`` alias points to, or None."""
+    try:
+        return str(client(uri).get_model_version_by_alias(name, CHAMPION).version)
+    except MlflowException:
+        return None
+
+
+def model_version(uri: str, model_uri: str) -> ModelVersion:
+    """The registered version a ``models:/name@alias`` or ``models:/name/version`` URI names."""
+    if not model_uri.startswith("models:/"):
+        raise ValueError(f"not a registry URI: {model_uri}")
+    reference = model_uri.removeprefix("models:/")
+    if "@" in reference:
+        name, alias = reference.split("@", 1)
+        return client(uri).get_model_version_by_alias(name, alias)
+    name, _, version = reference.partition("/")
+    if not version:
+        raise ValueError(f"{model_uri}: name a version (models:/name/3) or an alias (models:/name@champion)")
+    return client(uri).get_model_version(name, version)
+
+
+def download_model(uri: str, model_uri: str, destination: Path) -> Path:
+    """Fetch the checkpoint of a registered version (``models:/name@alias`` or ``models:/name/version``) into ``destination``."""
+    version = model_version(uri, model_uri)
+    folder = download_artifacts(run_id=version.run_id, artifact_path=MODEL_ARTIFACT, dst_path=str(destination), tracking_uri=uri)
+    path = Path(folder) / MODEL_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{model_uri} holds no {MODEL_FILE}; it was not registered by this pipeline")
+    return path

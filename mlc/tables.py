@@ -1,0 +1,136 @@
+"""The pipeline's Parquet tables (DESIGN section 6): one dataset per stage, one file per room.
+
+```
+<tables>/<table>/<room>/part-0.parquet      room quoted for the file system; ``room`` is also a column
+```
+
+Boundary arrays are fixed-size lists of float32 (support: int16) so that pyarrow, DuckDB and
+pandas (``dtype_backend="pyarrow"``) read them as arrays, not Python objects. A room's file is
+written to a hidden temporary name and renamed into place, so a reader sees the previous file
+or the new one, never half of one; hidden files are skipped by pyarrow and by ``*.parquet`` globs.
+
+    pd.read_parquet("<tables>/boundaries", dtype_backend="pyarrow")
+    duckdb.sql("SELECT room, frame FROM read_parquet('<tables>/boundaries/*/*.parquet')")
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from urllib.parse import quote
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from mlc.atomic import write_bytes_atomic
+from mlc.geometry import CEILING, FLOOR
+from mlc.scenes.mvl import Frame, Rejection
+
+PART_NAME = "part-0.parquet"
+
+
+def _vectors(values: np.ndarray, value_type: pa.DataType) -> pa.FixedSizeListArray:
+    """Rows of a 2-D array as a fixed-size list column."""
+    values = np.ascontiguousarray(values)
+    flat = pa.array(values.reshape(-1), type=value_type)
+    return pa.FixedSizeListArray.from_arrays(flat, values.shape[1])
+
+
+def vector_column(table: pa.Table, name: str) -> np.ndarray:
+    """A fixed-size list column back as a 2-D numpy array (rows, size), without copying values."""
+    column = table.column(name).combine_chunks()
+    return column.flatten().to_numpy(zero_copy_only=True).reshape(len(column), column.type.list_size)
+
+
+def frames_table(room: str, frames: list[Frame], rejected: list[Rejection], image_sha256: dict[str, str]) -> pa.Table:
+    """The ``frames`` rows of one room: valid frames with their camera, rejected ones with the reason."""
+    names = [f.name for f in frames] + [r.frame for r in rejected]
+    count = len(names)
+    translations = np.array([f.geometry.translation for f in frames] + [[np.nan] * 3] * len(rejected), dtype=np.float64).reshape(count, 3)
+    quaternions = np.array([f.geometry.quaternion for f in frames] + [[np.nan] * 4] * len(rejected), dtype=np.float64).reshape(count, 4)
+    return pa.table(
+        {
+            "room": pa.array([room] * count, pa.string()),
+            "frame": pa.array(names, pa.string()),
+            "img_path": pa.array([str(f.image_path) for f in frames] + [r.path for r in rejected], pa.string()),
+            "img_sha256": pa.array([image_sha256.get(f.name) for f in frames] + [None] * len(rejected), pa.string()),
+            "height": pa.array([f.height for f in frames] + [None] * len(rejected), pa.int32()),
+            "width": pa.array([f.width for f in frames] + [None] * len(rejected), pa.int32()),
+            "translation": _vectors(translations, pa.float64()),
+            "quaternion": _vectors(quaternions, pa.float64()),
+            "cam_h": pa.array([f.cam_h for f in frames] + [None] * len(rejected), pa.float64()),
+            "has_gt": pa.array([f.label_path is not None for f in frames] + [False] * len(rejected), pa.bool_()),
+            "status": pa.array(["valid"] * len(frames) + ["rejected"] * len(rejected), pa.string()),
+            "reason": pa.array([None] * len(frames) + [r.reason for r in rejected], pa.string()),
+        }
+    )
+
+
+def boundaries_table(room: str, frames: list[str], phi_coords: np.ndarray, model_sha256: str) -> pa.Table:
+    """The ``boundaries`` rows of one room: one model's prediction (N, 2, W) per frame."""
+    return pa.table(
+        {
+            "room": pa.array([room] * len(frames), pa.string()),
+            "frame": pa.array(frames, pa.string()),
+            "model_sha256": pa.array([model_sha256] * len(frames), pa.string()),
+            "phi_ceiling": _vectors(phi_coords[:, CEILING].astype(np.float32), pa.float32()),
+            "phi_floor": _vectors(phi_coords[:, FLOOR].astype(np.float32), pa.float32()),
+        }
+    )
+
+
+def pseudo_labels_table(room: str, frames: list[str], phi: np.ndarray, std: np.ndarray, support: np.ndarray, config_hash: str) -> pa.Table:
+    """The ``pseudo_labels`` rows of one room: pseudo-labels and std (N, 2, W), floor support (N, W)."""
+    return pa.table(
+        {
+            "room": pa.array([room] * len(frames), pa.string()),
+            "frame": pa.array(frames, pa.string()),
+            "phi_ceiling": _vectors(phi[:, CEILING].astype(np.float32), pa.float32()),
+            "phi_floor": _vectors(phi[:, FLOOR].astype(np.float32), pa.float32()),
+            "std_ceiling": _vectors(std[:, CEILING].astype(np.float32), pa.float32()),
+            "std_floor": _vectors(std[:, FLOOR].astype(np.float32), pa.float32()),
+            "support_floor": _vectors(np.clip(support[:, FLOOR], 0, np.iinfo(np.int16).max).astype(np.int16), pa.int16()),
+            "config_hash": pa.array([config_hash] * len(frames), pa.string()),
+        }
+    )
+
+
+SCORE_METRICS = ("iou_2d", "iou_3d", "rmse", "delta_1")
+
+
+def scores_table(rows: list[dict]) -> pa.Table:
+    """The ``scores`` rows: run_id, checkpoint, epoch, room, h_mlc and the GT metrics (null without labels)."""
+    return pa.table(
+        {
+            "run_id": pa.array([r["run_id"] for r in rows], pa.string()),
+            "checkpoint": pa.array([r["checkpoint"] for r in rows], pa.string()),
+            "epoch": pa.array([r["epoch"] for r in rows], pa.int32()),
+            "room": pa.array([r["room"] for r in rows], pa.string()),
+            "h_mlc": pa.array([r["h_mlc"] for r in rows], pa.float64()),
+            **{metric: pa.array([r.get(metric) for r in rows], pa.float64()) for metric in SCORE_METRICS},
+        }
+    )
+
+
+def partition_path(tables_dir: Path, table: str, room: str) -> Path:
+    """Where one room's file of ``table`` lives (the room name quoted to be a single safe folder name)."""
+    return Path(tables_dir) / table / quote(room, safe="") / PART_NAME
+
+
+def write_partition(tables_dir: Path, table: str, room: str, rows: pa.Table) -> Path:
+    """Write (or replace) one room's file of ``table`` atomically; returns its path."""
+    sink = pa.BufferOutputStream()
+    pq.write_table(rows, sink)
+    path = partition_path(tables_dir, table, room)
+    write_bytes_atomic(path, sink.getvalue().to_pybytes())
+    return path
+
+
+def read_partition(tables_dir: Path, table: str, room: str) -> pa.Table:
+    """One room's rows of ``table``."""
+    return pq.read_table(partition_path(tables_dir, table, room))
+
+
+def read_table(tables_dir: Path, table: str) -> pa.Table:
+    """All rooms' rows of ``table``."""
+    return pq.read_table(Path(tables_dir) / table)

@@ -1,0 +1,137 @@
+"""The Prefect flow `adapt` end to end: a real Prefect engine (test harness), real MLflow store, real training."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mlc.models.checkpoints import SHIPPED_CHECKPOINT
+from mlc.synth.generate import SynthConfig, generate_dataset
+
+pytestmark = pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="the shipped checkpoint is missing")
+
+TINY = dict(domain="target", views=3, height=64, split="training")
+
+
+@pytest.fixture(scope="module")
+def harness():
+    from prefect.testing.utilities import prefect_test_harness
+
+    with prefect_test_harness(server_startup_timeout=120):
+        yield
+
+
+def run(data: Path, work: Path, **parameters) -> dict:
+    from flows.adapt import run_adapt
+
+    return run_adapt(data_dir=str(data), workdir=str(work), epochs=1, **parameters)
+
+
+def computed(summary: dict) -> dict[str, int]:
+    return {stage: counts["computed"] for stage, counts in summary["stages"].items()}
+
+
+def test_reruns_are_cached_and_a_new_room_is_the_only_one_computed(harness, tmp_path):
+    from flows import tracking
+    from mlflow import MlflowClient
+
+    data, work = tmp_path / "data", tmp_path / "work"
+    generate_dataset(data, SynthConfig(rooms=2, seed=0, **TINY))
+
+    first = run(data, work)
+    assert computed(first) == {"ingest": 2, "infer": 2, "pseudo_labels": 2, "fine_tune": 1, "score": 2, "register": 1}
+    assert first["registered_version"] == "1" and first["champion_version"] == "1" and first["failed_rooms"] == []
+
+    second = run(data, work)
+    assert {stage: c["cached"] for stage, c in second["stages"].items() if stage != "register"} == {"ingest": 2, "infer": 2, "pseudo_labels": 2, "fine_tune": 1, "score": 2}
+    assert computed(second)["register"] == 1 and second["registered_version"] == "1" and second["champion_moved"] is False
+
+    generate_dataset(data, SynthConfig(rooms=1, seed=7, **TINY))
+    third = run(data, work)
+    assert computed(third) == {"ingest": 1, "infer": 1, "pseudo_labels": 1, "fine_tune": 1, "score": 3, "register": 1}
+    assert {stage: c["cached"] for stage, c in third["stages"].items()}["ingest"] == 2
+
+    # champion moves only for a lower H_MLC on the same rooms: version 1 was re-scored on these three rooms.
+    client = MlflowClient(tracking_uri=third["tracking_uri"], registry_uri=third["tracking_uri"])
+    newest = client.get_model_version(tracking.MODEL_NAME, third["registered_version"])
+    assert client.get_model_version_by_alias(tracking.MODEL_NAME, tracking.CANDIDATE).version == newest.version
+    assert third["champion_version"] == (str(newest.version) if third["champion_moved"] else "1")
+
+    run_record = client.get_run(third["run_id"])
+    assert run_record.data.params["lr"] == "5e-05"
+    assert [m.step for m in client.get_metric_history(third["run_id"], "h_mlc")] == [0, 1]
+    assert float(newest.tags["h_mlc"]) == pytest.approx(third["h_mlc"])
+
+
+def test_bad_rooms_are_reported_and_set_aside(harness, tmp_path):
+    data, work = tmp_path / "data", tmp_path / "work"
+    scenes = generate_dataset(data, SynthConfig(rooms=3, seed=1, **TINY))
+    good, short, broken = scenes
+    next((data / "img").glob(f"{scenes[broken][0]}.*")).write_bytes(b"not an image")
+    for name in scenes[short][1:]:
+        (data / "geometry_info" / f"{name}.json").unlink()
+
+    summary = run(data, work)
+    failed = {entry["room"]: entry["reason"] for entry in summary["failed_rooms"]}
+    assert set(failed) == {short} and "at least 2" in failed[short]
+    assert summary["stages"]["ingest"] == {"computed": 2, "cached": 0, "failed": 1}
+    assert summary["registered_version"] == "1"
+    rejected = {entry["frame"]: entry for entry in summary["rejected"]}
+    assert scenes[broken][0] in rejected and rejected[scenes[broken][0]]["path"].endswith(scenes[broken][0])
+
+    # The failure is not cached as a success: the room fails again, the others hit the cache.
+    again = run(data, work)
+    assert again["stages"]["ingest"] == {"computed": 0, "cached": 2, "failed": 1}
+
+
+def test_no_ground_truth_is_needed_and_the_tables_round_trip(harness, tmp_path):
+    import duckdb
+    import pandas as pd
+    import pyarrow as pa
+
+    from mlc.tables import read_table, vector_column
+
+    data, work = tmp_path / "data", tmp_path / "work"
+    generate_dataset(data, SynthConfig(rooms=2, seed=2, **TINY))
+    shutil.rmtree(data / "labels")
+    summary = run(data, work)
+    assert summary["registered_version"] == "1"
+
+    tables = work / "tables"
+    scores = pd.read_parquet(tables / "scores", dtype_backend="pyarrow")
+    assert len(scores) == 2 * 2 and scores["iou_2d"].isna().all() and scores["h_mlc"].notna().all()
+    boundaries = read_table(tables, "boundaries")
+    assert boundaries.schema.field("phi_floor").type == pa.list_(pa.float32(), 64 * 2)
+    assert vector_column(boundaries, "phi_floor").shape == (6, 128)
+    frames = pd.read_parquet(tables / "frames", dtype_backend="pyarrow")
+    assert set(frames.columns) == {"room", "frame", "img_path", "img_sha256", "height", "width", "translation", "quaternion", "cam_h", "has_gt", "status", "reason"}
+    assert not frames["has_gt"].any() and (frames["status"] == "valid").all()
+    pseudo = duckdb.sql(f"SELECT room, frame, phi_floor, std_floor, support_floor FROM read_parquet('{tables}/pseudo_labels/*/*.parquet')").fetchnumpy()
+    assert len(pseudo["frame"]) == 6
+    counts = duckdb.sql(f"SELECT room, count(*) AS n FROM read_parquet('{tables}/boundaries/*/*.parquet') GROUP BY room").fetchall()
+    assert sorted(n for _, n in counts) == [3, 3]
+    support = np.stack(pseudo["support_floor"])
+    assert support.dtype == np.int16 and support.max() >= 2
+
+
+def test_mlc_adapt_prints_the_summary_and_loads_the_champion_back(tmp_path):
+    data, work = tmp_path / "data", tmp_path / "work"
+    generate_dataset(data, SynthConfig(rooms=2, seed=3, **TINY))
+    command = [sys.executable, "-m", "mlc.cli", "adapt", str(data), "--epochs", "1", "--workdir", str(work), "--json"]
+    first = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert first.returncode == 0, first.stderr[-3000:]
+    summary = json.loads(first.stdout)
+    assert set(summary) >= {"run_id", "selected_epoch", "h_mlc", "registered_version", "champion_version", "stages"}
+    assert set(summary["stages"]) == {"ingest", "infer", "pseudo_labels", "fine_tune", "score", "register"}
+
+    again = subprocess.run(command + ["--checkpoint", "models:/room-layout@champion"], capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr[-3000:]
+    resumed = json.loads(again.stdout)
+    assert resumed["stages"]["infer"]["computed"] == 2  # another checkpoint: boundaries are computed again
+    assert resumed["champion_version"] in {"1", resumed["registered_version"]}
