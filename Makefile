@@ -14,14 +14,16 @@ $(VENV)/.installed: pyproject.toml
 
 setup: $(VENV)/.installed
 
-## The main job on the embedded data. Until the pipeline lands: generate and validate
-## synthetic target-domain rooms, evaluate the shipped source-domain model on them, and show
-## the 360-MLC math on an analytic room.
+## The main job on the embedded data: synthetic target-domain rooms (unlabelled in use) and
+## labelled test rooms; the shipped model evaluated before, adapted by the Prefect flow `adapt`
+## (registered in the MLflow store under .mlc/demo/work), and the champion evaluated after.
+DEMO := .mlc/demo
 demo: setup
-	$(BIN)/mlc synth .mlc/demo --domain target --rooms 2 --views 4 --height 256
-	$(BIN)/mlc validate .mlc/demo
-	$(BIN)/mlc evaluate .mlc/demo --split training
-	$(BIN)/mlc demo
+	$(BIN)/mlc synth $(DEMO)/data --domain target --rooms 6 --views 6 --height 256 --split training --seed 0
+	$(BIN)/mlc synth $(DEMO)/data --domain target --rooms 4 --views 4 --height 256 --split testing --seed 100
+	$(BIN)/mlc evaluate $(DEMO)/data --split testing
+	$(BIN)/mlc adapt $(DEMO)/data --epochs 4 --workdir $(DEMO)/work
+	$(BIN)/mlc evaluate $(DEMO)/data --split testing --checkpoint models:/room-layout@champion --workdir $(DEMO)/work
 
 ## The test suite.
 test: setup

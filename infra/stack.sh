@@ -1,0 +1,95 @@
+#!/usr/bin/env bash
+# A local stack on 127.0.0.1: Prefect server, a process worker for the pool, an MLflow server.
+#
+#   infra/stack.sh start     start the three services (PIDs and logs under $MLC_STACK_DIR)
+#   infra/stack.sh deploy    create the deployments adapt/on-demand and adapt/nightly
+#   eval "$(infra/stack.sh env)"   point the prefect and mlflow commands of this shell at the stack
+#   infra/stack.sh status    which services run
+#   infra/stack.sh stop      stop them, by their recorded PIDs
+#
+# Settings (environment): PREFECT_PORT (4200), MLFLOW_PORT (5000), MLC_STACK_DIR (.mlc/stack),
+# MLC_WORK_POOL (mlc-process), MLC_WORKDIR (work directory of deployed runs, $MLC_STACK_DIR/work),
+# MLC_NIGHTLY_DATA_DIR (what the nightly deployment adapts on, .mlc/demo/data).
+set -euo pipefail
+
+MLC_REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+BIN="${MLC_BIN:-$MLC_REPO/.venv/bin}"
+PREFECT_PORT="${PREFECT_PORT:-4200}"
+MLFLOW_PORT="${MLFLOW_PORT:-5000}"
+STACK="$(mkdir -p "${MLC_STACK_DIR:-$MLC_REPO/.mlc/stack}" && cd "${MLC_STACK_DIR:-$MLC_REPO/.mlc/stack}" && pwd)"
+export MLC_REPO
+export MLC_WORK_POOL="${MLC_WORK_POOL:-mlc-process}"
+export MLC_WORKDIR="${MLC_WORKDIR:-$STACK/work}"
+export MLC_NIGHTLY_DATA_DIR="${MLC_NIGHTLY_DATA_DIR:-$MLC_REPO/.mlc/demo/data}"
+export PREFECT_HOME="$STACK/prefect-home"
+export PREFECT_API_URL="http://127.0.0.1:$PREFECT_PORT/api"
+export PREFECT_SERVER_ANALYTICS_ENABLED=false
+export MLFLOW_TRACKING_URI="http://127.0.0.1:$MLFLOW_PORT"
+mkdir -p "$STACK/pids" "$STACK/logs"
+
+running() { [[ -f "$STACK/pids/$1.pid" ]] && kill -0 "$(cat "$STACK/pids/$1.pid")" 2>/dev/null; }
+
+# Each service leads its own process group (setsid), so stopping it stops its children too.
+launch() {
+  local name=$1; shift
+  if running "$name"; then echo "$name already running (pid $(cat "$STACK/pids/$name.pid"))"; return; fi
+  setsid "$@" >"$STACK/logs/$name.log" 2>&1 < /dev/null &
+  echo $! >"$STACK/pids/$name.pid"
+  echo "started $name (pid $!, log $STACK/logs/$name.log)"
+}
+
+wait_for() {
+  local name=$1 url=$2
+  for _ in $(seq 1 120); do
+    if "$BIN/python" -c "import sys, urllib.request; urllib.request.urlopen(sys.argv[1], timeout=2)" "$url" 2>/dev/null; then return; fi
+    running "$name" || { echo "$name exited; see $STACK/logs/$name.log" >&2; tail -20 "$STACK/logs/$name.log" >&2; exit 1; }
+    sleep 1
+  done
+  echo "$name did not answer at $url within 120 s" >&2; exit 1
+}
+
+start() {
+  launch mlflow "$BIN/mlflow" server --host 127.0.0.1 --port "$MLFLOW_PORT" --workers 1 \
+    --backend-store-uri "sqlite:///$STACK/mlflow.db" --artifacts-destination "$STACK/mlartifacts"
+  launch prefect-server "$BIN/prefect" server start --host 127.0.0.1 --port "$PREFECT_PORT"
+  wait_for prefect-server "$PREFECT_API_URL/health"
+  "$BIN/prefect" work-pool inspect "$MLC_WORK_POOL" >/dev/null 2>&1 || "$BIN/prefect" work-pool create "$MLC_WORK_POOL" --type process >/dev/null
+  launch prefect-worker "$BIN/prefect" worker start --pool "$MLC_WORK_POOL" --name "mlc-worker-$(hostname)"
+  wait_for mlflow "$MLFLOW_TRACKING_URI/health"
+  echo "Prefect UI: http://127.0.0.1:$PREFECT_PORT    MLflow UI: $MLFLOW_TRACKING_URI"
+}
+
+deploy() {
+  cd "$MLC_REPO"
+  "$BIN/prefect" --no-prompt deploy --all --prefect-file infra/prefect.yaml
+}
+
+stop() {
+  for name in prefect-worker prefect-server mlflow; do
+    local file="$STACK/pids/$name.pid"
+    [[ -f "$file" ]] || continue
+    local pid; pid="$(cat "$file")"
+    if kill -0 "$pid" 2>/dev/null; then
+      kill -TERM -- "-$pid" 2>/dev/null || kill -TERM "$pid"
+      for _ in $(seq 1 30); do kill -0 "$pid" 2>/dev/null || break; sleep 0.5; done
+      kill -0 "$pid" 2>/dev/null && kill -KILL -- "-$pid" 2>/dev/null
+      echo "stopped $name (pid $pid)"
+    fi
+    rm -f "$file"
+  done
+}
+
+status() {
+  for name in prefect-server prefect-worker mlflow; do
+    if running "$name"; then echo "$name: running (pid $(cat "$STACK/pids/$name.pid"))"; else echo "$name: stopped"; fi
+  done
+}
+
+case "${1:-}" in
+  start) start ;;
+  deploy) deploy ;;
+  stop) stop ;;
+  status) status ;;
+  env) printf 'export PREFECT_API_URL=%s\nexport MLFLOW_TRACKING_URI=%s\nexport PREFECT_HOME=%s\n' "$PREFECT_API_URL" "$MLFLOW_TRACKING_URI" "$PREFECT_HOME" ;;
+  *) echo "usage: $0 start|deploy|env|status|stop" >&2; exit 2 ;;
+esac
