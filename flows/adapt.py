@@ -27,6 +27,7 @@ from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.cache_policies import TASK_SOURCE, CachePolicy
 from prefect.context import TaskRunContext
 from prefect.futures import PrefectFuture, wait
+from prefect.runtime import flow_run
 from prefect.states import State
 from prefect.task_runners import ThreadPoolTaskRunner
 from prefect.tasks import exponential_backoff
@@ -53,9 +54,11 @@ CONTENT = CachePolicy.from_cache_key_fn(_content_key) + TASK_SOURCE
 
 
 def is_transient(task, task_run, state: State) -> bool:
-    """Retry I/O and connection errors; a validation failure would fail again, so it is not retried."""
+    """Retry I/O errors and a tracking server that does not answer; a validation failure would fail again, so it is not retried."""
     error = state.result(raise_on_failure=False)
-    return isinstance(error, (OSError, ConnectionError, TimeoutError)) and not isinstance(error, InvalidInput)
+    if isinstance(error, InvalidInput):
+        return False
+    return isinstance(error, (OSError, TimeoutError)) or tracking.is_unreachable(error)
 
 
 RETRIES = dict(retries=3, retry_delay_seconds=exponential_backoff(backoff_factor=2), retry_jitter_factor=0.5, retry_condition_fn=is_transient)
@@ -266,10 +269,7 @@ class Progress:
 
 def configured(stage_task, workdir: Path):
     """The task with its results and cache records stored in the work directory."""
-    return stage_task.with_options(
-        result_storage=workdir / "prefect" / "results",
-        cache_policy=stage_task.cache_policy.configure(key_storage=str(workdir / "prefect" / "cache")) if isinstance(stage_task.cache_policy, CachePolicy) else stage_task.cache_policy,
-    )
+    return stage_task.with_options(result_storage=workdir / "prefect" / "results", cache_policy=CONTENT.configure(key_storage=str(workdir / "prefect" / "cache")))
 
 
 @flow(name="adapt", log_prints=True)
@@ -319,7 +319,7 @@ def adapt(
         for room in inferred
     })
     rooms = {room: ingested[room].frames for room in sorted(labelled)}
-    summary: dict[str, Any] = {"run_id": None, "selected_epoch": None, "h_mlc": None, "registered_version": None, "champion_version": tracking.champion_version(uri, model_name)}
+    summary: dict[str, Any] = {"run_id": None, "flow_run_id": str(flow_run.id), "selected_epoch": None, "h_mlc": None, "registered_version": None, "champion_version": tracking.champion_version(uri, model_name)}
     if len(rooms) == 0:
         logger.error("no room could be used; nothing to fine-tune")
         return finish(summary, progress, ingested, uri, work)
@@ -389,7 +389,7 @@ def finish(summary: dict, progress: Progress, ingested: dict[str, IngestedRoom],
     create_markdown_artifact(
         key="adapt-summary",
         markdown=(
-            f"# Adaptation\n\nMLflow run `{summary['run_id']}` (tracking `{uri}`), selected epoch {summary['selected_epoch']}, "
+            f"# Adaptation\n\nMLflow run {tracking.run_link(uri, summary['run_id'])}, selected epoch {summary['selected_epoch']}, "
             f"H_MLC {summary['h_mlc']}, registered version {summary['registered_version']}, champion {summary['champion_version']}.\n\n"
             f"| stage | computed | cached | failed |\n|---|---:|---:|---:|\n{stage_lines}\n"
         ),

@@ -30,6 +30,24 @@ def tracking_uri(workdir: Path) -> str:
     return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{(Path(workdir) / 'mlflow.db').resolve()}"
 
 
+def is_unreachable(error: BaseException | None) -> bool:
+    """Whether an MLflow error means the server did not answer (worth a retry), not a refusal."""
+    if not isinstance(error, MlflowException):
+        return False
+    status = error.get_http_status_code()
+    return status >= 500 or "API request to" in str(error)
+
+
+def run_link(uri: str, run_id: str | None) -> str:
+    """Where to see a run: its page on a tracking server, or the ``mlflow ui`` command for a local store."""
+    if run_id is None:
+        return "(none)"
+    if uri.startswith("http"):
+        run = client(uri).get_run(run_id)
+        return f"[{run_id}]({uri.rstrip('/')}/#/experiments/{run.info.experiment_id}/runs/{run_id})"
+    return f"`{run_id}` (`mlflow ui --backend-store-uri {uri}`)"
+
+
 def client(uri: str) -> MlflowClient:
     return MlflowClient(tracking_uri=uri, registry_uri=uri)
 

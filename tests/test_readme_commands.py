@@ -8,13 +8,13 @@ from pathlib import Path
 
 README = Path(__file__).resolve().parent.parent / "README.md"
 BIN = Path(sys.executable).parent
-SMALLER = {"--height 256": "--height 32", "--rooms 20": "--rooms 3", "--epochs 30": "--epochs 1"}
+SMALLER = {"--height 256": "--height 32", "--rooms 20": "--rooms 3", "--epochs 30": "--epochs 1", "--epochs 2": "--epochs 1"}
 
 
 def test_readme_commands(tmp_path):
     blocks = re.findall(r"```bash\n(.*?)```", README.read_text(), re.DOTALL)[1:]  # the first is make demo / make test
     commands = [line.strip() for block in blocks for line in block.splitlines() if line.strip().startswith(".venv/bin/mlc")]
-    assert len(commands) == 5
+    assert len(commands) == 8
     outputs = []
     for command in commands:
         command = command.replace(".venv/bin/mlc", str(BIN / "mlc")).replace("data/", f"{tmp_path}/data/").replace("models/", f"{tmp_path}/models/")
@@ -24,5 +24,9 @@ def test_readme_commands(tmp_path):
     validated = json.loads(outputs[1])
     assert len(validated["rooms"]) == 4 and validated["rejected"] == []
     assert (tmp_path / "models" / "source.pth").is_file()
-    evaluated = json.loads(outputs[-1])
+    evaluated = json.loads(outputs[4])
     assert evaluated["frames"] == 24 and 0 <= evaluated["iou_2d"] <= 1
+    adapted = json.loads(outputs[6])
+    assert adapted["registered_version"] == "1" and adapted["stages"]["fine_tune"]["computed"] == 2
+    champion = json.loads(outputs[7])
+    assert champion["frames"] == 24 and 0 <= champion["iou_2d"] <= 1

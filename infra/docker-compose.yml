@@ -1,0 +1,102 @@
+# Production form of infra/stack.sh: Prefect server and MLflow server on Postgres, MLflow
+# artifacts in MinIO (S3), a process worker running the flow `adapt`.
+#
+#   docker compose -f infra/docker-compose.yml up -d
+#   docker compose -f infra/docker-compose.yml run --rm worker prefect --no-prompt deploy --all --prefect-file infra/prefect.yaml
+#   PREFECT_API_URL=http://HOST:4200/api prefect deployment run 'adapt/on-demand' -p data_dir=/data/<capture>
+#
+# Captures are mounted at /data (MLC_DATA_HOST); the work directory of the runs (tables, caches,
+# checkpoints) is the volume mlc-work. Change the passwords below (or set them in a .env file).
+name: mlc360
+
+x-secrets: &secrets
+  POSTGRES_USER: ${POSTGRES_USER:-mlc}
+  POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:-change-me}
+
+services:
+  postgres:
+    image: postgres:16
+    environment:
+      <<: *secrets
+      POSTGRES_DB: prefect
+    volumes:
+      - postgres:/var/lib/postgresql/data
+      - ./postgres-init.sql:/docker-entrypoint-initdb.d/init.sql:ro
+    healthcheck:
+      test: ["CMD-SHELL", "pg_isready -U $${POSTGRES_USER} -d prefect"]
+      interval: 5s
+      retries: 20
+
+  minio:
+    image: minio/minio:latest
+    command: server /data --console-address :9001
+    environment:
+      MINIO_ROOT_USER: ${MINIO_ROOT_USER:-mlc}
+      MINIO_ROOT_PASSWORD: ${MINIO_ROOT_PASSWORD:-change-me-too}
+    ports: ["9000:9000", "9001:9001"]
+    volumes:
+      - minio:/data
+    healthcheck:
+      test: ["CMD", "mc", "ready", "local"]
+      interval: 5s
+      retries: 20
+
+  minio-bucket:
+    image: minio/mc:latest
+    depends_on:
+      minio: {condition: service_healthy}
+    entrypoint: >-
+      sh -c "mc alias set store http://minio:9000 $${MINIO_ROOT_USER} $${MINIO_ROOT_PASSWORD}
+      && mc mb --ignore-existing store/mlflow"
+    environment:
+      MINIO_ROOT_USER: ${MINIO_ROOT_USER:-mlc}
+      MINIO_ROOT_PASSWORD: ${MINIO_ROOT_PASSWORD:-change-me-too}
+
+  prefect-server:
+    image: prefecthq/prefect:3.9.4-python3.11
+    command: prefect server start --host 0.0.0.0 --port 4200
+    environment:
+      PREFECT_API_DATABASE_CONNECTION_URL: postgresql+asyncpg://${POSTGRES_USER:-mlc}:${POSTGRES_PASSWORD:-change-me}@postgres:5432/prefect
+      PREFECT_SERVER_ANALYTICS_ENABLED: "false"
+      PREFECT_UI_API_URL: http://localhost:4200/api
+    ports: ["4200:4200"]
+    depends_on:
+      postgres: {condition: service_healthy}
+
+  mlflow:
+    image: ghcr.io/mlflow/mlflow:v3.18.0
+    command: >-
+      sh -c "pip install --quiet psycopg2-binary boto3 &&
+      mlflow server --host 0.0.0.0 --port 5000
+      --backend-store-uri postgresql://$${POSTGRES_USER}:$${POSTGRES_PASSWORD}@postgres:5432/mlflow
+      --artifacts-destination s3://mlflow/"
+    environment:
+      <<: *secrets
+      MLFLOW_S3_ENDPOINT_URL: http://minio:9000
+      AWS_ACCESS_KEY_ID: ${MINIO_ROOT_USER:-mlc}
+      AWS_SECRET_ACCESS_KEY: ${MINIO_ROOT_PASSWORD:-change-me-too}
+    ports: ["5000:5000"]
+    depends_on:
+      postgres: {condition: service_healthy}
+      minio-bucket: {condition: service_completed_successfully}
+
+  worker:
+    build:
+      context: ..
+      dockerfile: infra/Dockerfile
+    command: prefect worker start --pool mlc-process --type process
+    environment:
+      PREFECT_API_URL: http://prefect-server:4200/api
+      MLFLOW_TRACKING_URI: http://mlflow:5000
+      MLC_WORK_POOL: mlc-process
+      MLC_WORKDIR: /work
+      MLC_NIGHTLY_DATA_DIR: /data/nightly
+    volumes:
+      - ${MLC_DATA_HOST:-./data}:/data:ro
+      - mlc-work:/work
+    depends_on: [prefect-server, mlflow]
+
+volumes:
+  postgres:
+  minio:
+  mlc-work:
