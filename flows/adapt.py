@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 from prefect import flow, get_run_logger, task
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.cache_policies import TASK_SOURCE, CachePolicy
@@ -42,6 +43,7 @@ from mlc.tables import SCORE_METRICS, boundaries_table, frames_table, pseudo_lab
 from mlc.training.self_training import EpochScore, RoomPseudoLabels, SelfTrainingConfig, dataset_h_mlc, self_train
 
 STAGES = ("ingest", "infer", "pseudo_labels", "fine_tune", "score", "register")
+ROOM_STAGES = ("ingest", "infer", "pseudo_labels", "score")
 
 
 def _content_key(context: TaskRunContext, inputs: dict[str, Any]) -> str:
@@ -213,9 +215,24 @@ def score_room(data_dir: str, split: str, room: str, frames: tuple[str, ...], ha
     return str(write_partition(Path(tables), "scores", room, scores_table(rows)))
 
 
+def ground_truth_by_epoch(tables: str, rooms: dict[str, tuple[str, ...]]) -> dict[str, dict[int, dict[str, float]]]:
+    """Per run and epoch, the mean GT metrics over the rooms that have labels (from the ``scores`` table)."""
+    rows = pd.concat([read_partition(Path(tables), "scores", room).to_pandas() for room in rooms])
+    rows = rows.dropna(subset=list(SCORE_METRICS))
+    means = rows.groupby(["run_id", "epoch"])[list(SCORE_METRICS)].mean()
+    result: dict[str, dict[int, dict[str, float]]] = {}
+    for (run_id, epoch), metrics in means.iterrows():
+        result.setdefault(run_id, {})[int(epoch)] = {k: float(v) for k, v in metrics.items()}
+    return result
+
+
 @task(task_run_name="register", **RETRIES)
-def register(data_dir: str, split: str, rooms: dict[str, tuple[str, ...]], winner: FineTune, parent: str, parent_sha: str, rooms_key: str, uri: str, workdir: str, model_name: str) -> dict:
-    """Register the lowest-H_MLC checkpoint; ``champion`` moves only for a lower H_MLC on the same rooms."""
+def register(
+    data_dir: str, split: str, rooms: dict[str, tuple[str, ...]], winner: FineTune, parent: str, parent_sha: str, rooms_key: str, tables: str, uri: str, workdir: str, model_name: str
+) -> dict:
+    """Log GT metrics where labels exist; register the lowest-H_MLC checkpoint; ``champion`` moves only for a lower H_MLC on the same rooms."""
+    for run_id, by_epoch in ground_truth_by_epoch(tables, rooms).items():
+        tracking.log_ground_truth(uri, run_id, by_epoch)
     best = winner.selected
     current = tracking.champion_version(uri, model_name)
     champion_h = None
@@ -249,8 +266,14 @@ class StageCounts:
 
 @dataclass
 class Progress:
+    """Task counts per stage and the failures (per room for the room stages, per task otherwise)."""
+
     stages: dict[str, StageCounts] = field(default_factory=lambda: {stage: StageCounts() for stage in STAGES})
-    failed_rooms: dict[str, str] = field(default_factory=dict)
+    failures: list[dict] = field(default_factory=list)
+
+    @property
+    def failed_rooms(self) -> dict[str, str]:
+        return {f["name"]: f"{f['stage']}: {f['reason']}" for f in self.failures if f["stage"] in ROOM_STAGES}
 
     def settle(self, stage: str, futures: dict[str, PrefectFuture]) -> dict[str, Any]:
         """Wait for one stage; count its states; return the results of the rooms that succeeded."""
@@ -262,8 +285,7 @@ class Progress:
             if state.is_completed():
                 results[name] = future.result()
             else:
-                error = future.result(raise_on_failure=False)
-                self.failed_rooms[name] = f"{stage}: {error}"
+                self.failures.append({"stage": stage, "name": name, "reason": str(future.result(raise_on_failure=False))})
         return results
 
 
@@ -340,10 +362,10 @@ def adapt(
         for room, frames in rooms.items()
     })
     winner = min(fine_tunes, key=lambda run: run.selected["h_mlc"])
-    registered = progress.settle("register", {"register": register.submit(data, split, rooms, winner, str(parent), parent_sha, data_key, uri, str(work), model_name)})
     summary.update(run_id=winner.run_id, selected_epoch=winner.selected_epoch, h_mlc=winner.selected["h_mlc"], lr=winner.lr)
+    registered = progress.settle("register", {"register": register.submit(data, split, rooms, winner, str(parent), parent_sha, data_key, tables, uri, str(work), model_name)})
     if "register" in registered:
-        summary.update(registered_version=registered["register"]["registered_version"], champion_version=registered["register"]["champion_version"], champion_moved=registered["register"]["champion_moved"])
+        summary.update({k: registered["register"][k] for k in ("registered_version", "champion_version", "champion_moved")})
     return finish(summary, progress, ingested, uri, work)
 
 
@@ -378,6 +400,7 @@ def finish(summary: dict, progress: Progress, ingested: dict[str, IngestedRoom],
     summary.update(
         stages={stage: asdict(counts) for stage, counts in progress.stages.items()},
         failed_rooms=[{"room": room, "reason": reason} for room, reason in progress.failed_rooms.items()],
+        failed_tasks=[f for f in progress.failures if f["stage"] not in ROOM_STAGES],
         rejected=rejected,
         tracking_uri=uri,
         workdir=str(work),

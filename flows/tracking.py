@@ -63,6 +63,16 @@ def experiment_id(uri: str, workdir: Path) -> str:
     return mlflow.create_experiment(EXPERIMENT, artifact_location=location)
 
 
+def log_ground_truth(uri: str, run_id: str, by_epoch: dict[int, dict[str, float]]) -> None:
+    """Per-epoch GT metrics of a run (``gt_iou_2d`` ...), once: a re-run that scored from cache logs nothing again."""
+    mlflow = client(uri)
+    if not by_epoch or mlflow.get_metric_history(run_id, f"gt_{next(iter(next(iter(by_epoch.values()))))}"):
+        return
+    for epoch, metrics in sorted(by_epoch.items()):
+        for name, value in metrics.items():
+            mlflow.log_metric(run_id, f"gt_{name}", value, step=epoch)
+
+
 @dataclass(frozen=True)
 class Registration:
     registered_version: str

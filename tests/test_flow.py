@@ -66,6 +66,8 @@ def test_reruns_are_cached_and_a_new_room_is_the_only_one_computed(harness, tmp_
     run_record = client.get_run(third["run_id"])
     assert run_record.data.params["lr"] == "5e-05"
     assert [m.step for m in client.get_metric_history(third["run_id"], "h_mlc")] == [0, 1]
+    assert [m.step for m in client.get_metric_history(third["run_id"], "gt_iou_2d")] == [0, 1]  # synthetic rooms have labels
+    assert len(client.get_metric_history(first["run_id"], "gt_iou_2d")) == 2  # the cached re-run logged nothing twice
     assert float(newest.tags["h_mlc"]) == pytest.approx(third["h_mlc"])
 
 
