@@ -38,7 +38,7 @@ from mlc.evaluation import evaluate_rooms
 from mlc.inference import best_device, predict_boundaries, room_predictions
 from mlc.models.checkpoints import file_sha256, load_horizonnet, resolve_checkpoint
 from mlc.pseudo_labels import multiview_pseudo_labels
-from mlc.scenes.mvl import InvalidInput, Rejection, Room, first_listing, load_room, read_scene_list, room_fingerprint
+from mlc.scenes.mvl import InvalidInput, Room, first_listing, load_room, read_scene_list, room_fingerprint
 from mlc.tables import SCORE_METRICS, boundaries_table, frames_table, pseudo_labels_table, read_partition, scores_table, vector_column, write_partition
 from mlc.training.self_training import EpochScore, RoomPseudoLabels, SelfTrainingConfig, dataset_h_mlc, self_train
 
@@ -81,7 +81,6 @@ class IngestedRoom:
 
     room: str
     frames: tuple[str, ...]
-    rejected: tuple[Rejection, ...]
     files_key: str
     images_key: str
     poses_key: str
@@ -103,14 +102,13 @@ def ingest_room(data_dir: str, split: str, room: str, names: list, owner: dict[s
     frames = list(loaded.frames) if loaded else []
     image_sha = {f.name: file_sha256(f.image_path) for f in frames}
     write_partition(Path(tables), "frames", room, frames_table(room, frames, [r for r in rejected if r.frame != room], image_sha))
-    if loaded is None:
-        raise RoomRejected(rejected[-1].reason)
     for rejection in rejected:
         get_run_logger().warning("rejected %s (%s): %s", rejection.frame, rejection.path, rejection.reason)
+    if loaded is None:
+        raise RoomRejected(rejected[-1].reason)
     return IngestedRoom(
         room=room,
         frames=tuple(f.name for f in frames),
-        rejected=tuple(rejected),
         files_key=content_key,
         images_key=digest([(f.name, image_sha[f.name]) for f in frames]),
         poses_key=digest([(f.name, f.geometry.to_json()) for f in frames]),
@@ -344,7 +342,7 @@ def adapt(
     summary: dict[str, Any] = {"run_id": None, "flow_run_id": str(flow_run.id), "selected_epoch": None, "h_mlc": None, "registered_version": None, "champion_version": tracking.champion_version(uri, model_name)}
     if len(rooms) == 0:
         logger.error("no room could be used; nothing to fine-tune")
-        return finish(summary, progress, ingested, uri, work)
+        return finish(summary, progress, ingested, tables, uri, work)
 
     settings = {"epochs": epochs, "batch_size": batch_size, "aggregate": aggregate, "std_floor": std_floor}
     data_key = digest([(room, ingested[room].images_key, ingested[room].poses_key) for room in rooms], parent_sha, aggregate)
@@ -354,7 +352,7 @@ def adapt(
     })
     if not runs:
         logger.error("every fine-tune failed")
-        return finish(summary, progress, ingested, uri, work)
+        return finish(summary, progress, ingested, tables, uri, work)
     fine_tunes = list(runs.values())
     checkpoints_key = digest([run.key for run in fine_tunes])
     progress.settle("score", {
@@ -366,7 +364,7 @@ def adapt(
     registered = progress.settle("register", {"register": register.submit(data, split, rooms, winner, str(parent), parent_sha, data_key, tables, uri, str(work), model_name)})
     if "register" in registered:
         summary.update({k: registered["register"][k] for k in ("registered_version", "champion_version", "champion_moved")})
-    return finish(summary, progress, ingested, uri, work)
+    return finish(summary, progress, ingested, tables, uri, work)
 
 
 def listed_elsewhere(names: object, owner: dict[str, str], room: str) -> list[str]:
@@ -394,19 +392,32 @@ def run_adapt(task_runner: str = "thread", dask_address: str | None = None, **pa
     return adapt.with_options(task_runner=runner)(**parameters)
 
 
-def finish(summary: dict, progress: Progress, ingested: dict[str, IngestedRoom], uri: str, work: Path) -> dict:
+def rejected_frames(tables: str, room: str) -> list[dict]:
+    """A room's rejected frames with path and reason, from its ``frames`` rows (ingest writes them even when the room fails)."""
+    try:
+        rows = read_partition(Path(tables), "frames", room).to_pylist()
+    except FileNotFoundError:
+        return []
+    return [{"frame": r["frame"], "path": r["img_path"], "reason": r["reason"]} for r in rows if r["status"] == "rejected"]
+
+
+def finish(summary: dict, progress: Progress, ingested: dict[str, IngestedRoom], tables: str, uri: str, work: Path) -> dict:
     """Complete the summary and publish the Prefect artifacts (a per-room table and a markdown summary)."""
-    rejected = [asdict(r) for room in ingested.values() for r in room.rejected]
+    rooms = list(ingested) + [room for room in progress.failed_rooms if room not in ingested]
+    rejected = {room: rejected_frames(tables, room) for room in rooms}
     summary.update(
         stages={stage: asdict(counts) for stage, counts in progress.stages.items()},
         failed_rooms=[{"room": room, "reason": reason} for room, reason in progress.failed_rooms.items()],
         failed_tasks=[f for f in progress.failures if f["stage"] not in ROOM_STAGES],
-        rejected=rejected,
+        rejected=[entry for entries in rejected.values() for entry in entries],
         tracking_uri=uri,
         workdir=str(work),
     )
-    room_rows = [{"room": room, "status": "ok", "frames": len(r.frames), "rejected_frames": len(r.rejected), "reason": ""} for room, r in ingested.items() if room not in progress.failed_rooms]
-    room_rows += [{"room": room, "status": "failed", "frames": 0, "rejected_frames": 0, "reason": reason} for room, reason in progress.failed_rooms.items()]
+    room_rows = [
+        {"room": room, "status": "failed" if room in progress.failed_rooms else "ok", "frames": len(ingested[room].frames) if room in ingested else 0,
+         "rejected_frames": len(rejected[room]), "reason": progress.failed_rooms.get(room, "")}
+        for room in rooms
+    ]
     create_table_artifact(key="adapt-rooms", table=room_rows, description="Rooms of this adaptation run")
     stage_lines = "\n".join(f"| {stage} | {c['computed']} | {c['cached']} | {c['failed']} |" for stage, c in summary["stages"].items())
     create_markdown_artifact(

@@ -86,6 +86,7 @@ def test_bad_rooms_are_reported_and_set_aside(harness, tmp_path):
     assert summary["registered_version"] == "1"
     rejected = {entry["frame"]: entry for entry in summary["rejected"]}
     assert scenes[broken][0] in rejected and rejected[scenes[broken][0]]["path"].endswith(scenes[broken][0])
+    assert all("geometry_info" in rejected[name]["reason"] for name in scenes[short][1:])  # the failed room's frames are listed too
 
     # The failure is not cached as a success: the room fails again, the others hit the cache.
     again = run(data, work)
