@@ -167,14 +167,17 @@ class FineTune:
 def fine_tune(
     data_dir: str, split: str, rooms: dict[str, tuple[str, ...]], checkpoint: str, settings: dict, lr: float, tables: str, out_dir: str, uri: str, experiment: str, content_key: str
 ) -> FineTune:
-    """360-MLC self-training of one configuration, logged as an MLflow run (epoch by epoch)."""
+    """360-MLC self-training of one configuration, logged as an MLflow run (epoch by epoch).
+
+    ``out_dir`` is named by the content key, so a fine-tune killed part-way resumes there after
+    its last completed epoch (and continues its MLflow run) on the next flow run.
+    """
     logger = get_run_logger()
     mlflow = tracking.client(uri)
     loaded = {name: reload_room(data_dir, split, name, frames) for name, frames in rooms.items()}
     pseudo = {name: read_pseudo_labels(tables, room) for name, room in loaded.items()}
     config = SelfTrainingConfig(**{**settings, "lr": lr})
-    run = mlflow.create_run(experiment, tags={"fine_tune_key": content_key, "mlflow.runName": f"adapt-lr{lr:g}", "data_dir": data_dir, "split": split})
-    run_id = run.info.run_id
+    run_id = tracking.open_run(uri, experiment, content_key, f"adapt-lr{lr:g}", {"data_dir": data_dir, "split": split})
     params = {**{k: v for k, v in asdict(config).items() if k != "augmentation"}, "checkpoint": checkpoint, "rooms": len(rooms), "frames": sum(map(len, rooms.values()))}
     for name, value in params.items():
         mlflow.log_param(run_id, name, value)

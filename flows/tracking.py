@@ -63,6 +63,18 @@ def experiment_id(uri: str, workdir: Path) -> str:
     return mlflow.create_experiment(EXPERIMENT, artifact_location=location)
 
 
+def open_run(uri: str, experiment: str, key: str, name: str, tags: dict[str, str]) -> str:
+    """The run of the fine-tune with content key ``key``: an interrupted one (killed, failed) is reopened
+    and continued, so a resumed fine-tune keeps one run; otherwise a new run."""
+    mlflow = client(uri)
+    unfinished = mlflow.search_runs([experiment], filter_string=f"tags.fine_tune_key = '{key}' and attributes.status != 'FINISHED'", order_by=["attributes.start_time DESC"], max_results=1)
+    if unfinished:
+        run_id = unfinished[0].info.run_id
+        mlflow.update_run(run_id, status="RUNNING")
+        return run_id
+    return mlflow.create_run(experiment, tags={**tags, "fine_tune_key": key, "mlflow.runName": name}).info.run_id
+
+
 def log_ground_truth(uri: str, run_id: str, by_epoch: dict[int, dict[str, float]]) -> None:
     """Per-epoch GT metrics of a run (``gt_iou_2d`` ...), once: a re-run that scored from cache logs nothing again."""
     mlflow = client(uri)

@@ -149,12 +149,49 @@ def test_subsampling_keeps_at_least_two_frames_per_room(unlabelled_rooms):
 
 
 def test_setting_1_mixes_labelled_source_frames(unlabelled_rooms, tmp_path, tiny_source_samples):
+    # lr 0 keeps the model as it is and a std floor of 1 rad keeps the pseudo-label term small
+    # (about 0.1), so a source term against labels 1 rad off shows as about +1 in the loss.
+    config = SelfTrainingConfig(epochs=1, batch_size=3, lr=0.0, std_floor=1.0)
+    far_off = [LayoutSample(s.image_path, phi=s.phi + 1.0, std=s.std) for s in tiny_source_samples]
     torch.manual_seed(5)
     model = HorizonNet(TINY)
     pseudo = pseudo_label_rooms(model, unlabelled_rooms)
-    with_source = self_train(model, unlabelled_rooms, pseudo, tmp_path / "s1", SelfTrainingConfig(epochs=1, batch_size=3), source_samples=tiny_source_samples)
+    with_source = self_train(model, unlabelled_rooms, pseudo, tmp_path / "s1", config, source_samples=far_off)
     torch.manual_seed(5)
     model = HorizonNet(TINY)
-    without = self_train(model, unlabelled_rooms, pseudo, tmp_path / "s2", SelfTrainingConfig(epochs=1, batch_size=3))
-    # The source L1 term adds to the pseudo-label loss.
-    assert with_source.epochs[1].loss > without.epochs[1].loss
+    without = self_train(model, unlabelled_rooms, pseudo, tmp_path / "s2", config)
+    assert with_source.epochs[1].loss > without.epochs[1].loss + 0.5
+
+
+class Interrupted(Exception):
+    pass
+
+
+def test_an_interrupted_run_resumes_after_its_last_epoch_as_if_never_stopped(unlabelled_rooms, tmp_path):
+    def fresh():
+        torch.manual_seed(0)
+        return HorizonNet(TINY)
+
+    config = SelfTrainingConfig(epochs=3, batch_size=2, lr=1e-3)
+    pseudo = pseudo_label_rooms(fresh(), unlabelled_rooms)
+    straight = self_train(fresh(), unlabelled_rooms, pseudo, tmp_path / "straight", config)
+
+    def stop_after_first(entry):
+        if entry.epoch == 1:
+            raise Interrupted
+
+    with pytest.raises(Interrupted):
+        self_train(fresh(), unlabelled_rooms, pseudo, tmp_path / "resumed", config, on_epoch=stop_after_first)
+    heard = []
+    model = fresh()
+    resumed = self_train(model, unlabelled_rooms, pseudo, tmp_path / "resumed", config, on_epoch=heard.append)
+    assert [e.epoch for e in heard] == [2, 3]  # epochs 0 and 1 are not trained or scored again
+    assert [e.epoch for e in resumed.epochs] == [0, 1, 2, 3] and resumed.selected_epoch == straight.selected_epoch
+    assert [e.h_mlc for e in resumed.epochs] == pytest.approx([e.h_mlc for e in straight.epochs], abs=1e-9)
+    final = load_horizonnet(straight.epochs[-1].checkpoint).state_dict()
+    for name, value in model.state_dict().items():
+        torch.testing.assert_close(value, final[name], rtol=0, atol=0, msg=name)
+
+    # Other settings in the same folder do not resume: they start over.
+    other = self_train(fresh(), unlabelled_rooms, pseudo, tmp_path / "resumed", SelfTrainingConfig(epochs=1, batch_size=2, lr=5e-4), on_epoch=heard.append)
+    assert [e.epoch for e in heard[2:]] == [0, 1] and len(other.epochs) == 2

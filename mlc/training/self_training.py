@@ -17,6 +17,7 @@ blur acts as a floor of about 0.03 rad).
 
 from __future__ import annotations
 
+import io
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -29,7 +30,8 @@ from torch.utils.data import DataLoader
 from mlc.entropy import h_mlc
 from mlc.inference import room_predictions
 from mlc.losses import DEFAULT_MIN_STD, l1_loss, wbc_loss
-from mlc.models.checkpoints import save_checkpoint
+from mlc.atomic import write_bytes_atomic
+from mlc.models.checkpoints import CheckpointError, read_checkpoint, save_checkpoint
 from mlc.models.horizonnet import HorizonNet
 from mlc.pseudo_labels import Aggregate, multiview_pseudo_labels
 from mlc.scenes.dataset import Augmentation, LayoutDataset, LayoutSample
@@ -168,14 +170,56 @@ def checkpoint_epoch(
     on_epoch: Callable[[EpochScore], None] | None = None,
 ) -> EpochScore:
     """Save ``model`` as ``epoch_<k>.pth`` with its H_MLC over ``rooms`` (from its own predictions); report it to ``on_epoch``."""
-    path = Path(out_dir) / f"epoch_{epoch:03d}.pth"
-    per_room = rooms_h_mlc(rooms, room_predictions(model, rooms))
+    path = epoch_path(out_dir, epoch)
+    with torch.random.fork_rng(devices=[]):  # scoring draws loader seeds; training's random stream must not depend on it
+        per_room = rooms_h_mlc(rooms, room_predictions(model, rooms))
     score = float(np.mean(list(per_room.values())))
-    save_checkpoint(model, path, {**metadata, "epoch": epoch, "h_mlc": score})
-    entry = EpochScore(epoch=epoch, loss=loss, h_mlc=score, checkpoint=path, seconds=time.perf_counter() - start, room_h_mlc=per_room)
+    seconds = time.perf_counter() - start
+    save_checkpoint(model, path, {**metadata, "epoch": epoch, "h_mlc": score, "loss": loss, "room_h_mlc": per_room, "seconds": seconds})
+    entry = EpochScore(epoch=epoch, loss=loss, h_mlc=score, checkpoint=path, seconds=seconds, room_h_mlc=per_room)
     if on_epoch is not None:
         on_epoch(entry)
     return entry
+
+
+def epoch_path(out_dir: Path, epoch: int) -> Path:
+    return Path(out_dir) / f"epoch_{epoch:03d}.pth"
+
+
+def state_path(out_dir: Path, epoch: int) -> Path:
+    """Where the optimiser, schedule and random state after ``epoch`` are kept, to resume from there."""
+    return Path(out_dir) / f"epoch_{epoch:03d}.state.pt"
+
+
+def save_training_state(path: Path, optimizer: torch.optim.Optimizer, scheduler, shuffle: torch.Generator) -> None:
+    buffer = io.BytesIO()
+    torch.save({"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "shuffle": shuffle.get_state(), "torch_rng": torch.get_rng_state()}, buffer)
+    write_bytes_atomic(path, buffer.getvalue())
+
+
+def completed_epochs(out_dir: Path, metadata: dict, epochs: int) -> list[EpochScore]:
+    """The epochs ``0..k`` of an earlier, interrupted run of the same settings in ``out_dir`` that can be resumed from.
+
+    An epoch counts when its checkpoint was written (after its training state, both atomically)
+    by a run with the same ``metadata``; the run resumes after the last one whose training
+    state is there too. Anything else starts from scratch.
+    """
+    done: list[EpochScore] = []
+    for epoch in range(epochs + 1):
+        path = epoch_path(out_dir, epoch)
+        try:
+            saved = read_checkpoint(path)["mlc"]["metadata"]
+        except (CheckpointError, KeyError):
+            break
+        if {k: v for k, v in saved.items() if k not in EPOCH_KEYS} != metadata:
+            break
+        done.append(EpochScore(epoch=epoch, loss=saved["loss"], h_mlc=saved["h_mlc"], checkpoint=path, seconds=saved["seconds"], room_h_mlc=saved["room_h_mlc"]))
+    while done and done[-1].epoch > 0 and not state_path(out_dir, done[-1].epoch).is_file():
+        done.pop()
+    return done
+
+
+EPOCH_KEYS = ("epoch", "h_mlc", "loss", "room_h_mlc", "seconds")
 
 
 def select_lowest_h_mlc(epochs: list[EpochScore]) -> int:
@@ -200,20 +244,37 @@ def self_train(
     with a plain L1 loss (the paper's Setting 1); None is Setting 2. Returns the per-epoch
     record; the selected epoch has the lowest H_MLC (epoch 0 is the model as given, so
     fine-tuning that only hurts selects the starting model).
+
+    A run killed part-way resumes: when ``out_dir`` holds completed epochs of a run with the
+    same settings and ``metadata``, training continues after the last of them with its
+    weights, optimiser, schedule and random state, so the epochs and the selection are those
+    of an uninterrupted run; ``on_epoch`` hears only the epochs trained now. (Setting 1 starts
+    over: the stream of source batches is not kept.)
     """
     out_dir = Path(out_dir)
     device = next(model.parameters()).device
     torch.manual_seed(config.seed)
     dataset = LayoutDataset(pseudo_label_samples(pseudo), model.config.input_height, config.augmentation, seed=config.seed)
-    loader = DataLoader(dataset, batch_size=config.batch_size, shuffle=True, generator=torch.Generator().manual_seed(config.seed))
+    shuffle = torch.Generator().manual_seed(config.seed)
+    loader = DataLoader(dataset, batch_size=config.batch_size, shuffle=True, generator=shuffle)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=config.lr_decay)
     plain_config = plain_data(asdict(config))
-    metadata = {**(metadata or {}), "self_training": plain_config}
+    metadata = plain_data({**(metadata or {}), "self_training": plain_config})
 
     source_batches = cycled_source_batches(source_samples, model.config.input_height, config.batch_size, config.seed + 1) if source_samples else None
-    epochs = [checkpoint_epoch(model, rooms, out_dir, 0, float("nan"), time.perf_counter(), metadata, on_epoch)]
-    for epoch in range(1, config.epochs + 1):
+    epochs = completed_epochs(out_dir, metadata, config.epochs) if source_batches is None else []
+    if epochs and epochs[-1].epoch > 0:
+        last = epochs[-1].epoch
+        model.load_state_dict(read_checkpoint(epochs[-1].checkpoint)["state_dict"])
+        state = torch.load(state_path(out_dir, last), map_location="cpu", weights_only=True)
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        shuffle.set_state(state["shuffle"])
+        torch.set_rng_state(state["torch_rng"])
+    if not epochs:
+        epochs = [checkpoint_epoch(model, rooms, out_dir, 0, float("nan"), time.perf_counter(), metadata, on_epoch)]
+    for epoch in range(epochs[-1].epoch + 1, config.epochs + 1):
         start = time.perf_counter()
         dataset.set_epoch(epoch)
         model.train()
@@ -229,6 +290,6 @@ def self_train(
                 loss = loss + source_loss(model, source_batches, device)
             losses.append(optimise(optimizer, loss, model.parameters(), config.grad_clip_inf_norm))
         scheduler.step()
+        save_training_state(state_path(out_dir, epoch), optimizer, scheduler, shuffle)
         epochs.append(checkpoint_epoch(model, rooms, out_dir, epoch, float(np.mean(losses)), start, metadata, on_epoch))
     return SelfTrainingRecord(epochs=epochs, selected_epoch=select_lowest_h_mlc(epochs), config=plain_config)
-
