@@ -291,7 +291,8 @@ def render(report: dict, scale: Scale) -> str:
             f"scores {100 * tuning['iou_2d_of_scale_free_pick']:.1f}% against {100 * tuning['iou_2d_of_gt_pick']:.1f}% for the ground-truth pick).",
             "",
             f"The WBC std floor, chosen by H_MLC on the training rooms (seed {scale.seeds[0]}): H_MLC picks `{std_floor['picked_by_h_mlc']}`, ground truth would pick "
-            f"`{std_floor['picked_by_gt']}` ({std_floor['points_lost']:.1f} points apart).",
+            f"`{std_floor['picked_by_gt']}` ({std_floor['points_lost']:.1f} points apart); scale-free H_MLC picks `{std_floor['picked_by_scale_free_h_mlc']}` "
+            f"({100 * std_floor['iou_2d_of_scale_free_pick']:.1f}% against {100 * std_floor['iou_2d_of_gt_pick']:.1f}%).",
             "",
             "| std floor (rad) | H_MLC-selected epoch | H_MLC train (bits) | 2D IoU test (%) |\n|---|---:|---:|---:|",
             *floor_rows,
