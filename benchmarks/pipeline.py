@@ -111,7 +111,9 @@ def render(report: dict, repeats: int) -> str:
         *rows,
         "",
         f"Cached re-run / cold run: **{report['cached_over_cold']:.2f}** (target at most 0.20). One added room / cold run: {report['added_over_cold']:.2f} "
-        "(its ingest, infer and pseudo-label tasks, and the fine-tune and scoring, whose data changed).",
+        "(its ingest, infer and pseudo-label tasks, and the fine-tune and scoring, whose data changed). "
+        f"Through `mlc adapt` the cached re-run is {cli['cached'] / cli['cold']:.2f} of the cold one: nearly all of its {cli['cached']:.0f} s is the process "
+        "and its temporary Prefect server starting; on a running stack (deployments) the in-process figures apply.",
     ])
 
 
