@@ -1,0 +1,117 @@
+"""Fault injection: runs killed with SIGKILL resume, and a killed writer never leaves a file that reads half."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from mlc.models.checkpoints import SHIPPED_CHECKPOINT, read_checkpoint
+from mlc.synth.generate import SynthConfig, generate_dataset
+
+TINY = dict(domain="target", views=3, height=64, split="training")
+
+
+def adapt_command(data: Path, work: Path, epochs: int) -> list[str]:
+    return [sys.executable, "-m", "mlc.cli", "adapt", str(data), "--epochs", str(epochs), "--workdir", str(work), "--json"]
+
+
+def wait_for(pattern: str, root: Path, process: subprocess.Popen, timeout: float = 300) -> Path:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        found = sorted(root.glob(pattern))
+        if found:
+            return found[0]
+        if process.poll() is not None:
+            raise AssertionError(f"the run ended before {pattern} appeared: {process.stderr.read()[-3000:]}")
+        time.sleep(0.05)
+    raise AssertionError(f"{pattern} did not appear within {timeout} s")
+
+
+@pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="the shipped checkpoint is missing")
+def test_a_run_killed_during_fine_tuning_resumes_after_its_last_epoch(tmp_path):
+    from mlflow import MlflowClient
+
+    epochs = 6
+    data = tmp_path / "data"
+    generate_dataset(data, SynthConfig(rooms=2, seed=21, **TINY))
+    straight = subprocess.run(adapt_command(data, tmp_path / "straight", epochs), capture_output=True, text=True, timeout=600)
+    assert straight.returncode == 0, straight.stderr[-3000:]
+    reference = json.loads(straight.stdout)
+
+    work = tmp_path / "work"
+    process = subprocess.Popen(adapt_command(data, work, epochs), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    first_epoch = wait_for("runs/*/epoch_001.pth", work, process)
+    os.killpg(process.pid, signal.SIGKILL)  # the CLI, its Prefect server and everything else in its group
+    process.wait()
+    run_dir = first_epoch.parent
+    done_before = {p.name: p.stat().st_mtime_ns for p in run_dir.glob("epoch_*.pth")}
+    assert f"epoch_{epochs:03d}.pth" not in done_before, "the kill came too late to interrupt fine-tuning"
+
+    resumed_run = subprocess.run(adapt_command(data, work, epochs), capture_output=True, text=True, timeout=600)
+    assert resumed_run.returncode == 0, resumed_run.stderr[-3000:]
+    resumed = json.loads(resumed_run.stdout)
+    for stage in ("ingest", "infer", "pseudo_labels"):
+        assert resumed["stages"][stage] == {"computed": 0, "cached": 2, "failed": 0}, stage
+    assert resumed["stages"]["fine_tune"]["computed"] == 1
+    # No epoch was trained twice: the checkpoints written before the kill are the same files.
+    assert {p.name: p.stat().st_mtime_ns for p in run_dir.glob("epoch_*.pth") if p.name in done_before} == done_before
+    assert sorted(p.name for p in run_dir.glob("epoch_*.pth")) == [f"epoch_{e:03d}.pth" for e in range(epochs + 1)]
+    # ... and the outcome is that of the uninterrupted run.
+    assert resumed["selected_epoch"] == reference["selected_epoch"]
+    assert resumed["h_mlc"] == pytest.approx(reference["h_mlc"], abs=1e-9)
+    # One MLflow run for the fine-tune: the interrupted one was reopened and finished.
+    client = MlflowClient(tracking_uri=resumed["tracking_uri"])
+    runs = client.search_runs([client.get_experiment_by_name("adapt").experiment_id])
+    assert [r.info.status for r in runs] == ["FINISHED"] and runs[0].info.run_id == resumed["run_id"]
+    assert [m.step for m in client.get_metric_history(resumed["run_id"], "h_mlc")] == list(range(epochs + 1))
+
+
+WRITER = textwrap.dedent(
+    """
+    import sys
+    import numpy as np
+    import torch
+    from pathlib import Path
+    from mlc.models.horizonnet import HorizonNet, HorizonNetConfig
+    from mlc.models.checkpoints import save_checkpoint
+    from mlc.tables import boundaries_table, write_partition
+
+    out = Path(sys.argv[1])
+    model = HorizonNet(HorizonNetConfig(backbone="resnet18", base_channels=32, rnn_hidden=64, input_height=64))
+    phi = np.random.default_rng(0).normal(size=(4000, 2, 1024)).astype(np.float32)
+    names = [f"f{i}" for i in range(len(phi))]
+    print("ready", flush=True)
+    while True:
+        write_partition(out, "boundaries", "room", boundaries_table("room", names, phi, "sha"))
+        save_checkpoint(model, out / "model.pth")
+    """
+)
+
+
+@pytest.mark.parametrize("delay", [0.05, 0.2, 0.45, 0.8, 1.3])
+def test_a_writer_killed_mid_write_never_leaves_a_half_file(tmp_path, delay):
+    import pyarrow.parquet as pq
+
+    from mlc.tables import partition_path, read_table
+
+    writer = subprocess.Popen([sys.executable, "-c", WRITER, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    assert writer.stdout.readline().strip() == "ready"
+    time.sleep(delay)
+    writer.send_signal(signal.SIGKILL)
+    writer.wait()
+    table = partition_path(tmp_path, "boundaries", "room")
+    if table.exists():  # the last complete write, never a part of one
+        assert pq.read_table(table).num_rows == 4000
+        assert read_table(tmp_path, "boundaries").num_rows == 4000  # hidden leftovers are not read as data
+    if (tmp_path / "model.pth").exists():
+        assert "state_dict" in read_checkpoint(tmp_path / "model.pth")
+    leftovers = [p.name for p in tmp_path.rglob("*") if p.is_file() and p.name not in ("part-0.parquet", "model.pth")]
+    assert all(name.startswith(".") and name.endswith(".tmp") for name in leftovers), leftovers
