@@ -15,6 +15,7 @@ fine-tuning checkpoints and the embedded MLflow store.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 from dataclasses import asdict, dataclass, field
@@ -182,18 +183,26 @@ def fine_tune(
     for name, value in params.items():
         mlflow.log_param(run_id, name, value)
 
+    logged = {metric.step for metric in mlflow.get_metric_history(run_id, "h_mlc")}
+
     def log_epoch(entry: EpochScore) -> None:
+        if entry.epoch in logged:
+            return
         if np.isfinite(entry.loss):
             mlflow.log_metric(run_id, "loss", entry.loss, step=entry.epoch)
-        mlflow.log_metric(run_id, "h_mlc", entry.h_mlc, step=entry.epoch)
         mlflow.log_artifact(run_id, str(entry.checkpoint), "checkpoints")
+        mlflow.log_metric(run_id, "h_mlc", entry.h_mlc, step=entry.epoch)  # last: it marks the epoch as logged
+        logged.add(entry.epoch)
         logger.info("lr %g epoch %d/%d: loss %.4f, H_MLC %.4f bits (%.0f s)", lr, entry.epoch, config.epochs, entry.loss, entry.h_mlc, entry.seconds)
 
     try:
         model = load_horizonnet(Path(checkpoint)).to(best_device())
         record = self_train(model, loaded, pseudo, Path(out_dir), config, metadata={"parent": checkpoint}, on_epoch=log_epoch)
+        for entry in record.epochs:  # epochs an interrupted run completed but could not log
+            log_epoch(entry)
     except BaseException:
-        mlflow.set_terminated(run_id, "FAILED")
+        with contextlib.suppress(Exception):  # the tracking server may be what failed; keep the original error
+            mlflow.set_terminated(run_id, "FAILED")
         raise
     mlflow.set_tag(run_id, "selected_epoch", str(record.selected_epoch))
     mlflow.set_terminated(run_id)
@@ -342,7 +351,7 @@ def adapt(
         for room in inferred
     })
     rooms = {room: ingested[room].frames for room in sorted(labelled)}
-    summary: dict[str, Any] = {"run_id": None, "flow_run_id": str(flow_run.id), "selected_epoch": None, "h_mlc": None, "registered_version": None, "champion_version": tracking.champion_version(uri, model_name)}
+    summary: dict[str, Any] = {"run_id": None, "experiment_id": experiment, "flow_run_id": str(flow_run.id), "selected_epoch": None, "h_mlc": None, "registered_version": None, "champion_version": tracking.champion_version(uri, model_name)}
     if len(rooms) == 0:
         logger.error("no room could be used; nothing to fine-tune")
         return finish(summary, progress, ingested, tables, uri, work)
@@ -426,7 +435,7 @@ def finish(summary: dict, progress: Progress, ingested: dict[str, IngestedRoom],
     create_markdown_artifact(
         key="adapt-summary",
         markdown=(
-            f"# Adaptation\n\nMLflow run {tracking.run_link(uri, summary['run_id'])}, selected epoch {summary['selected_epoch']}, "
+            f"# Adaptation\n\nMLflow run {tracking.run_link(uri, summary['experiment_id'], summary['run_id'])}, selected epoch {summary['selected_epoch']}, "
             f"H_MLC {summary['h_mlc']}, registered version {summary['registered_version']}, champion {summary['champion_version']}.\n\n"
             f"| stage | computed | cached | failed |\n|---|---:|---:|---:|\n{stage_lines}\n"
         ),

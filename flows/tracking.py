@@ -38,13 +38,12 @@ def is_unreachable(error: BaseException | None) -> bool:
     return status >= 500 or "API request to" in str(error)
 
 
-def run_link(uri: str, run_id: str | None) -> str:
-    """Where to see a run: its page on a tracking server, or the ``mlflow ui`` command for a local store."""
+def run_link(uri: str, experiment: str, run_id: str | None) -> str:
+    """Where to see a run: its page on a tracking server, or the ``mlflow ui`` command for a local store (no server call)."""
     if run_id is None:
         return "(none)"
     if uri.startswith("http"):
-        run = client(uri).get_run(run_id)
-        return f"[{run_id}]({uri.rstrip('/')}/#/experiments/{run.info.experiment_id}/runs/{run_id})"
+        return f"[{run_id}]({uri.rstrip('/')}/#/experiments/{experiment}/runs/{run_id})"
     return f"`{run_id}` (`mlflow ui --backend-store-uri {uri}`)"
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sys
@@ -222,10 +223,11 @@ def adapt(
         typer.echo(f"error: --task-runner must be thread or dask, got {task_runner!r}", err=True)
         raise typer.Exit(code=2)
     try:
-        summary = run_adapt(
-            task_runner, dask_address, data_dir=str(data_dir), checkpoint=checkpoint, split=split, epochs=epochs,
-            learning_rates=lr or None, batch_size=batch_size, workdir=str(workdir),
-        )
+        with contextlib.redirect_stdout(sys.stderr):  # stdout carries the result alone; MLflow prints run links
+            summary = run_adapt(
+                task_runner, dask_address, data_dir=str(data_dir), checkpoint=checkpoint, split=split, epochs=epochs,
+                learning_rates=lr or None, batch_size=batch_size, workdir=str(workdir),
+            )
     except (DataDirError, CheckpointError, FileNotFoundError) as error:
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(code=2) from error
