@@ -35,6 +35,7 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from prefect.tasks import exponential_backoff
 
 from flows import tracking
+from mlc.atomic import write_bytes_atomic
 from mlc.evaluation import evaluate_rooms
 from mlc.inference import best_device, predict_boundaries, room_predictions
 from mlc.models.checkpoints import file_sha256, load_horizonnet, resolve_checkpoint
@@ -74,6 +75,22 @@ def digest(*parts: object) -> str:
 
 class RoomRejected(InvalidInput):
     """A room with fewer than two valid frames."""
+
+
+class UnusableWorkdir(Exception):
+    """The work directory cannot be created or written (read-only, full, or not a folder)."""
+
+
+def writable_workdir(workdir: str) -> Path:
+    """The work directory, created if needed and proven writable, before any stage relies on it."""
+    work = Path(workdir).expanduser().resolve()
+    try:
+        work.mkdir(parents=True, exist_ok=True)
+        write_bytes_atomic(work / ".write-probe", b"ok")
+        (work / ".write-probe").unlink()
+    except OSError as error:
+        raise UnusableWorkdir(f"work directory {work} is not usable: {error.strerror or error}") from error
+    return work
 
 
 @dataclass(frozen=True)
@@ -244,18 +261,21 @@ def register(
     for run_id, by_epoch in ground_truth_by_epoch(tables, rooms).items():
         tracking.log_ground_truth(uri, run_id, by_epoch)
     best = winner.selected
-    current = tracking.champion_version(uri, model_name)
-    champion_h = None
-    if current is not None:
-        version = tracking.client(uri).get_model_version(model_name, current)
-        if version.tags.get("rooms_key") == rooms_key:
-            champion_h = float(version.tags["h_mlc"])
-        else:  # scored on other rooms: score the champion on these
-            path = tracking.download_model(uri, f"models:/{model_name}/{current}", Path(workdir) / "models" / model_name / current)
-            loaded = {name: reload_room(data_dir, split, name, frames) for name, frames in rooms.items()}
-            champion_h = dataset_h_mlc(loaded, room_predictions(load_horizonnet(path).to(best_device()), loaded))
     tags = {"data_dir": data_dir, "split": split, "rooms": ",".join(sorted(rooms)), "rooms_key": rooms_key, "parent_checkpoint": parent, "parent_sha256": parent_sha, "epoch": str(best["epoch"]), "lr": f"{winner.lr:g}"}
-    result = tracking.register_winner(uri, winner.run_id, Path(best["checkpoint"]), tags, best["h_mlc"], champion_h, model_name)
+    # Reading the champion, comparing and moving the alias is one step (compare-and-set): two
+    # runs registering at once would otherwise both compare against the same old champion.
+    with tracking.registry_lock(Path(workdir)):
+        current = tracking.champion_version(uri, model_name)
+        champion_h = None
+        if current is not None:
+            version = tracking.client(uri).get_model_version(model_name, current)
+            if version.tags.get("rooms_key") == rooms_key:
+                champion_h = float(version.tags["h_mlc"])
+            else:  # scored on other rooms: score the champion on these
+                path = tracking.download_model(uri, f"models:/{model_name}/{current}", Path(workdir) / "models" / model_name / current)
+                loaded = {name: reload_room(data_dir, split, name, frames) for name, frames in rooms.items()}
+                champion_h = dataset_h_mlc(loaded, room_predictions(load_horizonnet(path).to(best_device()), loaded))
+        result = tracking.register_winner(uri, winner.run_id, Path(best["checkpoint"]), tags, best["h_mlc"], champion_h, model_name)
     return asdict(result)
 
 
@@ -325,7 +345,7 @@ def adapt(
     """
     learning_rates = learning_rates or [SelfTrainingConfig.lr]
     logger = get_run_logger()
-    work = Path(workdir).resolve()
+    work = writable_workdir(workdir)
     tables = str(work / "tables")
     data = str(Path(data_dir).resolve())
     uri = tracking.tracking_uri(work)

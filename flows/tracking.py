@@ -6,10 +6,13 @@ or Dask worker log to the run whose id they are given.
 
 from __future__ import annotations
 
+import fcntl
 import os
 import tempfile
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 from mlflow import MlflowClient
 from mlflow.artifacts import download_artifacts
@@ -51,15 +54,34 @@ def client(uri: str) -> MlflowClient:
     return MlflowClient(tracking_uri=uri, registry_uri=uri)
 
 
+@contextmanager
+def registry_lock(workdir: Path) -> Iterator[None]:
+    """Exclusive access to the registry for the processes that share ``workdir``.
+
+    It serialises creating the embedded store (concurrent creators of one SQLite store race) and
+    the champion's compare-and-set. Runs on other machines against one tracking server do not
+    share it (MLflow has no atomic alias update); give them one work directory on a shared disk.
+    """
+    path = Path(workdir) / ".registry.lock"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
 def experiment_id(uri: str, workdir: Path) -> str:
     """The ``adapt`` experiment, created on first use with its artifacts in the work directory
     (for the embedded store; a server keeps its own artifact root)."""
-    mlflow = client(uri)
-    found = mlflow.get_experiment_by_name(EXPERIMENT)
-    if found is not None:
-        return found.experiment_id
-    location = (Path(workdir) / "mlartifacts").resolve().as_uri() if uri.startswith("sqlite:") else None
-    return mlflow.create_experiment(EXPERIMENT, artifact_location=location)
+    with registry_lock(workdir):
+        mlflow = client(uri)
+        found = mlflow.get_experiment_by_name(EXPERIMENT)
+        if found is not None:
+            return found.experiment_id
+        location = (Path(workdir) / "mlartifacts").resolve().as_uri() if uri.startswith("sqlite:") else None
+        return mlflow.create_experiment(EXPERIMENT, artifact_location=location)
 
 
 def open_run(uri: str, experiment: str, key: str, name: str, tags: dict[str, str]) -> str:

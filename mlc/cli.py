@@ -215,7 +215,7 @@ def adapt(
 ) -> None:
     """Run the Prefect flow `adapt`: pseudo-label, fine-tune, select by H_MLC and register the winner in MLflow."""
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")  # no telemetry from an offline machine
-    from flows.adapt import run_adapt
+    from flows.adapt import UnusableWorkdir, run_adapt, writable_workdir
     from mlc.models.checkpoints import CheckpointError
     from mlc.scenes import DataDirError
 
@@ -223,12 +223,13 @@ def adapt(
         typer.echo(f"error: --task-runner must be thread or dask, got {task_runner!r}", err=True)
         raise typer.Exit(code=2)
     try:
+        writable_workdir(str(workdir))  # before a Prefect server starts, so the error is one line
         with contextlib.redirect_stdout(sys.stderr):  # stdout carries the result alone; MLflow prints run links
             summary = run_adapt(
                 task_runner, dask_address, data_dir=str(data_dir), checkpoint=checkpoint, split=split, epochs=epochs,
                 learning_rates=lr or None, batch_size=batch_size, workdir=str(workdir),
             )
-    except (DataDirError, CheckpointError, FileNotFoundError) as error:
+    except (DataDirError, CheckpointError, FileNotFoundError, UnusableWorkdir) as error:
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(code=2) from error
     emit(summary, as_json)

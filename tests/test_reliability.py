@@ -170,3 +170,34 @@ def test_the_tracking_server_going_away_before_registration_loses_no_training(tm
     finally:
         if server.poll() is None:
             os.killpg(server.pid, signal.SIGKILL)
+
+
+@pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="the shipped checkpoint is missing")
+def test_two_runs_at_once_on_one_registry_leave_the_lowest_h_mlc_champion(tmp_path):
+    from mlflow import MlflowClient
+
+    data, work = tmp_path / "data", tmp_path / "work"
+    generate_dataset(data, SynthConfig(rooms=2, seed=23, **TINY))
+    runs = [subprocess.Popen(adapt_command(data, work, epochs) + ["--lr", lr], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for epochs, lr in ((1, "1e-4"), (2, "5e-5"))]
+    results = [run.communicate(timeout=600) for run in runs]
+    for run, (out, err) in zip(runs, results):
+        assert run.returncode == 0, err[-3000:]
+    summaries = [json.loads(out) for out, _ in results]
+    client = MlflowClient(tracking_uri=summaries[0]["tracking_uri"], registry_uri=summaries[0]["tracking_uri"])
+    versions = client.search_model_versions("name = 'room-layout'")
+    assert {str(v.version) for v in versions} == {s["registered_version"] for s in summaries}
+    best = min(versions, key=lambda v: float(v.tags["h_mlc"]))
+    # Same rooms, so the champion must be the lower H_MLC, whichever run registered last (ties keep the first).
+    champion = client.get_model_version_by_alias("room-layout", "champion")
+    assert float(champion.tags["h_mlc"]) == float(best.tags["h_mlc"])
+
+
+def test_an_unusable_work_directory_is_a_clear_error(tmp_path):
+    data = tmp_path / "data"
+    generate_dataset(data, SynthConfig(rooms=2, seed=24, **TINY))
+    not_a_folder = tmp_path / "work"
+    not_a_folder.write_text("a file where the work directory should be")
+    run = subprocess.run(adapt_command(data, not_a_folder, 1), capture_output=True, text=True, timeout=300)
+    assert run.returncode == 2 and run.stdout == ""
+    assert f"error: work directory {not_a_folder} is not usable" in run.stderr
+    assert "Traceback" not in run.stderr
