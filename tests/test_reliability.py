@@ -201,3 +201,71 @@ def test_an_unusable_work_directory_is_a_clear_error(tmp_path):
     assert run.returncode == 2 and run.stdout == ""
     assert f"error: work directory {not_a_folder} is not usable" in run.stderr
     assert "Traceback" not in run.stderr
+
+
+def hostile_dataset(root: Path, outside: Path) -> dict[str, str]:
+    """Two good rooms and one room holding a frame of every kind of damage; returns {frame: expected reason}."""
+    import cv2
+    import numpy as np
+
+    from mlc.scenes import write_scene_list
+    from test_scenes import HEIGHT, WIDTH, image_path, make_dataset, png_header_only, set_geometry
+
+    kinds = ["truncated", "empty", "text", "huge", "grey", "rgba", "nan_t", "huge_t", "q0", "q2", "h0", "hneg", "label_shape", "label_nan", "json_list", "symlink"]
+    make_dataset(root, {"good1": 3, "good2": 3, "hostile": 2 + len(kinds), "single": 1})
+    frames = {kind: f"scene_0_hostile_{2 + i}" for i, kind in enumerate(kinds)}
+    pose = '"translation": [0, 0, 0], "quaternion": [0, 0, 0, 1]'
+    image = {k: image_path(root, f) for k, f in frames.items()}
+    image["truncated"].write_bytes(image["truncated"].read_bytes()[:40])
+    image["empty"].write_bytes(b"")
+    image["text"].write_text("I am not a picture")
+    image["huge"].write_bytes(png_header_only(30000, 15000))
+    image["grey"].write_bytes(cv2.imencode(".png", np.zeros((HEIGHT, WIDTH), np.uint8))[1].tobytes())
+    image["rgba"].write_bytes(cv2.imencode(".png", np.zeros((HEIGHT, WIDTH, 4), np.uint8))[1].tobytes())
+    set_geometry(root, frames["nan_t"], '{"translation": [0, NaN, 0], "quaternion": [0, 0, 0, 1], "cam_h": 1.5}')
+    set_geometry(root, frames["huge_t"], '{"translation": [0, 1e9, 0], "quaternion": [0, 0, 0, 1], "cam_h": 1.5}')
+    set_geometry(root, frames["q0"], '{"translation": [0, 0, 0], "quaternion": [0, 0, 0, 0], "cam_h": 1.5}')
+    set_geometry(root, frames["q2"], '{"translation": [0, 0, 0], "quaternion": [0, 0, 0, 2], "cam_h": 1.5}')
+    set_geometry(root, frames["h0"], "{" + pose + ', "cam_h": 0}')
+    set_geometry(root, frames["hneg"], "{" + pose + ', "cam_h": -1.2}')
+    np.savez(root / "labels" / "gt" / f"{frames['label_shape']}.npz", phi_coords=np.zeros((3, WIDTH), np.float32))
+    np.savez(root / "labels" / "gt" / f"{frames['label_nan']}.npz", phi_coords=np.full((2, WIDTH), np.nan, np.float32))
+    set_geometry(root, frames["json_list"], "[0, 0, 0]")
+    outside.write_bytes(image["symlink"].read_bytes())
+    image["symlink"].unlink()
+    image["symlink"].symlink_to(outside)
+    scenes = json.loads((root / "scene_list__training.json").read_text())
+    scenes["hostile"] += ["ghost_frame", "../escape", "scene_0_good1_0"]  # missing, escaping, duplicate
+    write_scene_list(root, "training", scenes)
+    expected = {
+        frames["truncated"]: "truncated PNG", frames["empty"]: "empty file", frames["text"]: "not a PNG or JPEG", frames["huge"]: "exceeds the limit",
+        frames["grey"]: "got 1", frames["rgba"]: "got 4", frames["nan_t"]: "non-finite", frames["huge_t"]: "beyond", frames["q0"]: "unit norm",
+        frames["q2"]: "unit norm", frames["h0"]: "cam_h must be a positive number", frames["hneg"]: "cam_h must be a positive number",
+        frames["label_shape"]: "shape (2, 64)", frames["label_nan"]: "finite", frames["json_list"]: "must be a JSON object",
+        frames["symlink"]: "links outside the data directory", "ghost_frame": "missing image", "../escape": "path separator",
+        "scene_0_good1_0": "duplicate frame",
+    }
+    return expected
+
+
+@pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="the shipped checkpoint is missing")
+def test_hostile_input_through_validate_and_adapt(tmp_path):
+    data = tmp_path / "data"
+    expected = hostile_dataset(data, tmp_path / "secret.png")
+    assert len(expected) >= 15
+    validated = subprocess.run([str(Path(sys.executable).parent / "mlc"), "validate", str(data), "--json"], capture_output=True, text=True, timeout=120)
+    assert validated.returncode == 0, validated.stderr
+    report = json.loads(validated.stdout)
+    reasons = {r["frame"]: r["reason"] for r in report["rejected"]}
+    for frame, reason in expected.items():
+        assert reason in reasons.get(frame, ""), (frame, reasons.get(frame))
+    assert "at least 2" in reasons["single"] and set(report["rooms"]) == {"good1", "good2", "hostile"}
+
+    adapted = subprocess.run(adapt_command(data, tmp_path / "work", 1), capture_output=True, text=True, timeout=600)
+    assert adapted.returncode == 0, adapted.stderr[-3000:]
+    summary = json.loads(adapted.stdout)
+    listed = {r["frame"]: r["reason"] for r in summary["rejected"]}
+    for frame, reason in expected.items():
+        assert reason in listed.get(frame, ""), (frame, listed.get(frame))
+    assert [r["room"] for r in summary["failed_rooms"]] == ["single"]
+    assert summary["stages"]["infer"]["computed"] == 3 and summary["registered_version"] == "1"
