@@ -27,6 +27,7 @@ import pandas as pd
 from prefect import flow, get_run_logger, task
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.cache_policies import TASK_SOURCE, CachePolicy
+from prefect.concurrency.sync import concurrency
 from prefect.context import TaskRunContext
 from prefect.futures import PrefectFuture, wait
 from prefect.runtime import flow_run
@@ -46,6 +47,7 @@ from mlc.training.self_training import EpochScore, RoomPseudoLabels, SelfTrainin
 
 STAGES = ("ingest", "infer", "pseudo_labels", "fine_tune", "score", "register")
 ROOM_STAGES = ("ingest", "infer", "pseudo_labels", "score")
+FINE_TUNE_LIMIT = "mlc-fine-tune"  # a Prefect global concurrency limit
 
 
 def _content_key(context: TaskRunContext, inputs: dict[str, Any]) -> str:
@@ -214,7 +216,9 @@ def fine_tune(
 
     try:
         model = load_horizonnet(Path(checkpoint)).to(best_device())
-        record = self_train(model, loaded, pseudo, Path(out_dir), config, metadata={"parent": checkpoint}, on_epoch=log_epoch)
+        # One fine-tune at a time per Prefect server when the limit exists (infra/stack.sh creates it); none otherwise.
+        with concurrency(FINE_TUNE_LIMIT, occupy=1, strict=False):
+            record = self_train(model, loaded, pseudo, Path(out_dir), config, metadata={"parent": checkpoint}, on_epoch=log_epoch)
         for entry in record.epochs:  # epochs an interrupted run completed but could not log
             log_epoch(entry)
     except BaseException:

@@ -9,7 +9,8 @@
 #
 # Settings (environment): PREFECT_PORT (4200), MLFLOW_PORT (5000), MLC_STACK_DIR (.mlc/stack),
 # MLC_WORK_POOL (mlc-process), MLC_WORKDIR (work directory of deployed runs, $MLC_STACK_DIR/work),
-# MLC_NIGHTLY_DATA_DIR (what the nightly deployment adapts on, .mlc/demo/data).
+# MLC_NIGHTLY_DATA_DIR (what the nightly deployment adapts on, .mlc/demo/data), MLC_FINE_TUNE_LIMIT
+# (fine-tunes at once, 1).
 set -euo pipefail
 
 MLC_REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -54,6 +55,8 @@ start() {
   launch prefect-server "$BIN/prefect" server start --host 127.0.0.1 --port "$PREFECT_PORT"
   wait_for prefect-server "$PREFECT_API_URL/health"
   "$BIN/prefect" work-pool inspect "$MLC_WORK_POOL" >/dev/null 2>&1 || "$BIN/prefect" work-pool create "$MLC_WORK_POOL" --type process >/dev/null
+  # Fine-tunes queue one at a time on this machine (flows/adapt.py FINE_TUNE_LIMIT); raise it for more GPUs.
+  "$BIN/prefect" gcl inspect mlc-fine-tune >/dev/null 2>&1 || "$BIN/prefect" gcl create mlc-fine-tune --limit "${MLC_FINE_TUNE_LIMIT:-1}" >/dev/null
   launch prefect-worker "$BIN/prefect" worker start --pool "$MLC_WORK_POOL" --name "mlc-worker-$(hostname)"
   wait_for mlflow "$MLFLOW_TRACKING_URI/health"
   echo "Prefect UI: http://127.0.0.1:$PREFECT_PORT    MLflow UI: $MLFLOW_TRACKING_URI"
