@@ -47,7 +47,8 @@ from mlc.training.self_training import EpochScore, RoomPseudoLabels, SelfTrainin
 
 STAGES = ("ingest", "infer", "pseudo_labels", "fine_tune", "score", "register")
 ROOM_STAGES = ("ingest", "infer", "pseudo_labels", "score")
-FINE_TUNE_LIMIT = "mlc-fine-tune"  # a Prefect global concurrency limit
+FINE_TUNE_LIMIT = "mlc-fine-tune"  # Prefect global concurrency limits
+REGISTRY_LIMIT = "mlc-registry"
 
 
 def _content_key(context: TaskRunContext, inputs: dict[str, Any]) -> str:
@@ -267,8 +268,10 @@ def register(
     best = winner.selected
     tags = {"data_dir": data_dir, "split": split, "rooms": ",".join(sorted(rooms)), "rooms_key": rooms_key, "parent_checkpoint": parent, "parent_sha256": parent_sha, "epoch": str(best["epoch"]), "lr": f"{winner.lr:g}"}
     # Reading the champion, comparing and moving the alias is one step (compare-and-set): two
-    # runs registering at once would otherwise both compare against the same old champion.
-    with tracking.registry_lock(Path(workdir)):
+    # runs registering at once would otherwise both compare against the same old champion. The
+    # file lock covers processes sharing the work directory, the Prefect limit (when it exists)
+    # runs sharing a Prefect server.
+    with concurrency(REGISTRY_LIMIT, occupy=1, strict=False), tracking.registry_lock(Path(workdir)):
         current = tracking.champion_version(uri, model_name)
         champion_h = None
         if current is not None:

@@ -57,6 +57,8 @@ start() {
   "$BIN/prefect" work-pool inspect "$MLC_WORK_POOL" >/dev/null 2>&1 || "$BIN/prefect" work-pool create "$MLC_WORK_POOL" --type process >/dev/null
   # Fine-tunes queue one at a time on this machine (flows/adapt.py FINE_TUNE_LIMIT); raise it for more GPUs.
   "$BIN/prefect" gcl inspect mlc-fine-tune >/dev/null 2>&1 || "$BIN/prefect" gcl create mlc-fine-tune --limit "${MLC_FINE_TUNE_LIMIT:-1}" >/dev/null
+  # Registrations one at a time, so that the champion's compare-and-set is atomic across workers.
+  "$BIN/prefect" gcl inspect mlc-registry >/dev/null 2>&1 || "$BIN/prefect" gcl create mlc-registry --limit 1 >/dev/null
   launch prefect-worker "$BIN/prefect" worker start --pool "$MLC_WORK_POOL" --name "mlc-worker-$(hostname)"
   wait_for mlflow "$MLFLOW_TRACKING_URI/health"
   echo "Prefect UI: http://127.0.0.1:$PREFECT_PORT    MLflow UI: $MLFLOW_TRACKING_URI"

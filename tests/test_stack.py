@@ -38,8 +38,9 @@ def test_deployment_runs_on_the_local_stack(tmp_path):
         started = subprocess.run(stack + ["start"], env=env, capture_output=True, text=True, timeout=300)
         assert started.returncode == 0, started.stdout + started.stderr
         stack_env = dict(line.removeprefix("export ").split("=", 1) for line in subprocess.run(stack + ["env"], env=env, capture_output=True, text=True, check=True).stdout.splitlines())
-        limit = subprocess.run([str(BIN / "prefect"), "gcl", "inspect", "mlc-fine-tune"], env={**env, **stack_env}, capture_output=True, text=True, timeout=60)
-        assert limit.returncode == 0 and "limit" in limit.stdout, limit.stdout + limit.stderr
+        for name in ("mlc-fine-tune", "mlc-registry"):
+            limit = subprocess.run([str(BIN / "prefect"), "gcl", "inspect", name], env={**env, **stack_env}, capture_output=True, text=True, timeout=60)
+            assert limit.returncode == 0 and "limit" in limit.stdout, limit.stdout + limit.stderr
         deployed = subprocess.run(stack + ["deploy"], env=env, capture_output=True, text=True, timeout=300, cwd=REPO)
         assert deployed.returncode == 0, deployed.stdout[-3000:] + deployed.stderr[-3000:]
         run_env = {**env, **stack_env, "PREFECT_SERVER_ANALYTICS_ENABLED": "false"}
