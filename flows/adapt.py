@@ -16,6 +16,7 @@ fine-tuning checkpoints and the embedded MLflow store.
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 from dataclasses import asdict, dataclass, field
@@ -60,10 +61,15 @@ def _content_key(context: TaskRunContext, inputs: dict[str, Any]) -> str:
 CONTENT = CachePolicy.from_cache_key_fn(_content_key) + TASK_SOURCE
 
 
+# A full disk, a file-size limit, a read-only or forbidden place: retrying cannot help.
+LASTING_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EACCES, errno.EPERM}
+
+
 def is_transient(task, task_run, state: State) -> bool:
-    """Retry I/O errors and a tracking server that does not answer; a validation failure would fail again, so it is not retried."""
+    """Retry I/O errors and a tracking server that does not answer; a validation failure or a
+    full disk would fail again, so they are not retried."""
     error = state.result(raise_on_failure=False)
-    if isinstance(error, InvalidInput):
+    if isinstance(error, InvalidInput) or (isinstance(error, OSError) and error.errno in LASTING_ERRNOS):
         return False
     return isinstance(error, (OSError, TimeoutError)) or tracking.is_unreachable(error)
 

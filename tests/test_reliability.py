@@ -157,7 +157,7 @@ def test_the_tracking_server_going_away_before_registration_loses_no_training(tm
         assert failed["registered_version"] is None
         [failure] = failed["failed_tasks"]
         assert failure["stage"] == "register" and "API request" in failure["reason"]
-        assert err.count("Retry") >= 1 or "AwaitingRetry" in err, "the register task was not retried"
+        assert "Retry 1/3" in err, "the register task was not retried"
         checkpoints = {p: p.stat().st_mtime_ns for p in work.glob("runs/*/epoch_*.pth")}
         assert len(checkpoints) == 3  # epochs 0..2 stay on disk
 
@@ -269,3 +269,34 @@ def test_hostile_input_through_validate_and_adapt(tmp_path):
         assert reason in listed.get(frame, ""), (frame, listed.get(frame))
     assert [r["room"] for r in summary["failed_rooms"]] == ["single"]
     assert summary["stages"]["infer"]["computed"] == 3 and summary["registered_version"] == "1"
+
+
+def file_size_limit(limit: int):
+    """For a child process: files cannot grow past ``limit`` bytes (writes fail with EFBIG), as on a full disk."""
+    import resource
+
+    def apply() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    return apply
+
+
+@pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="the shipped checkpoint is missing")
+def test_no_room_to_write_checkpoints_is_a_clear_failure_that_loses_nothing(tmp_path):
+    data, work = tmp_path / "data", tmp_path / "work"
+    generate_dataset(data, SynthConfig(rooms=2, seed=25, **TINY))
+    env = {**os.environ, "PREFECT_HOME": str(tmp_path / "prefect")}  # a fresh, small Prefect database under the limit
+    full = subprocess.run(adapt_command(data, work, 1), capture_output=True, text=True, timeout=600, env=env, preexec_fn=file_size_limit(4 << 20))
+    assert full.returncode == 1, full.stderr[-3000:]
+    summary = json.loads(full.stdout)
+    [failure] = summary["failed_tasks"]
+    assert failure["stage"] == "fine_tune" and "File too large" in failure["reason"]
+    assert summary["stages"]["fine_tune"] == {"computed": 0, "cached": 0, "failed": 1} and summary["registered_version"] is None
+    assert "Retry 1/3" not in full.stderr  # a lasting error is not retried
+    assert not [p for p in work.rglob("*.pth")] and not [p for p in work.rglob("*.tmp")]  # nothing half-written is left
+
+    again = subprocess.run(adapt_command(data, work, 1), capture_output=True, text=True, timeout=600, env=env)
+    assert again.returncode == 0, again.stderr[-3000:]
+    resumed = json.loads(again.stdout)
+    assert resumed["stages"]["infer"] == {"computed": 0, "cached": 2, "failed": 0} and resumed["registered_version"] == "1"
