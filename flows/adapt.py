@@ -43,7 +43,7 @@ from mlc.inference import best_device, predict_boundaries, room_predictions
 from mlc.models.checkpoints import file_sha256, load_horizonnet, resolve_checkpoint
 from mlc.pseudo_labels import multiview_pseudo_labels
 from mlc.scenes.mvl import InvalidInput, Room, first_listing, load_room, read_scene_list, room_fingerprint
-from mlc.tables import SCORE_METRICS, boundaries_table, frames_table, pseudo_labels_table, read_partition, scores_table, vector_column, write_partition
+from mlc.tables import SCORE_METRICS, boundaries_table, boundary_columns, frames_table, pseudo_labels_table, read_partition, scores_table, write_partition
 from mlc.training.self_training import EpochScore, RoomPseudoLabels, SelfTrainingConfig, dataset_h_mlc, self_train
 
 STAGES = ("ingest", "infer", "pseudo_labels", "fine_tune", "score", "register")
@@ -153,8 +153,7 @@ def infer_room(data_dir: str, split: str, room: str, frames: tuple[str, ...], ch
 
 
 def read_boundaries(tables: str, room: str) -> np.ndarray:
-    rows = read_partition(Path(tables), "boundaries", room)
-    return np.stack([vector_column(rows, "phi_ceiling"), vector_column(rows, "phi_floor")], axis=1)
+    return boundary_columns(read_partition(Path(tables), "boundaries", room), "phi")
 
 
 @task(task_run_name="pseudo-labels-{room}", cache_policy=CONTENT, **RETRIES)
@@ -170,9 +169,7 @@ def read_pseudo_labels(tables: str, room: Room) -> RoomPseudoLabels:
     rows = read_partition(Path(tables), "pseudo_labels", room.name)
     if rows.column("frame").to_pylist() != [f.name for f in room.frames]:
         raise InvalidInput(f"pseudo-labels of room {room.name} do not match its frames")
-    phi = np.stack([vector_column(rows, "phi_ceiling"), vector_column(rows, "phi_floor")], axis=1)
-    std = np.stack([vector_column(rows, "std_ceiling"), vector_column(rows, "std_floor")], axis=1)
-    return RoomPseudoLabels(room=room, phi=phi, std=std)
+    return RoomPseudoLabels(room=room, phi=boundary_columns(rows, "phi"), std=boundary_columns(rows, "std"))
 
 
 @dataclass(frozen=True)

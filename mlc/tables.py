@@ -42,6 +42,11 @@ def vector_column(table: pa.Table, name: str) -> np.ndarray:
     return column.flatten().to_numpy(zero_copy_only=True).reshape(len(column), column.type.list_size)
 
 
+def boundary_columns(table: pa.Table, prefix: str) -> np.ndarray:
+    """``<prefix>_ceiling`` and ``<prefix>_floor`` back as one (N, 2, W) array: ceiling row 0, floor row 1 (DESIGN 3)."""
+    return np.stack([vector_column(table, f"{prefix}_ceiling"), vector_column(table, f"{prefix}_floor")], axis=1)
+
+
 def frames_table(room: str, frames: list[Frame], rejected: list[Rejection], image_sha256: dict[str, str]) -> pa.Table:
     """The ``frames`` rows of one room: valid frames with their camera, rejected ones with the reason."""
     names = [f.name for f in frames] + [r.frame for r in rejected]
