@@ -18,6 +18,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -41,32 +42,35 @@ def add_room(data: Path) -> None:
     generate_dataset(data, SynthConfig(domain="target", rooms=1, views=VIEWS, height=HEIGHT, split="training", seed=99))
 
 
-def in_process(root: Path, rooms: int, epochs: int) -> dict[str, dict]:
-    """The three runs in this process; seconds and per-stage counts of each."""
-    from flows.adapt import run_adapt
-
+def three_runs(root: Path, rooms: int, adapt: Callable[[Path, Path], dict]) -> dict[str, dict]:
+    """Cold, cached and added-room runs of ``adapt(data, work)`` from an empty work directory: seconds and stage counts."""
     data, work = make_data(root, rooms), root / "work"
     results = {}
     for name in RUNS:
         if name == "added room":
             add_room(data)
         start = time.perf_counter()
-        summary = run_adapt(data_dir=str(data), workdir=str(work), epochs=epochs)
+        summary = adapt(data, work)
         results[name] = {"seconds": time.perf_counter() - start, "stages": summary["stages"]}
     return results
 
 
+def in_process(root: Path, rooms: int, epochs: int) -> dict[str, dict]:
+    """The three runs in this process, against the Prefect server that is running."""
+    from flows.adapt import run_adapt
+
+    return three_runs(root, rooms, lambda data, work: run_adapt(data_dir=str(data), workdir=str(work), epochs=epochs))
+
+
 def through_cli(root: Path, rooms: int, epochs: int) -> dict[str, float]:
-    """The three runs as `mlc adapt` processes (each with its own temporary Prefect server)."""
-    data, work = make_data(root, rooms), root / "work"
-    seconds = {}
-    for name in RUNS:
-        if name == "added room":
-            add_room(data)
-        start = time.perf_counter()
-        subprocess.run([str(Path(sys.executable).parent / "mlc"), "adapt", str(data), "--epochs", str(epochs), "--workdir", str(work), "--json"], check=True, capture_output=True)
-        seconds[name] = time.perf_counter() - start
-    return seconds
+    """The three runs as `mlc adapt` processes (each with its own temporary Prefect server): seconds."""
+    command = [str(Path(sys.executable).parent / "mlc"), "adapt", "--epochs", str(epochs), "--json"]
+
+    def adapt(data: Path, work: Path) -> dict:
+        done = subprocess.run([*command, str(data), "--workdir", str(work)], check=True, capture_output=True, text=True)
+        return json.loads(done.stdout)
+
+    return {name: run["seconds"] for name, run in three_runs(root, rooms, adapt).items()}
 
 
 def main() -> None:
