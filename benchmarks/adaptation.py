@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from common import peak_memory_added, write_section  # noqa: E402
+from common import peak_memory_added, spearman, write_section  # noqa: E402
 
 from mlc.entropy import h_mlc_scale_free  # noqa: E402
 from mlc.evaluation import evaluate_rooms  # noqa: E402
@@ -121,11 +121,6 @@ def run_method(name: str, data: dict, out: Path, config: SelfTrainingConfig, mt_
         pseudo = pseudo_label_rooms(model, subset, config.aggregate)
         return self_train(model, rooms, pseudo, out, config)
     raise ValueError(name)
-
-
-def spearman(a: list[float], b: list[float]) -> float:
-    ranks_a, ranks_b = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
-    return float(np.corrcoef(ranks_a, ranks_b)[0, 1]) if len(a) > 2 else float("nan")
 
 
 def peak_memory_probe(method: str, scale: Scale) -> float:

@@ -13,6 +13,8 @@ from datetime import date
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
+
 BENCHMARKS_MD = Path(__file__).resolve().parent.parent / "BENCHMARKS.md"
 
 
@@ -86,3 +88,9 @@ def write_section(name: str, body: str) -> None:
     temporary = BENCHMARKS_MD.with_suffix(".md.tmp")
     temporary.write_text(text)
     os.replace(temporary, BENCHMARKS_MD)
+
+
+def spearman(a: list[float], b: list[float]) -> float:
+    """Spearman rank correlation (no ties expected); NaN for fewer than three pairs."""
+    ranks_a, ranks_b = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
+    return float(np.corrcoef(ranks_a, ranks_b)[0, 1]) if len(a) > 2 else float("nan")

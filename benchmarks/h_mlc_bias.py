@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from common import write_section  # noqa: E402
+from common import spearman, write_section  # noqa: E402
 
 from mlc.entropy import h_mlc, h_mlc_scale_free  # noqa: E402
 from mlc.geometry import FLOOR  # noqa: E402
@@ -30,10 +30,6 @@ from mlc.synth.generate import SynthConfig, generate_dataset  # noqa: E402
 
 METHODS = ("Supervised upper bound", "360-MLC (Setting 2)")
 DENSE_VIEWS = 24
-
-
-def spearman(a: list[float], b: list[float]) -> float:
-    return float(np.corrcoef(np.argsort(np.argsort(a)), np.argsort(np.argsort(b)))[0, 1])
 
 
 def distance_ratio(rooms, predictions) -> float:
