@@ -71,7 +71,9 @@ def test_a_run_killed_during_fine_tuning_resumes_after_its_last_epoch(tmp_path):
     client = MlflowClient(tracking_uri=resumed["tracking_uri"])
     runs = client.search_runs([client.get_experiment_by_name("adapt").experiment_id])
     assert [r.info.status for r in runs] == ["FINISHED"] and runs[0].info.run_id == resumed["run_id"]
-    assert [m.step for m in client.get_metric_history(resumed["run_id"], "h_mlc")] == list(range(epochs + 1))
+    # Every epoch logged exactly once; an epoch finished just before the kill is logged by the resumed run, so
+    # the history is in logging order, not epoch order.
+    assert sorted(m.step for m in client.get_metric_history(resumed["run_id"], "h_mlc")) == list(range(epochs + 1))
 
 
 WRITER = textwrap.dedent(
