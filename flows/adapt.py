@@ -42,12 +42,14 @@ from mlc.evaluation import evaluate_rooms
 from mlc.inference import best_device, predict_boundaries, room_predictions
 from mlc.models.checkpoints import file_sha256, load_horizonnet, resolve_checkpoint
 from mlc.pseudo_labels import multiview_pseudo_labels
-from mlc.scenes.mvl import InvalidInput, Room, first_listing, load_room, read_scene_list, room_fingerprint
-from mlc.tables import SCORE_METRICS, boundaries_table, boundary_columns, frames_table, pseudo_labels_table, read_partition, scores_table, write_partition
+from mlc.scale import recover_scale
+from mlc.scenes.mvl import POSE_KINDS, InvalidInput, Room, first_listing, load_room, read_scene_list, read_scene_metadata, room_fingerprint
+from mlc.tables import SCORE_METRICS, boundaries_table, boundary_columns, frames_table, frames_with_scale, pseudo_labels_table, read_partition, scores_table, write_partition
 from mlc.training.self_training import EpochScore, RoomPseudoLabels, SelfTrainingConfig, dataset_h_mlc, self_train
 
 STAGES = ("ingest", "infer", "pseudo_labels", "fine_tune", "score", "register")
-ROOM_STAGES = ("ingest", "infer", "pseudo_labels", "score")
+SCALE_STAGE = "scale"  # between infer and pseudo_labels, reported only when some room's poses are up to scale
+ROOM_STAGES = ("ingest", "infer", SCALE_STAGE, "pseudo_labels", "score")
 FINE_TUNE_LIMIT = "mlc-fine-tune"  # Prefect global concurrency limits
 REGISTRY_LIMIT = "mlc-registry"
 
@@ -86,6 +88,10 @@ class RoomRejected(InvalidInput):
     """A room with fewer than two valid frames."""
 
 
+class RoomUnscalable(InvalidInput):
+    """A room with up-to-scale poses whose scale could not be recovered."""
+
+
 class UnusableWorkdir(Exception):
     """The work directory cannot be created or written (read-only, full, or not a folder)."""
 
@@ -112,23 +118,27 @@ class IngestedRoom:
     images_key: str
     poses_key: str
     has_gt: bool
+    up_to_scale: bool = False  # declared so, or its frames give no cam_h
 
 
-def reload_room(data_dir: str, split: str, room: str, frames: tuple[str, ...]) -> Room:
-    """The validated room again from its frame names (headers only: ingest decoded the images)."""
+def reload_room(data_dir: str, split: str, room: str, frames: tuple[str, ...], scale: float = 1.0) -> Room:
+    """The validated room again from its frame names (headers only: ingest decoded the images),
+    its translations multiplied by the room's recovered ``scale``."""
     loaded, rejected = load_room(Path(data_dir), split, room, list(frames), {name: room for name in frames}, decode_images=False)
     if loaded is None or rejected:
         raise InvalidInput(f"room {room} changed on disk since ingest: {[asdict(r) for r in rejected]}")
-    return loaded
+    return loaded if scale == 1.0 else loaded.rescaled(scale)
 
 
 @task(task_run_name="ingest-{room}", cache_policy=CONTENT, **RETRIES)
-def ingest_room(data_dir: str, split: str, room: str, names: list, owner: dict[str, str], tables: str, content_key: str) -> IngestedRoom:
+def ingest_room(data_dir: str, split: str, room: str, names: list, owner: dict[str, str], declared_up_to_scale: bool, tables: str, content_key: str) -> IngestedRoom:
     """Validate one room and write its ``frames`` rows (rejected frames with their reasons)."""
     loaded, rejected = load_room(Path(data_dir), split, room, names, owner)
     frames = list(loaded.frames) if loaded else []
+    up_to_scale = declared_up_to_scale or (loaded is not None and not loaded.cam_h_given)
     image_sha = {f.name: file_sha256(f.image_path) for f in frames}
-    write_partition(Path(tables), "frames", room, frames_table(room, frames, [r for r in rejected if r.frame != room], image_sha))
+    rows = frames_table(room, frames, [r for r in rejected if r.frame != room], image_sha, scale=None if up_to_scale else 1.0)
+    write_partition(Path(tables), "frames", room, rows)
     for rejection in rejected:
         get_run_logger().warning("rejected %s (%s): %s", rejection.frame, rejection.path, rejection.reason)
     if loaded is None:
@@ -140,6 +150,7 @@ def ingest_room(data_dir: str, split: str, room: str, names: list, owner: dict[s
         images_key=digest([(f.name, image_sha[f.name]) for f in frames]),
         poses_key=digest([(f.name, f.geometry.to_json()) for f in frames]),
         has_gt=any(f.label_path is not None for f in frames),
+        up_to_scale=up_to_scale,
     )
 
 
@@ -156,10 +167,22 @@ def read_boundaries(tables: str, room: str) -> np.ndarray:
     return boundary_columns(read_partition(Path(tables), "boundaries", room), "phi")
 
 
-@task(task_run_name="pseudo-labels-{room}", cache_policy=CONTENT, **RETRIES)
-def pseudo_label_room(data_dir: str, split: str, room: str, frames: tuple[str, ...], aggregate: str, tables: str, content_key: str) -> str:
-    """Multi-view pseudo-labels of one room from its boundaries; write its ``pseudo_labels`` rows."""
+@task(task_run_name="scale-{room}", cache_policy=CONTENT, **RETRIES)
+def scale_room(data_dir: str, split: str, room: str, frames: tuple[str, ...], tables: str, content_key: str) -> float:
+    """Recover an up-to-scale room's scale from its boundaries; record it in the room's ``frames`` rows."""
     loaded = reload_room(data_dir, split, room, frames)
+    estimate = recover_scale(read_boundaries(tables, room), loaded.poses, loaded.cam_h)
+    if estimate.scale is None:
+        raise RoomUnscalable(f"unscalable: {estimate.reason}")
+    write_partition(Path(tables), "frames", room, frames_with_scale(read_partition(Path(tables), "frames", room), estimate.scale))
+    get_run_logger().info("room %s: scale %.4g", room, estimate.scale)
+    return estimate.scale
+
+
+@task(task_run_name="pseudo-labels-{room}", cache_policy=CONTENT, **RETRIES)
+def pseudo_label_room(data_dir: str, split: str, room: str, frames: tuple[str, ...], scale: float, aggregate: str, tables: str, content_key: str) -> str:
+    """Multi-view pseudo-labels of one room from its boundaries; write its ``pseudo_labels`` rows."""
+    loaded = reload_room(data_dir, split, room, frames, scale)
     labels = multiview_pseudo_labels(read_boundaries(tables, room), loaded.poses, loaded.cam_h, aggregate)
     rows = pseudo_labels_table(room, list(frames), labels.phi, labels.std, labels.support, digest(aggregate))
     return str(write_partition(Path(tables), "pseudo_labels", room, rows))
@@ -189,7 +212,7 @@ class FineTune:
 
 @task(task_run_name="fine-tune-lr{lr}", cache_policy=CONTENT, **RETRIES)
 def fine_tune(
-    data_dir: str, split: str, rooms: dict[str, tuple[str, ...]], checkpoint: str, settings: dict, lr: float, tables: str, out_dir: str, uri: str, experiment: str, content_key: str
+    data_dir: str, split: str, rooms: dict[str, tuple[str, ...]], scales: dict[str, float], checkpoint: str, settings: dict, lr: float, tables: str, out_dir: str, uri: str, experiment: str, content_key: str
 ) -> FineTune:
     """360-MLC self-training of one configuration, logged as an MLflow run (epoch by epoch).
 
@@ -198,7 +221,7 @@ def fine_tune(
     """
     logger = get_run_logger()
     mlflow = tracking.client(uri)
-    loaded = {name: reload_room(data_dir, split, name, frames) for name, frames in rooms.items()}
+    loaded = {name: reload_room(data_dir, split, name, frames, scales[name]) for name, frames in rooms.items()}
     pseudo = {name: read_pseudo_labels(tables, room) for name, room in loaded.items()}
     config = SelfTrainingConfig(**{**settings, "lr": lr})
     run_id = tracking.open_run(uri, experiment, content_key, f"adapt-lr{lr:g}", {"data_dir": data_dir, "split": split})
@@ -263,7 +286,7 @@ def ground_truth_by_epoch(tables: str, rooms: dict[str, tuple[str, ...]]) -> dic
 
 @task(task_run_name="register", **RETRIES)
 def register(
-    data_dir: str, split: str, rooms: dict[str, tuple[str, ...]], winner: FineTune, parent: str, parent_sha: str, rooms_key: str, tables: str, uri: str, workdir: str, model_name: str
+    data_dir: str, split: str, rooms: dict[str, tuple[str, ...]], scales: dict[str, float], winner: FineTune, parent: str, parent_sha: str, rooms_key: str, tables: str, uri: str, workdir: str, model_name: str
 ) -> dict:
     """Log GT metrics where labels exist; register the lowest-H_MLC checkpoint; ``champion`` moves only for a lower H_MLC on the same rooms."""
     for run_id, by_epoch in ground_truth_by_epoch(tables, rooms).items():
@@ -283,7 +306,7 @@ def register(
                 champion_h = float(version.tags["h_mlc"])
             else:  # scored on other rooms: score the champion on these
                 path = tracking.download_model(uri, f"models:/{model_name}/{current}", Path(workdir) / "models" / model_name / current)
-                loaded = {name: reload_room(data_dir, split, name, frames) for name, frames in rooms.items()}
+                loaded = {name: reload_room(data_dir, split, name, frames, scales[name]) for name, frames in rooms.items()}
                 champion_h = dataset_h_mlc(loaded, room_predictions(load_horizonnet(path).to(best_device()), loaded))
         result = tracking.register_winner(uri, winner.run_id, Path(best["checkpoint"]), tags, best["h_mlc"], champion_h, model_name)
     return asdict(result)
@@ -346,13 +369,19 @@ def adapt(
     std_floor: float = 0.03,
     workdir: str = ".mlc",
     model_name: str = tracking.MODEL_NAME,
+    poses: str | None = None,
 ) -> dict:
     """Adapt a layout model to the rooms of ``data_dir`` without labels; register the lowest-H_MLC checkpoint.
 
     ``checkpoint``: a ``.pth`` path or ``models:/name@alias`` (default: the shipped checkpoint).
     ``learning_rates``: one fine-tune per rate, run in parallel (default: the official 5e-5);
-    the winner is the lowest H_MLC over all of their epochs. Returns the JSON summary of ``mlc adapt``.
+    the winner is the lowest H_MLC over all of their epochs. ``poses``: ``metric`` or
+    ``up-to-scale`` (default: what the scene list's metadata declares); the scale of an
+    up-to-scale room (and of one whose frames give no ``cam_h``) is recovered from the
+    boundaries before its pseudo-labels. Returns the JSON summary of ``mlc adapt``.
     """
+    if poses not in (None, *POSE_KINDS):
+        raise ValueError(f"poses must be one of {', '.join(POSE_KINDS)}, got {poses!r}")
     learning_rates = learning_rates or [SelfTrainingConfig.lr]
     logger = get_run_logger()
     work = writable_workdir(workdir)
@@ -362,34 +391,46 @@ def adapt(
     experiment = tracking.experiment_id(uri, work)  # created here, once, before any task writes
     parent = local_checkpoint(checkpoint, uri, work)
     parent_sha = file_sha256(parent)
-    tasks = {name: configured(t, work) for name, t in (("ingest", ingest_room), ("infer", infer_room), ("pseudo_labels", pseudo_label_room), ("fine_tune", fine_tune), ("score", score_room))}
+    stage_tasks = (("ingest", ingest_room), ("infer", infer_room), (SCALE_STAGE, scale_room), ("pseudo_labels", pseudo_label_room), ("fine_tune", fine_tune), ("score", score_room))
+    tasks = {name: configured(t, work) for name, t in stage_tasks}
     progress = Progress()
 
     scenes = read_scene_list(Path(data), split)
+    up_to_scale = (poses or read_scene_metadata(Path(data), split)["poses"]) == "up-to-scale"
     owner = first_listing(scenes)
-    logger.info("%d rooms in %s (split %s); checkpoint %s", len(scenes), data, split, parent)
+    logger.info("%d rooms in %s (split %s, %s poses); checkpoint %s", len(scenes), data, split, "up-to-scale" if up_to_scale else "metric", parent)
     ingested = progress.settle("ingest", {
-        room: tasks["ingest"].submit(data, split, room, names, owner, tables, content_key=digest("ingest", split, room, listed_elsewhere(names, owner, room), room_fingerprint(Path(data), names)))
+        room: tasks["ingest"].submit(data, split, room, names, owner, up_to_scale, tables, content_key=digest("ingest", split, room, up_to_scale, listed_elsewhere(names, owner, room), room_fingerprint(Path(data), names)))
         for room, names in scenes.items()
     })
     inferred = progress.settle("infer", {
         room: tasks["infer"].submit(data, split, room, r.frames, str(parent), parent_sha, tables, content_key=digest("infer", r.images_key, parent_sha))
         for room, r in ingested.items()
     })
+    to_scale = [room for room in inferred if ingested[room].up_to_scale]
+    if to_scale:
+        progress.stages[SCALE_STAGE] = StageCounts()
+    scales = {room: 1.0 for room in inferred if not ingested[room].up_to_scale} | progress.settle(SCALE_STAGE, {
+        room: tasks[SCALE_STAGE].submit(data, split, room, ingested[room].frames, tables, content_key=digest(SCALE_STAGE, ingested[room].images_key, ingested[room].poses_key, parent_sha))
+        for room in to_scale
+    })
     labelled = progress.settle("pseudo_labels", {
-        room: tasks["pseudo_labels"].submit(data, split, room, ingested[room].frames, aggregate, tables, content_key=digest("pseudo_labels", ingested[room].images_key, ingested[room].poses_key, parent_sha, aggregate))
-        for room in inferred
+        room: tasks["pseudo_labels"].submit(data, split, room, ingested[room].frames, scale, aggregate, tables, content_key=digest("pseudo_labels", ingested[room].images_key, ingested[room].poses_key, scale, parent_sha, aggregate))
+        for room, scale in scales.items()
     })
     rooms = {room: ingested[room].frames for room in sorted(labelled)}
+    scales = {room: scales[room] for room in rooms}
     summary: dict[str, Any] = {"run_id": None, "experiment_id": experiment, "flow_run_id": str(flow_run.id), "selected_epoch": None, "h_mlc": None, "registered_version": None, "champion_version": tracking.champion_version(uri, model_name)}
+    if to_scale:
+        summary["scales"] = {room: scales.get(room) for room in sorted(to_scale)}  # None: unscalable, set aside
     if len(rooms) == 0:
         logger.error("no room could be used; nothing to fine-tune")
         return finish(summary, progress, ingested, tables, uri, work)
 
     settings = {"epochs": epochs, "batch_size": batch_size, "aggregate": aggregate, "std_floor": std_floor}
-    data_key = digest([(room, ingested[room].images_key, ingested[room].poses_key) for room in rooms], parent_sha, aggregate)
+    data_key = digest([(room, ingested[room].images_key, ingested[room].poses_key, scales[room]) for room in rooms], parent_sha, aggregate)
     runs = progress.settle("fine_tune", {
-        f"lr={lr:g}": tasks["fine_tune"].submit(data, split, rooms, str(parent), settings, lr, tables, str(work / "runs" / digest(data_key, settings, lr)[:16]), uri, experiment, content_key=digest("fine_tune", data_key, settings, lr))
+        f"lr={lr:g}": tasks["fine_tune"].submit(data, split, rooms, scales, str(parent), settings, lr, tables, str(work / "runs" / digest(data_key, settings, lr)[:16]), uri, experiment, content_key=digest("fine_tune", data_key, settings, lr))
         for lr in learning_rates
     })
     if not runs:
@@ -403,7 +444,7 @@ def adapt(
     })
     winner = min(fine_tunes, key=lambda run: run.selected["h_mlc"])
     summary.update(run_id=winner.run_id, selected_epoch=winner.selected_epoch, h_mlc=winner.selected["h_mlc"], lr=winner.lr)
-    registered = progress.settle("register", {"register": register.submit(data, split, rooms, winner, str(parent), parent_sha, data_key, tables, uri, str(work), model_name)})
+    registered = progress.settle("register", {"register": register.submit(data, split, rooms, scales, winner, str(parent), parent_sha, data_key, tables, uri, str(work), model_name)})
     if "register" in registered:
         summary.update({k: registered["register"][k] for k in ("registered_version", "champion_version", "champion_moved")})
     return finish(summary, progress, ingested, tables, uri, work)

@@ -85,6 +85,7 @@ def synth(
     split: Annotated[str, typer.Option(help="Name of the scene list to write: scene_list__<split>.json.")] = "training",
     pose_noise: Annotated[float, typer.Option(min=0.0, help="Std (m) of noise added to the written horizontal positions.")] = 0.0,
     pose_scale: Annotated[float, typer.Option(min=1e-6, help="Factor applied to the written translations (up-to-scale poses).")] = 1.0,
+    pose_noise_fraction: Annotated[float, typer.Option(min=0.0, max=1.0, help="Share of the frames whose positions get --pose-noise.")] = 1.0,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Generate multi-view 360 rooms with exact poses and ground-truth layouts."""
@@ -95,7 +96,7 @@ def synth(
     if domain not in ("source", "target"):
         raise typer.BadParameter("domain must be 'source' or 'target'", param_hint="--domain")
     try:
-        config = SynthConfig(domain=domain, rooms=rooms, views=views, height=height, seed=seed, split=split, pose_noise_m=pose_noise, pose_scale=pose_scale)
+        config = SynthConfig(domain=domain, rooms=rooms, views=views, height=height, seed=seed, split=split, pose_noise_m=pose_noise, pose_scale=pose_scale, pose_noise_fraction=pose_noise_fraction)
     except ValueError as error:
         raise typer.BadParameter(str(error)) from error
     with tqdm(total=rooms * views, desc=f"synth {domain}", unit="frame", disable=as_json or not sys.stderr.isatty()) as bar:
@@ -201,6 +202,61 @@ def evaluate(
 
 
 @app.command()
+def show(
+    data_dir: Annotated[Path, typer.Argument(help="Data in the MVL layout.")],
+    room: Annotated[str, typer.Option(help="The room to draw (a key of scene_list__<split>.json).")],
+    out: Annotated[Path, typer.Option(help="Folder to write the PNG pictures into (created if missing).")],
+    checkpoint: Annotated[str | None, typer.Option(help="The adapted model ('after'): a .pth file or models:/name@alias (default: the shipped model, then before = after).")] = None,
+    split: Annotated[str, typer.Option()] = "training",
+    workdir: Annotated[Path, typer.Option(help="Work directory whose MLflow store resolves models:/ URIs (unless MLFLOW_TRACKING_URI is set).")] = Path(".mlc"),
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """Pictures of one room (PNG): density maps before/after, pseudo-label overlay, floor plans."""
+    from mlc.inference import predict_boundaries
+    from mlc.pictures import room_pictures
+
+    scenes = _load_split_or_exit(data_dir, split)
+    if room not in scenes.rooms:
+        typer.echo(f"error: no valid room {room!r} in split {split!r}; available rooms: {', '.join(scenes.rooms)}", err=True)
+        raise typer.Exit(code=2)
+    chosen = scenes.rooms[room]
+    before_path, before_model = _load_model_or_exit(None, workdir)
+    after_path, after_model = (before_path, before_model) if checkpoint is None else _load_model_or_exit(checkpoint, workdir)
+    typer.echo(f"drawing room {room} ({len(chosen.frames)} frames): before {before_path}, after {after_path}", err=True)
+    before = predict_boundaries(before_model, chosen.frames)
+    after = before if checkpoint is None else predict_boundaries(after_model, chosen.frames)
+    note = "no --checkpoint: before and after are the same model" if checkpoint is None else None
+    pictures = room_pictures(chosen, before, after, out, note=note)  # pseudo-labels of the "after" boundaries
+    emit({"room": room, "pictures": {kind: str(path) for kind, path in pictures.items()}}, as_json)
+
+
+@app.command()
+def scale(
+    data_dir: Annotated[Path, typer.Argument(help="Rooms in the MVL layout whose translations are up to scale.")],
+    checkpoint: Annotated[str | None, typer.Option(help="Model whose boundaries are made consistent: a .pth file or models:/name@alias.")] = None,
+    split: Annotated[str, typer.Option()] = "training",
+    workdir: Annotated[Path, typer.Option(help="Work directory whose MLflow store resolves models:/ URIs.")] = Path(".mlc"),
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """Recover each room's scale: the factor on the written translations that minimises H_MLC."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from mlc.inference import predict_boundaries
+    from mlc.scale import recover_scale
+
+    scenes = _load_split_or_exit(data_dir, split)
+    _, model = _load_model_or_exit(checkpoint, workdir)
+    rooms = {}
+    for name, room in tqdm(scenes.rooms.items(), desc="scale", unit="room", disable=as_json or not sys.stderr.isatty()):
+        estimate = recover_scale(np.stack(predict_boundaries(model, room.frames)), room.poses, room.cam_h)
+        rooms[name] = estimate.to_json()
+        if estimate.status != "ok":
+            typer.echo(f"{name}: unscalable: {estimate.reason}", err=True)
+    emit({"rooms": rooms}, as_json)
+
+
+@app.command()
 def adapt(
     data_dir: Annotated[Path, typer.Argument(help="Unlabelled rooms in the MVL layout (registered 360 images).")],
     checkpoint: Annotated[str | None, typer.Option(help="Model to adapt: a .pth file or models:/name@alias (default: the shipped model).")] = None,
@@ -211,6 +267,7 @@ def adapt(
     workdir: Annotated[Path, typer.Option(help="Where tables, caches, checkpoints and the embedded MLflow store live.")] = Path(".mlc"),
     task_runner: Annotated[str, typer.Option(help="thread (this machine) or dask.")] = "thread",
     dask_address: Annotated[str | None, typer.Option(help="Scheduler of an existing Dask cluster, e.g. tcp://HOST:8786 (with --task-runner dask).")] = None,
+    poses: Annotated[str | None, typer.Option(help="metric or up-to-scale (default: what the scene list declares); up-to-scale rooms get their scale recovered.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Run the Prefect flow `adapt`: pseudo-label, fine-tune, select by H_MLC and register the winner in MLflow."""
@@ -222,12 +279,15 @@ def adapt(
     if task_runner not in ("thread", "dask"):
         typer.echo(f"error: --task-runner must be thread or dask, got {task_runner!r}", err=True)
         raise typer.Exit(code=2)
+    if poses not in (None, "metric", "up-to-scale"):
+        typer.echo(f"error: --poses must be metric or up-to-scale, got {poses!r}", err=True)
+        raise typer.Exit(code=2)
     try:
         writable_workdir(str(workdir))  # before a Prefect server starts, so the error is one line
         with contextlib.redirect_stdout(sys.stderr):  # stdout carries the result alone; MLflow prints run links
             summary = run_adapt(
                 task_runner, dask_address, data_dir=str(data_dir), checkpoint=checkpoint, split=split, epochs=epochs,
-                learning_rates=lr or None, batch_size=batch_size, workdir=str(workdir),
+                learning_rates=lr or None, batch_size=batch_size, workdir=str(workdir), poses=poses,
             )
     except (DataDirError, CheckpointError, FileNotFoundError, UnusableWorkdir) as error:
         typer.echo(f"error: {error}", err=True)

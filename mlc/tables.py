@@ -47,8 +47,12 @@ def boundary_columns(table: pa.Table, prefix: str) -> np.ndarray:
     return np.stack([vector_column(table, f"{prefix}_ceiling"), vector_column(table, f"{prefix}_floor")], axis=1)
 
 
-def frames_table(room: str, frames: list[Frame], rejected: list[Rejection], image_sha256: dict[str, str]) -> pa.Table:
-    """The ``frames`` rows of one room: valid frames with their camera, rejected ones with the reason."""
+def frames_table(room: str, frames: list[Frame], rejected: list[Rejection], image_sha256: dict[str, str], scale: float | None = 1.0) -> pa.Table:
+    """The ``frames`` rows of one room: valid frames with their camera, rejected ones with the reason.
+
+    ``scale`` multiplies the written translations into ``cam_h`` units: 1.0 for metric poses,
+    None (null) for up-to-scale poses until it is recovered (:func:`frames_with_scale`).
+    """
     names = [f.name for f in frames] + [r.frame for r in rejected]
     count = len(names)
     translations = np.array([f.geometry.translation for f in frames] + [[np.nan] * 3] * len(rejected), dtype=np.float64).reshape(count, 3)
@@ -64,11 +68,19 @@ def frames_table(room: str, frames: list[Frame], rejected: list[Rejection], imag
             "translation": _vectors(translations, pa.float64()),
             "quaternion": _vectors(quaternions, pa.float64()),
             "cam_h": pa.array([f.cam_h for f in frames] + [None] * len(rejected), pa.float64()),
+            "scale": pa.array([scale] * len(frames) + [None] * len(rejected), pa.float64()),
             "has_gt": pa.array([f.label_path is not None for f in frames] + [False] * len(rejected), pa.bool_()),
             "status": pa.array(["valid"] * len(frames) + ["rejected"] * len(rejected), pa.string()),
             "reason": pa.array([None] * len(frames) + [r.reason for r in rejected], pa.string()),
         }
     )
+
+
+def frames_with_scale(rows: pa.Table, scale: float) -> pa.Table:
+    """The ``frames`` rows with the recovered ``scale`` on every valid frame."""
+    valid = np.array(rows.column("status").to_pylist()) == "valid"
+    values = pa.array([scale if ok else None for ok in valid], pa.float64())
+    return rows.set_column(rows.schema.get_field_index("scale"), "scale", values)
 
 
 def boundaries_table(room: str, frames: list[str], phi_coords: np.ndarray, model_sha256: str) -> pa.Table:

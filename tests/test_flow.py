@@ -123,6 +123,40 @@ def test_no_ground_truth_is_needed_and_the_tables_round_trip(harness, tmp_path):
     assert support.dtype == np.int16 and support.max() >= 2
 
 
+def test_up_to_scale_poses_get_their_scale_recovered_cached_and_recorded(harness, tmp_path):
+    from mlc.tables import read_partition
+
+    pose_scale = 3.7
+    data, work = tmp_path / "data", tmp_path / "work"
+    generate_dataset(data, SynthConfig(domain="source", rooms=2, views=6, height=128, seed=3, pose_scale=pose_scale))
+    # A third room whose cameras all stand at one place: its scale cannot be recovered.
+    generate_dataset(data, SynthConfig(domain="source", rooms=1, views=3, height=64, seed=9, pose_scale=pose_scale))
+    still = sorted((data / "geometry_info").glob("source-training-s9_*.json"))
+    first_position = json.loads(still[0].read_text())["translation"]
+    for path in still:
+        info = json.loads(path.read_text())
+        path.write_text(json.dumps({**info, "translation": first_position}))
+
+    summary = run(data, work)  # the scene list declares up-to-scale poses (the generator wrote it)
+    assert summary["stages"]["scale"] == {"computed": 2, "cached": 0, "failed": 1}
+    assert summary["failed_rooms"] == [{"room": "source-training-s9_0_room0", "reason": "scale: unscalable: the cameras stand at one place: the scale has no effect"}]
+    assert summary["registered_version"] == "1" and summary["stages"]["fine_tune"]["computed"] == 1
+    recovered = {room: s for room, s in summary["scales"].items() if s is not None}
+    assert len(recovered) == 2 and summary["scales"]["source-training-s9_0_room0"] is None
+    for room, scale in recovered.items():
+        assert 1 / scale == pytest.approx(pose_scale, rel=0.05)
+        rows = read_partition(work / "tables", "frames", room).to_pydict()
+        assert rows["scale"] == [scale] * 6  # recorded for every frame
+    # The unscalable room's frames keep a null scale.
+    assert set(read_partition(work / "tables", "frames", "source-training-s9_0_room0").to_pydict()["scale"]) == {None}
+
+    again = run(data, work)
+    assert again["stages"]["scale"]["cached"] == 2 and again["stages"]["fine_tune"]["cached"] == 1
+    # Declared metric, the same rooms are not scaled (and the fine-tune differs).
+    metric = run(data, work, poses="metric")
+    assert "scale" not in metric["stages"] and "scales" not in metric and metric["stages"]["fine_tune"]["computed"] == 1
+
+
 def test_mlc_adapt_prints_the_summary_and_loads_the_champion_back(tmp_path):
     data, work = tmp_path / "data", tmp_path / "work"
     generate_dataset(data, SynthConfig(rooms=2, seed=3, **TINY))

@@ -184,7 +184,8 @@ def test_missing_geometry(dataset):
     [
         ('{"translation": [0, 0', "malformed JSON"),
         ("[0, 0, 0]", "must be a JSON object"),
-        ('{"translation": [0, 0, 0], "quaternion": [0, 0, 0, 1]}', "missing key 'cam_h'"),
+        # Without cam_h a frame is up to scale; beside frames that give it, it cannot be used.
+        ('{"translation": [0, 0, 0], "quaternion": [0, 0, 0, 1]}', "no cam_h, while other frames of the room give it"),
         ('{"translation": [0, NaN, 0], "quaternion": [0, 0, 0, 1], "cam_h": 1.5}', "non-finite"),
         ('{"translation": [0, 1e9, 0], "quaternion": [0, 0, 0, 1], "cam_h": 1.5}', "beyond"),
         ('{"translation": [0, 0], "quaternion": [0, 0, 0, 1], "cam_h": 1.5}', "list of 3 numbers"),

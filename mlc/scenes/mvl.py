@@ -8,6 +8,12 @@
   scene_list__<split>.json             {"<room>": ["<frame>", ...], ...}
 ```
 
+Up-to-scale trajectories (monocular SLAM) are declared in the scene list under the reserved
+key ``"_metadata": {"poses": "up-to-scale"}`` (default ``"metric"``), or implied by frames
+without ``cam_h``: such a frame gets ``cam_h = 1.0`` (translations are then recovered in camera
+heights, see :mod:`mlc.scale`). A room mixing frames with and without ``cam_h`` rejects the
+ones without.
+
 Reading validates every frame. A frame or room that breaks a rule is *rejected*: reported with
 its path and a one-line reason and set aside, while the rest loads. Only a data directory that
 cannot be read at all (missing, or no readable scene list) raises :class:`DataDirError`.
@@ -25,7 +31,7 @@ import hashlib
 import json
 import math
 import re
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from io import BytesIO
 from pathlib import Path
 
@@ -40,6 +46,8 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 MAX_TRANSLATION = 1e5  # pose units: beyond this a translation is corrupt, not a building
 MAX_JSON_BYTES = 1 << 20
 MIN_FRAMES_PER_ROOM = 2
+METADATA_KEY = "_metadata"  # reserved key of a scene list: not a room
+POSE_KINDS = ("metric", "up-to-scale")
 
 
 class InvalidInput(ValueError):
@@ -58,6 +66,7 @@ class FrameGeometry:
     quaternion: np.ndarray
     cam_h: float
     ceiling_height: float | None = None
+    cam_h_given: bool = True  # False: absent from the file, 1.0 stands in (up-to-scale poses)
 
     @property
     def pose(self) -> np.ndarray:
@@ -65,7 +74,8 @@ class FrameGeometry:
         return pose_from_quaternion(self.quaternion, self.translation)
 
     def to_json(self) -> dict:
-        return {"translation": self.translation.tolist(), "quaternion": self.quaternion.tolist(), "cam_h": self.cam_h}
+        written = {"translation": self.translation.tolist(), "quaternion": self.quaternion.tolist()}
+        return {**written, "cam_h": self.cam_h} if self.cam_h_given else written
 
 
 @dataclass(frozen=True)
@@ -107,6 +117,16 @@ class Room:
         """(N,) camera heights."""
         return np.array([frame.cam_h for frame in self.frames])
 
+    @property
+    def cam_h_given(self) -> bool:
+        """Whether the files give the camera heights (else 1.0 stands in and the poses are up to scale)."""
+        return all(frame.geometry.cam_h_given for frame in self.frames)
+
+    def rescaled(self, scale: float) -> Room:
+        """The room with every frame's translation multiplied by ``scale`` (a recovered scale, :mod:`mlc.scale`)."""
+        frames = tuple(replace(f, geometry=replace(f.geometry, translation=f.geometry.translation * scale)) for f in self.frames)
+        return replace(self, frames=frames)
+
 
 @dataclass(frozen=True)
 class Rejection:
@@ -139,7 +159,25 @@ def scene_list_path(data_dir: Path, split: str) -> Path:
 
 
 def read_scene_list(data_dir: Path, split: str) -> dict:
-    """The raw scene list of a split; raises :class:`DataDirError` when it cannot be used at all."""
+    """The rooms of a split's scene list, raw (room -> listed names; no metadata); raises
+    :class:`DataDirError` when it cannot be used at all."""
+    scenes = _read_scene_file(data_dir, split)
+    return {room: names for room, names in scenes.items() if room != METADATA_KEY}
+
+
+def read_scene_metadata(data_dir: Path, split: str) -> dict:
+    """The scene list's ``"_metadata"`` object (``{"poses": "metric"}`` when absent)."""
+    metadata = _read_scene_file(data_dir, split).get(METADATA_KEY, {})
+    path = scene_list_path(data_dir, split)
+    if not isinstance(metadata, dict):
+        raise DataDirError(f"{path}: {METADATA_KEY!r} must be a JSON object")
+    poses = metadata.get("poses", "metric")
+    if poses not in POSE_KINDS:
+        raise DataDirError(f"{path}: {METADATA_KEY}.poses must be one of {', '.join(POSE_KINDS)}, got {json.dumps(poses)}")
+    return {**metadata, "poses": poses}
+
+
+def _read_scene_file(data_dir: Path, split: str) -> dict:
     data_dir = Path(data_dir)
     if not data_dir.is_dir():
         raise DataDirError(f"{data_dir}: not a directory")
@@ -177,12 +215,13 @@ def parse_geometry(info: object) -> FrameGeometry:
     if not isinstance(info, dict):
         raise InvalidInput(f"geometry must be a JSON object, got {type(info).__name__}")
     if "quaternion" in info or "cam_h" in info:
-        for key in ("translation", "quaternion", "cam_h"):
+        for key in ("translation", "quaternion"):
             if key not in info:
                 raise InvalidInput(f"missing key {key!r}")
         translation = _finite_vector(info["translation"], 3, "translation")
         quaternion = _finite_vector(info["quaternion"], 4, "quaternion")
-        cam_h = _positive(info["cam_h"], "cam_h")
+        cam_h_given = "cam_h" in info
+        cam_h = _positive(info["cam_h"], "cam_h") if cam_h_given else 1.0
         ceiling_height = None
     elif "camera_height" in info or "rotation" in info:
         for key in ("translation", "rotation", "camera_height"):
@@ -196,6 +235,7 @@ def parse_geometry(info: object) -> FrameGeometry:
         quaternion = rotation_to_quaternion(yaw_rotation(math.radians(yaw_deg)))
         cam_h = scale * camera_height
         ceiling_height = scale * _positive(info["ceiling_height"], "ceiling_height") if "ceiling_height" in info else None
+        cam_h_given = True
     else:
         raise InvalidInput("geometry has neither MVL keys (translation, quaternion, cam_h) nor ZInD-style keys (translation, rotation, camera_height)")
     if np.abs(translation).max() > MAX_TRANSLATION:
@@ -204,7 +244,7 @@ def parse_geometry(info: object) -> FrameGeometry:
         quaternion_to_rotation(quaternion)
     except ValueError as error:
         raise InvalidInput(str(error)) from error
-    return FrameGeometry(translation=translation, quaternion=quaternion, cam_h=cam_h, ceiling_height=ceiling_height)
+    return FrameGeometry(translation=translation, quaternion=quaternion, cam_h=cam_h, ceiling_height=ceiling_height, cam_h_given=cam_h_given)
 
 
 def read_geometry(path: Path) -> FrameGeometry:
@@ -329,6 +369,10 @@ def load_room(
             taken.add(name)
         except InvalidInput as error:
             rejected.append(Rejection(str(name), _rejected_path(data_dir, name), str(error)))
+    if not all(f.geometry.cam_h_given for f in frames) and any(f.geometry.cam_h_given for f in frames):
+        # Heights in two kinds of units cannot be lifted together: keep the frames that give them.
+        rejected += [Rejection(f.name, _rejected_path(data_dir, f.name), "no cam_h, while other frames of the room give it") for f in frames if not f.geometry.cam_h_given]
+        frames = [f for f in frames if f.geometry.cam_h_given]
     if len(frames) < MIN_FRAMES_PER_ROOM:
         reason = f"room has {len(frames)} valid frame(s); multi-view consistency needs at least {MIN_FRAMES_PER_ROOM}"
         return None, [*rejected, Rejection(room_name, list_path, reason)]
@@ -390,6 +434,7 @@ def write_frame(
         write_bytes_atomic(data_dir / "labels" / "gt" / f"{name}.npz", buffer.getvalue())
 
 
-def write_scene_list(data_dir: Path, split: str, rooms: dict[str, list[str]]) -> None:
-    """Write ``scene_list__<split>.json`` atomically."""
-    write_text_atomic(scene_list_path(data_dir, split), json.dumps(rooms, indent=1))
+def write_scene_list(data_dir: Path, split: str, rooms: dict[str, list[str]], metadata: dict | None = None) -> None:
+    """Write ``scene_list__<split>.json`` atomically, with its ``"_metadata"`` object when given."""
+    scenes = {METADATA_KEY: metadata, **rooms} if metadata else rooms
+    write_text_atomic(scene_list_path(data_dir, split), json.dumps(scenes, indent=1))

@@ -4,9 +4,10 @@ Each room is drawn from its own random stream (``seed``, room index), so a datas
 deterministic for a seed and room k is the same whatever the number of rooms. Cameras stand at
 random positions at least 0.5 m from walls and 0.4 m from furniture, with random yaw and a
 camera height of 1.2-1.8 m. Labels are the exact boundaries of the nearest wall per column.
-``pose_noise_m`` perturbs the *written* horizontal positions (the images and labels keep the
-true ones), and ``pose_scale`` multiplies the written translations, as monocular SLAM would
-leave them; ``cam_h`` stays metric.
+``pose_noise_m`` perturbs the *written* horizontal positions of a ``pose_noise_fraction`` of
+the frames (the images and labels keep the true ones), and ``pose_scale`` multiplies the
+written translations, as monocular SLAM would leave them; ``cam_h`` stays metric, and the
+scene list then declares its poses up to scale.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from typing import Callable
 import numpy as np
 
 from mlc.geometry import pose_matrix, rotation_to_quaternion, yaw_rotation
-from mlc.scenes.mvl import FrameGeometry, read_scene_list, scene_list_path, write_frame, write_scene_list
+from mlc.scenes.mvl import FrameGeometry, read_scene_list, read_scene_metadata, scene_list_path, write_frame, write_scene_list
 from mlc.synth.layout import footprint_boundaries, sample_camera_positions
 from mlc.synth.render import render_panorama
 from mlc.synth.rooms import Domain, random_room
@@ -38,14 +39,15 @@ class SynthConfig:
     split: str = "training"
     pose_noise_m: float = 0.0
     pose_scale: float = 1.0
+    pose_noise_fraction: float = 1.0
 
     def __post_init__(self) -> None:
         if self.rooms < 1 or self.views < 1:
             raise ValueError("rooms and views must be at least 1")
         if self.height < 8 or self.height % 2:
             raise ValueError(f"height must be an even number of at least 8 rows, got {self.height}")
-        if self.pose_noise_m < 0 or not self.pose_scale > 0:
-            raise ValueError("pose_noise_m must be >= 0 and pose_scale > 0")
+        if self.pose_noise_m < 0 or not self.pose_scale > 0 or not 0 <= self.pose_noise_fraction <= 1:
+            raise ValueError("pose_noise_m must be >= 0, pose_scale > 0 and pose_noise_fraction in [0, 1]")
 
 
 def room_name(config: SynthConfig, index: int) -> str:
@@ -77,7 +79,9 @@ def generate_dataset(out_dir: Path, config: SynthConfig, progress: Callable[[int
             image = render_panorama(spec, pose, cam_h, config.height, noise_seed=int(rng.integers(1 << 30)))
             label = footprint_boundaries(spec.footprint_xz, pose, cam_h, spec.room_height, 2 * config.height)
             written = pose[:3, 3].copy()
-            written[[0, 2]] += pose_rng.normal(0.0, config.pose_noise_m, 2)
+            noise = pose_rng.normal(0.0, config.pose_noise_m, 2)
+            if pose_rng.random() < config.pose_noise_fraction:
+                written[[0, 2]] += noise
             geometry = FrameGeometry(translation=written * config.pose_scale, quaternion=rotation_to_quaternion(rotation), cam_h=cam_h)
             frame = f"{name}_{i}"
             write_frame(out_dir, frame, image, geometry, label)
@@ -86,8 +90,14 @@ def generate_dataset(out_dir: Path, config: SynthConfig, progress: Callable[[int
                 progress(k * config.views + i + 1)
     existing = _existing_scene_list(out_dir, config.split)
     existing.update(scene_list)
-    write_scene_list(out_dir, config.split, existing)
+    metadata = {"poses": "up-to-scale"} if config.pose_scale != 1.0 else _existing_metadata(out_dir, config.split)
+    write_scene_list(out_dir, config.split, existing, metadata)
     return scene_list
+
+
+def _existing_metadata(out_dir: Path, split: str) -> dict | None:
+    """The split's current ``"_metadata"`` (None if there is no scene list), kept when a split is extended."""
+    return read_scene_metadata(out_dir, split) if scene_list_path(out_dir, split).exists() else None
 
 
 def _existing_scene_list(out_dir: Path, split: str) -> dict[str, list[str]]:

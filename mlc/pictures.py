@@ -1,0 +1,430 @@
+"""Pictures of a room as PNG files, after the figures of the 360-MLC paper (NeurIPS 2022).
+
+* :func:`density_map_png`: top-view density maps of a room's floor boundaries before and after
+  adaptation, side by side, each titled with its H_MLC (paper Fig. 2 and 7).
+* :func:`pseudo_label_overlay_png`: one frame's panorama with the other frames' boundaries
+  re-projected into it, the pseudo-label and its uncertainty band (paper Fig. 4).
+* :func:`h_mlc_curve_png`: H_MLC per epoch, the selected epoch marked, and the GT 2D IoU on a
+  second axis when known (paper Fig. 6).
+* :func:`floor_plans_png`: predicted and ground-truth floor plans in the top view.
+* :func:`room_pictures`: the whole set for one :class:`mlc.scenes.Room`.
+
+Conventions are those of DESIGN section 3: the top view plots world ``x`` to the right and
+world ``z`` up (the view from above, y being down); rows of a panorama of ``H`` rows are
+``v = (phi / pi + 0.5) * H - 0.5``. Every figure has a fixed size in pixels (the ``*_SIZE``
+constants, width x height) and is drawn on its own :class:`matplotlib.figure.Figure` with the
+Agg canvas, never through ``pyplot``, so pictures can be drawn from several threads. Each PNG
+is rendered in memory and written atomically: a reader never sees half a picture.
+
+This is a library module: it imports neither Prefect nor MLflow.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping, Sequence
+from io import BytesIO
+from pathlib import Path
+
+import matplotlib
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import ListedColormap, LogNorm
+from matplotlib.figure import Figure
+
+from mlc.atomic import write_bytes_atomic
+from mlc.entropy import DEFAULT_GRID_SIZE, GRID_PADDING_CELLS, floor_points_world, histogram_entropy, top_view_cells
+from mlc.geometry import CEILING, FLOOR, boundaries_to_world, column_longitudes, reproject
+from mlc.pseudo_labels import PseudoLabels, multiview_pseudo_labels
+
+DPI = 100
+# Pixel sizes (width, height) of the pictures.
+DENSITY_SIZE = (1000, 500)
+OVERLAY_SIZE = (1000, 560)
+FLOOR_PLAN_SIZE = (600, 600)
+H_MLC_CURVE_SIZE = (700, 400)
+
+Extent = tuple[float, float, float, float]  # (x_min, x_max, z_min, z_max), world units
+
+_PRED_COLOUR, _GT_COLOUR = "tab:orange", "tab:blue"
+
+
+def _figure(size: tuple[int, int], layout: str | None = None) -> Figure:
+    """A figure of ``size`` pixels (width, height) on the Agg canvas (no pyplot state)."""
+    figure = Figure(figsize=(size[0] / DPI, size[1] / DPI), dpi=DPI, layout=layout)
+    FigureCanvasAgg(figure)
+    return figure
+
+
+def _save(figure: Figure, path: Path) -> Path:
+    """Render ``figure`` to PNG bytes and write them atomically to ``path``; returns ``path``."""
+    buffer = BytesIO()
+    figure.savefig(buffer, format="png", dpi=DPI)  # no bbox_inches="tight": the size stays fixed
+    path = Path(path)
+    write_bytes_atomic(path, buffer.getvalue())
+    return path
+
+
+# --- density maps ---------------------------------------------------------------------------
+
+
+def top_view_extent(*point_sets: np.ndarray, grid_size: float = DEFAULT_GRID_SIZE) -> Extent:
+    """One top-view extent covering all ``point_sets`` (each ``(P, 3)`` world points).
+
+    Follows the H_MLC grid (DESIGN section 3): edges start ``GRID_PADDING_CELLS`` cells below
+    the minimum ``x`` and ``z`` of all the points and run that many cells past the maximum, so
+    a map of a single set with this extent has the cells (and the entropy) of its H_MLC.
+    """
+    points = np.concatenate([np.asarray(p, dtype=np.float64).reshape(-1, 3) for p in point_sets])
+    points = points[np.isfinite(points).all(axis=1)]
+    if len(points) == 0:
+        raise ValueError("no finite point to place in the top view")
+    cells = top_view_cells(points, grid_size)
+    n_x, n_z = cells.max(axis=0) + 1 + GRID_PADDING_CELLS
+    x0, z0 = points[:, [0, 2]].min(axis=0) - GRID_PADDING_CELLS * grid_size
+    return (float(x0), float(x0 + n_x * grid_size), float(z0), float(z0 + n_z * grid_size))
+
+
+def density_map(points_world: np.ndarray, grid_size: float, extent: Extent) -> np.ndarray:
+    """Top-view 2D histogram of world points ``(P, 3)``, normalised to sum to 1.
+
+    Cells are squares of ``grid_size`` whose edges start at ``(x_min, z_min)`` of ``extent``;
+    the result has shape ``(n_z, n_x)`` (row ``i`` is world ``z``, column ``j`` world ``x``,
+    ready for ``imshow(origin="lower")``). Points outside the extent or not finite are left
+    out; with no point inside, the map is all zeros.
+    """
+    if not grid_size > 0:
+        raise ValueError(f"grid_size must be positive, got {grid_size}")
+    x_min, x_max, z_min, z_max = extent
+    n_x = max(1, int(round((x_max - x_min) / grid_size)))
+    n_z = max(1, int(round((z_max - z_min) / grid_size)))
+    xz = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)[:, [0, 2]]
+    xz = xz[np.isfinite(xz).all(axis=1)]
+    ix = np.floor((xz[:, 0] - x_min) / grid_size).astype(np.int64)
+    iz = np.floor((xz[:, 1] - z_min) / grid_size).astype(np.int64)
+    inside = (ix >= 0) & (ix < n_x) & (iz >= 0) & (iz < n_z)
+    counts = np.bincount(iz[inside] * n_x + ix[inside], minlength=n_z * n_x).astype(np.float64)
+    total = counts.sum()
+    return (counts / total if total > 0 else counts).reshape(n_z, n_x)
+
+
+def points_h_mlc(points_world: np.ndarray, grid_size: float = DEFAULT_GRID_SIZE) -> float:
+    """H_MLC in bits of floor points already lifted and filtered by :func:`mlc.entropy.floor_points_world`.
+
+    The same number as :func:`mlc.entropy.h_mlc` on the boundaries the points come from.
+    """
+    _, counts = np.unique(top_view_cells(np.asarray(points_world, dtype=np.float64), grid_size), axis=0, return_counts=True)
+    return histogram_entropy(counts)
+
+
+def density_map_png(
+    before: np.ndarray,
+    after: np.ndarray,
+    path: Path,
+    grid_size: float = DEFAULT_GRID_SIZE,
+    labels: tuple[str, str] = ("before adaptation", "after adaptation"),
+    title: str | None = None,
+) -> Path:
+    """Top-view density maps of a room's floor boundaries, ``before`` and ``after`` side by side.
+
+    ``before``, ``after``: world floor points ``(P, 3)``, as :func:`mlc.entropy.floor_points_world`
+    gives them. Both panels share one extent (:func:`top_view_extent`) and one logarithmic
+    colour scale; each is titled with its H_MLC at ``grid_size``. Empty cells are white.
+    Writes a PNG of :data:`DENSITY_SIZE` pixels to ``path`` and returns ``path``.
+    """
+    extent = top_view_extent(before, after, grid_size=grid_size)
+    maps = [density_map(points, grid_size, extent) for points in (before, after)]
+    positive = np.concatenate([m[m > 0] for m in maps])
+    norm = LogNorm(vmin=float(positive.min()), vmax=float(positive.max())) if len(positive) else None
+    # The light end of magma_r is cut off so that a cell of one point still shows on white.
+    colours = ListedColormap(matplotlib.colormaps["magma_r"](np.linspace(0.25, 1.0, 256))).with_extremes(bad="white")
+
+    figure = _figure(DENSITY_SIZE, layout="constrained")
+    axes = figure.subplots(1, 2, sharex=True, sharey=True)
+    image = None
+    for ax, label, points, histogram in zip(axes, labels, (before, after), maps):
+        image = ax.imshow(np.ma.masked_equal(histogram, 0.0), origin="lower", extent=extent, cmap=colours, norm=norm, interpolation="antialiased")
+        ax.set_title(f"{label}\nH_MLC = {points_h_mlc(points, grid_size):.3f} bits", fontsize=10)
+        ax.set_xlabel("world x")
+        ax.set_aspect("equal")
+    axes[0].set_ylabel("world z")
+    if image is not None and norm is not None:
+        figure.colorbar(image, ax=list(axes), shrink=0.8, label="fraction of floor points per cell")
+    if title:
+        figure.suptitle(title, fontsize=10)
+    return _save(figure, path)
+
+
+# --- pseudo-label overlay -------------------------------------------------------------------
+
+
+def phi_to_rows(phi: np.ndarray, height: int) -> np.ndarray:
+    """Image rows (pixel centres, fractional) of latitudes ``phi``: ``v = (phi / pi + 0.5) * H - 0.5``."""
+    return (np.asarray(phi, dtype=np.float64) / np.pi + 0.5) * height - 0.5
+
+
+def columns_to_x(width_boundary: int, width_image: int) -> np.ndarray:
+    """Image x (pixel centres, fractional) of the ``width_boundary`` columns of a boundary."""
+    return (np.arange(width_boundary) + 0.5) * (width_image / width_boundary) - 0.5
+
+
+def pseudo_label_overlay_png(
+    image_rgb: np.ndarray,
+    frame_index: int,
+    phi_coords_all: np.ndarray,
+    poses: np.ndarray,
+    cam_h: np.ndarray,
+    pseudo: PseudoLabels,
+    path: Path,
+    title: str | None = None,
+) -> Path:
+    """One frame's panorama with every other frame's boundaries re-projected into it (paper Fig. 4).
+
+    ``image_rgb``: (H, W, 3) uint8 panorama of frame ``frame_index``; ``phi_coords_all``:
+    (N, 2, Wb) boundaries of the room's frames (``Wb`` may differ from ``W``); ``poses``:
+    (N, 4, 4) camera-to-world; ``cam_h``: (N,); ``pseudo``: the room's pseudo-labels,
+    (N, 2, Wb) each. Draws the other frames' boundaries as small points (one colour per
+    source frame), the frame's own estimate (dashed), its pseudo-label (the vote median) and
+    the band ``phi +- std`` where it has votes. Writes a PNG of :data:`OVERLAY_SIZE` pixels.
+    """
+    image = np.asarray(image_rgb)
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"image_rgb must have shape (H, W, 3), got {image.shape}")
+    phi_all = np.asarray(phi_coords_all, dtype=np.float64)
+    n_frames = phi_all.shape[0]
+    if not 0 <= frame_index < n_frames:
+        raise ValueError(f"frame_index {frame_index} is out of range for {n_frames} frames")
+    if pseudo.phi.shape != phi_all.shape:
+        raise ValueError(f"pseudo-labels have shape {pseudo.phi.shape}, boundaries {phi_all.shape}")
+    height, width = image.shape[:2]
+    poses = np.asarray(poses, dtype=np.float64)
+    world = boundaries_to_world(phi_all, poses, cam_h)  # (N, 2, Wb, 3)
+    x_own = columns_to_x(phi_all.shape[2], width)
+
+    figure = _figure(OVERLAY_SIZE)
+    ax = figure.add_axes((0.01, 0.08, 0.98, 0.84))
+    ax.imshow(image, interpolation="bilinear")
+    colours = matplotlib.colormaps["tab10"]
+    others = [j for j in range(n_frames) if j != frame_index]
+    for k, j in enumerate(others):
+        cols, phi = reproject(world[j].reshape(-1, 3), poses[frame_index], width)
+        keep = cols >= 0
+        ax.scatter(cols[keep], phi_to_rows(phi[keep], height), s=4, color=colours(k % 10), linewidths=0, alpha=0.9, zorder=3, label="re-projected from other frames" if k == 0 else None)
+    for boundary in (CEILING, FLOOR):
+        first = boundary == CEILING  # one legend entry per kind
+        ax.plot(x_own, phi_to_rows(phi_all[frame_index, boundary], height), color="magenta", lw=0.8, ls="--", label="own estimate" if first else None)
+        centre = pseudo.phi[frame_index, boundary].astype(np.float64)
+        spread = pseudo.std[frame_index, boundary].astype(np.float64)
+        voted = np.isfinite(spread)
+        ax.fill_between(
+            x_own, phi_to_rows(centre - np.where(voted, spread, 0.0), height), phi_to_rows(centre + np.where(voted, spread, 0.0), height),
+            where=voted, color="lime", alpha=0.35, linewidth=0, label="pseudo-label +- std" if first else None,
+        )
+        ax.plot(x_own, phi_to_rows(centre, height), color="lime", lw=1.0, label="pseudo-label (median)" if first else None)
+    ax.set_xlim(-0.5, width - 0.5)
+    ax.set_ylim(height - 0.5, -0.5)
+    ax.set_axis_off()
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=4, fontsize=8, frameon=False, markerscale=4)
+    figure.suptitle(title or f"frame {frame_index}: {len(others)} other frames re-projected, pseudo-label and uncertainty", fontsize=10)
+    return _save(figure, path)
+
+
+# --- H_MLC per epoch ------------------------------------------------------------------------
+
+
+def h_mlc_curve_png(
+    epochs: list[int],
+    h_mlc: list[float],
+    selected_epoch: int,
+    path: Path,
+    iou_2d: list[float] | None = None,
+    title: str | None = None,
+) -> Path:
+    """H_MLC per epoch with ``selected_epoch`` marked; GT 2D IoU on a second axis when given (paper Fig. 6).
+
+    ``epochs``, ``h_mlc`` (and ``iou_2d``) are aligned lists; ``iou_2d`` entries may be NaN.
+    Writes a PNG of :data:`H_MLC_CURVE_SIZE` pixels.
+    """
+    if len(epochs) != len(h_mlc) or not epochs:
+        raise ValueError(f"epochs and h_mlc must be non-empty and of one length, got {len(epochs)} and {len(h_mlc)}")
+    if iou_2d is not None and len(iou_2d) != len(epochs):
+        raise ValueError(f"iou_2d has {len(iou_2d)} values for {len(epochs)} epochs")
+    if selected_epoch not in epochs:
+        raise ValueError(f"selected epoch {selected_epoch} is not among the epochs {epochs}")
+    x = np.asarray(epochs)
+    order = np.argsort(x, kind="stable")
+    x = x[order]
+    y = np.asarray(h_mlc, dtype=np.float64)[order]
+
+    figure = _figure(H_MLC_CURVE_SIZE)
+    ax = figure.add_subplot()
+    ax.plot(x, y, "o-", color="tab:red", label="H_MLC")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("H_MLC (bits)", color="tab:red")
+    ax.tick_params(axis="y", colors="tab:red")
+    chosen = int(np.flatnonzero(x == selected_epoch)[0])
+    ax.axvline(selected_epoch, color="grey", ls=":", lw=1)
+    ax.plot([selected_epoch], [y[chosen]], marker="*", ms=14, color="gold", markeredgecolor="black", ls="none", label=f"selected: epoch {selected_epoch}")
+    handles, labels = ax.get_legend_handles_labels()
+    if iou_2d is not None:
+        twin = ax.twinx()
+        iou = np.asarray(iou_2d, dtype=np.float64)[order]
+        twin.plot(x, iou, "s--", color="tab:blue", label="GT 2D IoU")
+        twin.set_ylabel("2D IoU", color="tab:blue")
+        twin.tick_params(axis="y", colors="tab:blue")
+        more_handles, more_labels = twin.get_legend_handles_labels()
+        handles, labels = handles + more_handles, labels + more_labels
+    ax.legend(handles, labels, loc="best", fontsize=8)
+    ax.set_title(title or "H_MLC per epoch (lower is more consistent)", fontsize=10)
+    figure.tight_layout()
+    return _save(figure, path)
+
+
+# --- floor plans ----------------------------------------------------------------------------
+
+
+def floor_plans_png(
+    pred_phi: np.ndarray,
+    gt_phi: np.ndarray | None,
+    poses: np.ndarray,
+    cam_h: np.ndarray,
+    path: Path,
+    title: str | None = None,
+) -> Path:
+    """Predicted (and ground-truth) floor plans in the top view: world ``x`` right, ``z`` up.
+
+    ``pred_phi``, ``gt_phi``: (N, 2, W) boundaries; only the floor row is used. Each frame's
+    floor boundary is drawn as a closed polygon, predictions in orange and ground truth in
+    blue, and the cameras as black dots. The view is cropped to the inliers of
+    :func:`mlc.entropy.floor_points_world`, so a boundary near the horizon (lifted very far)
+    does not shrink the room to a dot. Writes a PNG of :data:`FLOOR_PLAN_SIZE` pixels.
+    """
+    poses = np.asarray(poses, dtype=np.float64)
+    sets = [("prediction", np.asarray(pred_phi), _PRED_COLOUR)]
+    if gt_phi is not None:
+        sets.insert(0, ("ground truth", np.asarray(gt_phi), _GT_COLOUR))
+    cameras = poses[:, :3, 3]
+    inliers = [cameras]
+    figure = _figure(FLOOR_PLAN_SIZE)
+    ax = figure.add_subplot()
+    for label, phi, colour in sets:
+        floor = boundaries_to_world(phi, poses, cam_h)[:, FLOOR]  # (N, W, 3)
+        for k, polygon in enumerate(floor):
+            closed = np.vstack([polygon, polygon[:1]])
+            ax.plot(closed[:, 0], closed[:, 2], color=colour, lw=1.0, alpha=0.8, label=label if k == 0 else None)
+        try:
+            inliers.append(floor_points_world(phi, poses, cam_h))
+        except ValueError:  # nothing could be lifted: the polygons are all NaN
+            pass
+    ax.scatter(cameras[:, 0], cameras[:, 2], s=18, color="black", zorder=3, label="cameras")
+    points = np.concatenate(inliers)
+    low, high = points[:, [0, 2]].min(axis=0), points[:, [0, 2]].max(axis=0)
+    centre, half = (low + high) / 2, max(float((high - low).max()) / 2 * 1.1, 0.5)
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
+    ax.set_aspect("equal")
+    ax.set_xlabel("world x")
+    ax.set_ylabel("world z")
+    ax.grid(True, lw=0.3, alpha=0.5)
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title(title or "floor plans, top view", fontsize=10)
+    figure.tight_layout()
+    return _save(figure, path)
+
+
+# --- a room's set ---------------------------------------------------------------------------
+
+
+def safe_name(name: str) -> str:
+    """``name`` with every character other than letters, digits, ``_``, ``-`` and ``.`` replaced by ``_``."""
+    cleaned = re.sub(r"[^A-Za-z0-9_.-]", "_", name).lstrip(".")
+    return cleaned or "room"
+
+
+def picture_paths(room_name: str, out_dir: Path) -> dict[str, Path]:
+    """The file of each kind of picture of a room: ``<room>_<kind>.png`` under ``out_dir``."""
+    stem = safe_name(room_name)
+    return {kind: Path(out_dir) / f"{stem}_{kind}.png" for kind in ("density", "overlay", "floor_plan", "h_mlc")}
+
+
+def _stack(boundaries: np.ndarray | Sequence[np.ndarray], width: int) -> np.ndarray:
+    """Boundaries (N, 2, W_i) as one float64 array at ``width`` columns (periodic resampling)."""
+    out = []
+    target = column_longitudes(width)
+    for phi in boundaries:
+        phi = np.asarray(phi, dtype=np.float64)
+        if phi.shape[-1] != width:
+            source = column_longitudes(phi.shape[-1])
+            phi = np.stack([np.interp(target, source, row, period=2 * np.pi) for row in phi])
+        out.append(phi)
+    return np.stack(out)
+
+
+def room_pictures(
+    room,
+    before_phi: np.ndarray | Sequence[np.ndarray],
+    after_phi: np.ndarray | Sequence[np.ndarray],
+    out_dir: Path,
+    pseudo: PseudoLabels | None = None,
+    epochs: Sequence[Mapping[str, float]] | None = None,
+    selected_epoch: int | None = None,
+    note: str | None = None,
+) -> dict[str, Path]:
+    """Write the pictures of one :class:`mlc.scenes.Room` into ``out_dir``; returns ``{kind: path}``.
+
+    ``before_phi``, ``after_phi``: the room's boundaries (N, 2, W) before and after adaptation
+    (a list of (2, W_i) per frame is resampled to the first frame's width). ``pseudo``: the
+    pseudo-labels to overlay (default: computed from ``after_phi``). ``epochs``: optional
+    per-epoch scores, each a mapping with ``"epoch"``, ``"h_mlc"`` and optionally ``"iou_2d"``
+    (rows of the ``scores`` table); ``selected_epoch`` defaults to the lowest H_MLC. ``note``
+    is added to the titles (e.g. that before and after are one model).
+
+    Kinds and files (see :func:`picture_paths`): ``density`` (``<room>_density.png``),
+    ``overlay`` (``<room>_overlay.png``, frame 0), ``floor_plan`` (``<room>_floor_plan.png``;
+    ground truth drawn when every frame has a label) and ``h_mlc`` (``<room>_h_mlc.png``, only
+    with ``epochs``).
+    """
+    from mlc.scenes.images import decode_rgb
+    from mlc.scenes.mvl import read_label
+
+    frames = room.frames
+    width = frames[0].width
+    before = _stack(before_phi, width)
+    after = _stack(after_phi, width)
+    if before.shape != after.shape or before.shape[0] != len(frames):
+        raise ValueError(f"{room.name}: before {before.shape} and after {after.shape} must be ({len(frames)}, 2, W)")
+    poses, cam_h = room.poses, room.cam_h
+    suffix = f" ({note})" if note else ""
+    paths = picture_paths(room.name, out_dir)
+    written: dict[str, Path] = {}
+
+    written["density"] = density_map_png(
+        floor_points_world(before, poses, cam_h), floor_points_world(after, poses, cam_h), paths["density"],
+        title=f"{room.name}: floor boundaries, top view{suffix}",
+    )
+
+    if pseudo is None:
+        pseudo = multiview_pseudo_labels(after, poses, cam_h)
+    image = decode_rgb(frames[0].image_path.read_bytes())
+    written["overlay"] = pseudo_label_overlay_png(
+        image, 0, after, poses, cam_h, pseudo, paths["overlay"],
+        title=f"{frames[0].name}: other frames re-projected, pseudo-label +- std{suffix}",
+    )
+
+    gt = None
+    if all(frame.label_path is not None for frame in frames):
+        gt = _stack([read_label(frame.label_path, frame.width) for frame in frames], width)
+    written["floor_plan"] = floor_plans_png(
+        after, gt, poses, cam_h, paths["floor_plan"],
+        title=f"{room.name}: predicted" + (" vs ground-truth" if gt is not None else "") + f" floor plans{suffix}",
+    )
+
+    if epochs:
+        rows = list(epochs)
+        numbers = [int(row["epoch"]) for row in rows]
+        scores = [float(row["h_mlc"]) for row in rows]
+        known = [row.get("iou_2d") for row in rows]
+        iou = [np.nan if value is None else float(value) for value in known] if any(value is not None for value in known) else None
+        chosen = selected_epoch if selected_epoch is not None else numbers[int(np.nanargmin(scores))]
+        written["h_mlc"] = h_mlc_curve_png(numbers, scores, chosen, paths["h_mlc"], iou_2d=iou, title=f"{room.name}: H_MLC per epoch{suffix}")
+    return written
