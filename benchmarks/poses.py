@@ -1,0 +1,178 @@
+"""Estimated poses: scale recovery and what up-to-scale and noisy poses cost 360-MLC (the paper's Table 7).
+
+Per seed, the same target-domain training rooms (the same images) are written three times:
+with exact poses, with translations multiplied by an unknown 3.7 (as monocular SLAM leaves
+them), and with position noise on half the frames. 360-MLC (Setting 2) adapts the shipped
+checkpoint on each; up-to-scale rooms first get their scale recovered from the shipped
+model's boundaries (:func:`mlc.scale.recover_scale`), unscalable rooms are set aside. Every
+run is scored on the same labelled target test rooms, its model being the lowest-H_MLC epoch.
+The error of the recovered scale is reported for the model's boundaries on target and source
+rooms and for exact (ground-truth) boundaries.
+
+    .venv/bin/python benchmarks/poses.py --quick            # a minute, no tables written
+    .venv/bin/python benchmarks/poses.py --write            # the full run
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from adaptation import fresh_model, score_run  # noqa: E402
+from common import write_section  # noqa: E402
+
+from mlc.inference import room_predictions  # noqa: E402
+from mlc.scale import recover_scale  # noqa: E402
+from mlc.scenes import load_split, read_label  # noqa: E402
+from mlc.synth.generate import SynthConfig, generate_dataset  # noqa: E402
+from mlc.training.self_training import SelfTrainingConfig, pseudo_label_rooms, self_train  # noqa: E402
+
+POSE_SCALE = 3.7
+NOISE_M = 0.25  # about 10% of the camera-to-wall distances of these rooms
+NOISE_FRACTION = 0.5
+CONDITIONS = ("exact poses", "up-to-scale poses, scale recovered", f"noisy poses ({NOISE_M} m on half the frames)")
+
+
+@dataclass(frozen=True)
+class Size:
+    train_rooms: int
+    test_rooms: int
+    views: int
+    height: int
+    epochs: int
+    seeds: tuple[int, ...]
+
+
+FULL = Size(train_rooms=10, test_rooms=10, views=6, height=256, epochs=8, seeds=(0, 1, 2))
+QUICK = Size(train_rooms=2, test_rooms=1, views=3, height=64, epochs=1, seeds=(0,))
+
+
+def make_data(root: Path, size: Size, seed: int) -> dict[str, Path]:
+    """The three writings of one seed's training rooms (same images), the test rooms, and source rooms for the scale table."""
+    paths = {condition: root / f"seed{seed}" / name for condition, name in zip(CONDITIONS, ("exact", "scaled", "noisy"))}
+    paths["test"], paths["source"] = root / f"seed{seed}" / "test", root / f"seed{seed}" / "source"
+    train = dict(domain="target", rooms=size.train_rooms, views=size.views, height=size.height, seed=1000 + seed)
+    configs = {
+        CONDITIONS[0]: SynthConfig(**train),
+        CONDITIONS[1]: SynthConfig(**train, pose_scale=POSE_SCALE),
+        CONDITIONS[2]: SynthConfig(**train, pose_noise_m=NOISE_M, pose_noise_fraction=NOISE_FRACTION),
+        "test": SynthConfig(domain="target", rooms=size.test_rooms, views=4, height=size.height, seed=3000 + seed),
+        "source": SynthConfig(domain="source", rooms=size.train_rooms, views=size.views, height=size.height, seed=2000 + seed, pose_scale=POSE_SCALE),
+    }
+    for key, config in configs.items():
+        if not (paths[key] / "scene_list__training.json").exists():
+            generate_dataset(paths[key], config)
+    return paths
+
+
+def scale_errors(rooms: dict, boundaries: dict[str, np.ndarray]) -> list[dict]:
+    """Per room: the recovered pose scale (1 / the factor on the translations) and its relative error, or unscalable."""
+    rows = []
+    for name, room in rooms.items():
+        estimate = recover_scale(boundaries[name], room.poses, room.cam_h)
+        recovered = None if estimate.scale is None else 1 / estimate.scale
+        rows.append({"room": name, "pose_scale": recovered, "error": None if recovered is None else abs(recovered / POSE_SCALE - 1), "reason": estimate.reason})
+    return rows
+
+
+def ground_truth(rooms: dict) -> dict[str, np.ndarray]:
+    return {name: np.stack([read_label(f.label_path, f.width) for f in room.frames]) for name, room in rooms.items()}
+
+
+def adapt(rooms: dict, out: Path, config: SelfTrainingConfig, test_rooms: dict) -> list[dict]:
+    model = fresh_model()
+    record = self_train(model, rooms, pseudo_label_rooms(model, rooms), out, config)
+    return score_run(record, rooms, test_rooms)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--work", type=Path, default=Path(".mlc/poses"))
+    parser.add_argument("--write", action="store_true")
+    args = parser.parse_args()
+    size = QUICK if args.quick else FULL
+    work = args.work / ("quick" if args.quick else "full")
+    start = time.perf_counter()
+    runs: dict[str, list[dict]] = {c: [] for c in CONDITIONS}
+    scales: dict[str, list[dict]] = {"target, shipped model": [], "target, exact boundaries": [], "source, shipped model": []}
+    set_aside: list[int] = []
+    for seed in size.seeds:
+        paths = make_data(work / "data", size, seed)
+        test_rooms = load_split(paths["test"]).rooms
+        config = SelfTrainingConfig(epochs=size.epochs, seed=seed)
+        scaled = load_split(paths[CONDITIONS[1]]).rooms
+        estimates = scale_errors(scaled, room_predictions(fresh_model(), scaled))
+        scales["target, shipped model"] += estimates
+        scales["target, exact boundaries"] += scale_errors(scaled, ground_truth(scaled))
+        source = load_split(paths["source"]).rooms
+        scales["source, shipped model"] += scale_errors(source, room_predictions(fresh_model(), source))
+        recovered = {e["room"]: scaled[e["room"]].rescaled(1 / e["pose_scale"]) for e in estimates if e["pose_scale"] is not None}
+        set_aside.append(len(scaled) - len(recovered))
+        for condition in CONDITIONS:
+            rooms = recovered if condition == CONDITIONS[1] else load_split(paths[condition]).rooms
+            if len(rooms) == 0:
+                print(f"seed {seed} {condition}: no room left", file=sys.stderr)
+                continue
+            runs[condition].append(adapt(rooms, work / "runs" / f"seed{seed}" / condition.split()[0], config, test_rooms))
+            print(f"[{time.perf_counter() - start:6.0f} s] seed {seed} {condition}: {len(rooms)} rooms", file=sys.stderr, flush=True)
+    report = {"runs": runs, "scales": scales, "set_aside": set_aside, "seconds": time.perf_counter() - start}
+    (work / "report.json").write_text(json.dumps(report, indent=1))
+    print(render(report, size))
+    if args.write and not args.quick:
+        write_section("poses", render(report, size))
+
+
+def render(report: dict, size: Size) -> str:
+    def cell(values: list[float], percent: bool = True) -> str:
+        if not values:
+            return "n/a"
+        factor = 100 if percent else 1
+        return f"{factor * np.mean(values):.1f} ± {factor * np.std(values):.1f}" if percent else f"{np.mean(values):.3f} ± {np.std(values):.3f}"
+
+    rows = []
+    for condition, per_seed in report["runs"].items():
+        selected = [min(rows_, key=lambda r: r["h_mlc_train"]) for rows_ in per_seed]
+        oracle = [max(rows_, key=lambda r: r["iou_2d"]) for rows_ in per_seed]
+        rows.append(
+            f"| 360-MLC, {condition} | {cell([r['iou_2d'] for r in selected])} | {cell([r['iou_3d'] for r in selected])} | {cell([r['rmse'] for r in selected], False)} "
+            f"| {cell([r['delta_1'] for r in selected])} | {cell([r['iou_2d'] for r in oracle])} |"
+        )
+    pre = [rows_[0] for rows_ in report["runs"][CONDITIONS[0]]]
+    rows.insert(0, f"| pre-trained (source only) | {cell([r['iou_2d'] for r in pre])} | {cell([r['iou_3d'] for r in pre])} | {cell([r['rmse'] for r in pre], False)} | {cell([r['delta_1'] for r in pre])} | |")
+    scale_rows = []
+    for kind, estimates in report["scales"].items():
+        errors = [e["error"] for e in estimates if e["error"] is not None]
+        scale_rows.append(
+            f"| {kind} | {len(estimates)} | {len(errors)} | {sum(e < 0.05 for e in errors)} | "
+            + (f"{100 * np.median(errors):.1f} | {100 * np.max(errors):.1f} |" if errors else "n/a | n/a |")
+        )
+    return "\n".join([
+        "## Estimated poses (scale recovery, noisy poses)",
+        "",
+        f"Target-domain rooms: {size.train_rooms} training rooms of {size.views} views and {size.test_rooms} labelled test rooms of 4 views per seed, "
+        f"{size.height}x{2 * size.height} images, {size.epochs} epochs of 360-MLC (Setting 2) from the shipped checkpoint, seeds {', '.join(map(str, size.seeds))} "
+        f"(mean ± std over seeds; the model of a run is its lowest-H_MLC epoch). The same images are written with exact poses, with translations x{POSE_SCALE} "
+        f"(up to scale; the scale is then recovered per room from the shipped model's boundaries, and unscalable rooms are set aside: {report['set_aside']} per seed), "
+        f"and with {NOISE_M} m position noise on {NOISE_FRACTION:.0%} of the frames. Run time {report['seconds'] / 60:.0f} min. "
+        "Command: `.venv/bin/python benchmarks/poses.py --write`.",
+        "",
+        "| training poses | 2D IoU (%) | 3D IoU (%) | RMSE (m) | delta_1 (%) | 2D IoU, oracle epoch (%) |\n|---|---:|---:|---:|---:|---:|",
+        *rows,
+        "",
+        f"Recovered scale (true pose scale {POSE_SCALE}; relative error of the recovered one, over the rooms found scalable):",
+        "",
+        "| boundaries | rooms | scalable | within 5% | median error (%) | max error (%) |\n|---|---:|---:|---:|---:|---:|",
+        *scale_rows,
+    ])
+
+
+if __name__ == "__main__":
+    main()
