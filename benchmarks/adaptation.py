@@ -85,7 +85,7 @@ def score_run(record, train_rooms, test_rooms) -> list[dict]:
         predictions = room_predictions(model, train_rooms)
         scale_free = float(np.mean([h_mlc_scale_free(predictions[n], room.poses, room.cam_h) for n, room in train_rooms.items()]))
         metrics = evaluate_rooms(model, test_rooms).summary()
-        rows.append({"epoch": entry.epoch, "h_mlc_train": entry.h_mlc, "h_mlc_scale_free_train": scale_free, **{k: metrics[k] for k in ("iou_2d", "iou_3d", "rmse", "delta_1", "h_mlc")}})
+        rows.append({"epoch": entry.epoch, "checkpoint": str(entry.checkpoint), "h_mlc_train": entry.h_mlc, "h_mlc_scale_free_train": scale_free, **{k: metrics[k] for k in ("iou_2d", "iou_3d", "rmse", "delta_1", "h_mlc")}})
     return rows
 
 

@@ -28,7 +28,8 @@ sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from adaptation import fresh_model, score_run  # noqa: E402
 from common import write_section  # noqa: E402
 
-from mlc.inference import room_predictions  # noqa: E402
+from mlc.inference import best_device, room_predictions  # noqa: E402
+from mlc.models.checkpoints import load_horizonnet  # noqa: E402
 from mlc.scale import recover_scale  # noqa: E402
 from mlc.scenes import load_split, read_label  # noqa: E402
 from mlc.synth.generate import SynthConfig, generate_dataset  # noqa: E402
@@ -38,6 +39,8 @@ POSE_SCALE = 3.7
 NOISE_M = 0.25  # about 10% of the camera-to-wall distances of these rooms
 NOISE_FRACTION = 0.5
 CONDITIONS = ("exact poses", "up-to-scale poses, scale recovered", f"noisy poses ({NOISE_M} m on half the frames)")
+# Where the shipped model is good enough to recover scales: its own (source) domain.
+SOURCE_CONDITIONS = ("source domain, exact poses", "source domain, up-to-scale poses, scale recovered")
 
 
 @dataclass(frozen=True)
@@ -57,7 +60,8 @@ QUICK = Size(train_rooms=2, test_rooms=1, views=3, height=64, epochs=1, seeds=(0
 def make_data(root: Path, size: Size, seed: int) -> dict[str, Path]:
     """The three writings of one seed's training rooms (same images), the test rooms, and source rooms for the scale table."""
     paths = {condition: root / f"seed{seed}" / name for condition, name in zip(CONDITIONS, ("exact", "scaled", "noisy"))}
-    paths["test"], paths["source"] = root / f"seed{seed}" / "test", root / f"seed{seed}" / "source"
+    for key in ("test", "source", "source exact", "source test"):
+        paths[key] = root / f"seed{seed}" / key.replace(" ", "_")
     train = dict(domain="target", rooms=size.train_rooms, views=size.views, height=size.height, seed=1000 + seed)
     configs = {
         CONDITIONS[0]: SynthConfig(**train),
@@ -65,6 +69,8 @@ def make_data(root: Path, size: Size, seed: int) -> dict[str, Path]:
         CONDITIONS[2]: SynthConfig(**train, pose_noise_m=NOISE_M, pose_noise_fraction=NOISE_FRACTION),
         "test": SynthConfig(domain="target", rooms=size.test_rooms, views=4, height=size.height, seed=3000 + seed),
         "source": SynthConfig(domain="source", rooms=size.train_rooms, views=size.views, height=size.height, seed=2000 + seed, pose_scale=POSE_SCALE),
+        "source exact": SynthConfig(domain="source", rooms=size.train_rooms, views=size.views, height=size.height, seed=2000 + seed),
+        "source test": SynthConfig(domain="source", rooms=size.test_rooms, views=4, height=size.height, seed=4000 + seed),
     }
     for key, config in configs.items():
         if not (paths[key] / "scene_list__training.json").exists():
@@ -80,6 +86,11 @@ def scale_errors(rooms: dict, boundaries: dict[str, np.ndarray]) -> list[dict]:
         recovered = None if estimate.scale is None else 1 / estimate.scale
         rows.append({"room": name, "pose_scale": recovered, "error": None if recovered is None else abs(recovered / POSE_SCALE - 1), "reason": estimate.reason})
     return rows
+
+
+def rescaled(rooms: dict, estimates: list[dict]) -> dict:
+    """The rooms whose scale was recovered, their translations brought into cam_h units; the others set aside."""
+    return {e["room"]: rooms[e["room"]].rescaled(1 / e["pose_scale"]) for e in estimates if e["pose_scale"] is not None}
 
 
 def ground_truth(rooms: dict) -> dict[str, np.ndarray]:
@@ -101,29 +112,40 @@ def main() -> None:
     size = QUICK if args.quick else FULL
     work = args.work / ("quick" if args.quick else "full")
     start = time.perf_counter()
-    runs: dict[str, list[dict]] = {c: [] for c in CONDITIONS}
-    scales: dict[str, list[dict]] = {"target, shipped model": [], "target, exact boundaries": [], "source, shipped model": []}
-    set_aside: list[int] = []
+    runs: dict[str, list[dict]] = {c: [] for c in CONDITIONS + SOURCE_CONDITIONS}
+    scales: dict[str, list[dict]] = {
+        "target, shipped model": [], "target, model adapted with exact poses": [], "target, exact boundaries": [], "source, shipped model": [],
+    }
+    used: dict[str, list[int]] = {c: [] for c in runs}
     for seed in size.seeds:
         paths = make_data(work / "data", size, seed)
-        test_rooms = load_split(paths["test"]).rooms
         config = SelfTrainingConfig(epochs=size.epochs, seed=seed)
-        scaled = load_split(paths[CONDITIONS[1]]).rooms
-        estimates = scale_errors(scaled, room_predictions(fresh_model(), scaled))
-        scales["target, shipped model"] += estimates
+        target_test, source_test = load_split(paths["test"]).rooms, load_split(paths["source test"]).rooms
+        scaled, source = load_split(paths[CONDITIONS[1]]).rooms, load_split(paths["source"]).rooms
+        target_estimates = scale_errors(scaled, room_predictions(fresh_model(), scaled))
+        source_estimates = scale_errors(source, room_predictions(fresh_model(), source))
+        scales["target, shipped model"] += target_estimates
         scales["target, exact boundaries"] += scale_errors(scaled, ground_truth(scaled))
-        source = load_split(paths["source"]).rooms
-        scales["source, shipped model"] += scale_errors(source, room_predictions(fresh_model(), source))
-        recovered = {e["room"]: scaled[e["room"]].rescaled(1 / e["pose_scale"]) for e in estimates if e["pose_scale"] is not None}
-        set_aside.append(len(scaled) - len(recovered))
-        for condition in CONDITIONS:
-            rooms = recovered if condition == CONDITIONS[1] else load_split(paths[condition]).rooms
-            if len(rooms) == 0:
+        scales["source, shipped model"] += source_estimates
+        plan = {
+            CONDITIONS[0]: (load_split(paths[CONDITIONS[0]]).rooms, target_test),
+            CONDITIONS[1]: (rescaled(scaled, target_estimates), target_test),
+            CONDITIONS[2]: (load_split(paths[CONDITIONS[2]]).rooms, target_test),
+            SOURCE_CONDITIONS[0]: (load_split(paths["source exact"]).rooms, source_test),
+            SOURCE_CONDITIONS[1]: (rescaled(source, source_estimates), source_test),
+        }
+        for condition, (rooms, test_rooms) in plan.items():
+            used[condition].append(len(rooms))
+            if not rooms:
                 print(f"seed {seed} {condition}: no room left", file=sys.stderr)
                 continue
-            runs[condition].append(adapt(rooms, work / "runs" / f"seed{seed}" / condition.split()[0], config, test_rooms))
+            runs[condition].append(adapt(rooms, work / "runs" / f"seed{seed}" / condition.replace(" ", "_").replace(",", ""), config, test_rooms))
+            if condition == CONDITIONS[0]:  # would a better model recover the scale? the one adapted with exact poses
+                selected = min(runs[condition][-1], key=lambda r: r["h_mlc_train"])
+                adapted = load_horizonnet(selected["checkpoint"]).to(best_device())
+                scales["target, model adapted with exact poses"] += scale_errors(scaled, room_predictions(adapted, scaled))
             print(f"[{time.perf_counter() - start:6.0f} s] seed {seed} {condition}: {len(rooms)} rooms", file=sys.stderr, flush=True)
-    report = {"runs": runs, "scales": scales, "set_aside": set_aside, "seconds": time.perf_counter() - start}
+    report = {"runs": runs, "scales": scales, "rooms_used": used, "seconds": time.perf_counter() - start}
     (work / "report.json").write_text(json.dumps(report, indent=1))
     print(render(report, size))
     if args.write and not args.quick:
@@ -141,12 +163,15 @@ def render(report: dict, size: Size) -> str:
     for condition, per_seed in report["runs"].items():
         selected = [min(rows_, key=lambda r: r["h_mlc_train"]) for rows_ in per_seed]
         oracle = [max(rows_, key=lambda r: r["iou_2d"]) for rows_ in per_seed]
+        label = f"{condition} ({sum(report['rooms_used'][condition])} of {size.train_rooms * len(size.seeds)} rooms scalable)" if "up-to-scale" in condition else condition
         rows.append(
-            f"| 360-MLC, {condition} | {cell([r['iou_2d'] for r in selected])} | {cell([r['iou_3d'] for r in selected])} | {cell([r['rmse'] for r in selected], False)} "
+            f"| 360-MLC, {label} | {cell([r['iou_2d'] for r in selected])} | {cell([r['iou_3d'] for r in selected])} | {cell([r['rmse'] for r in selected], False)} "
             f"| {cell([r['delta_1'] for r in selected])} | {cell([r['iou_2d'] for r in oracle])} |"
         )
-    pre = [rows_[0] for rows_ in report["runs"][CONDITIONS[0]]]
-    rows.insert(0, f"| pre-trained (source only) | {cell([r['iou_2d'] for r in pre])} | {cell([r['iou_3d'] for r in pre])} | {cell([r['rmse'] for r in pre], False)} | {cell([r['delta_1'] for r in pre])} | |")
+    for position, condition in ((0, CONDITIONS[0]), (len(CONDITIONS) + 1, SOURCE_CONDITIONS[0])):
+        pre = [rows_[0] for rows_ in report["runs"][condition]]
+        where = "target" if condition == CONDITIONS[0] else "source"
+        rows.insert(position, f"| pre-trained, {where} test rooms | {cell([r['iou_2d'] for r in pre])} | {cell([r['iou_3d'] for r in pre])} | {cell([r['rmse'] for r in pre], False)} | {cell([r['delta_1'] for r in pre])} | |")
     scale_rows = []
     for kind, estimates in report["scales"].items():
         errors = [e["error"] for e in estimates if e["error"] is not None]
@@ -160,8 +185,9 @@ def render(report: dict, size: Size) -> str:
         f"Target-domain rooms: {size.train_rooms} training rooms of {size.views} views and {size.test_rooms} labelled test rooms of 4 views per seed, "
         f"{size.height}x{2 * size.height} images, {size.epochs} epochs of 360-MLC (Setting 2) from the shipped checkpoint, seeds {', '.join(map(str, size.seeds))} "
         f"(mean ± std over seeds; the model of a run is its lowest-H_MLC epoch). The same images are written with exact poses, with translations x{POSE_SCALE} "
-        f"(up to scale; the scale is then recovered per room from the shipped model's boundaries, and unscalable rooms are set aside: {report['set_aside']} per seed), "
-        f"and with {NOISE_M} m position noise on {NOISE_FRACTION:.0%} of the frames. Run time {report['seconds'] / 60:.0f} min. "
+        f"(up to scale; the scale is then recovered per room from the shipped model's boundaries, and unscalable rooms are set aside), "
+        f"and with {NOISE_M} m position noise on {NOISE_FRACTION:.0%} of the frames. The source-domain rows repeat exact against recovered scale "
+        f"on source-domain rooms (training and test), where the shipped model's boundaries are consistent enough to recover scales. Run time {report['seconds'] / 60:.0f} min. "
         "Command: `.venv/bin/python benchmarks/poses.py --write`.",
         "",
         "| training poses | 2D IoU (%) | 3D IoU (%) | RMSE (m) | delta_1 (%) | 2D IoU, oracle epoch (%) |\n|---|---:|---:|---:|---:|---:|",

@@ -41,6 +41,7 @@ from mlc.atomic import write_bytes_atomic
 from mlc.evaluation import evaluate_rooms
 from mlc.inference import best_device, predict_boundaries, room_predictions
 from mlc.models.checkpoints import file_sha256, load_horizonnet, resolve_checkpoint
+from mlc.pictures import room_pictures
 from mlc.pseudo_labels import multiview_pseudo_labels
 from mlc.scale import recover_scale
 from mlc.scenes.mvl import POSE_KINDS, InvalidInput, Room, first_listing, load_room, read_scene_list, read_scene_metadata, room_fingerprint
@@ -50,6 +51,7 @@ from mlc.training.self_training import EpochScore, RoomPseudoLabels, SelfTrainin
 STAGES = ("ingest", "infer", "pseudo_labels", "fine_tune", "score", "register")
 SCALE_STAGE = "scale"  # between infer and pseudo_labels, reported only when some room's poses are up to scale
 ROOM_STAGES = ("ingest", "infer", SCALE_STAGE, "pseudo_labels", "score")
+PICTURED_ROOMS = 3  # rooms drawn per run: the first names in sorted order
 FINE_TUNE_LIMIT = "mlc-fine-tune"  # Prefect global concurrency limits
 REGISTRY_LIMIT = "mlc-registry"
 
@@ -312,6 +314,31 @@ def register(
     return asdict(result)
 
 
+@task(task_run_name="pictures", cache_policy=CONTENT, **RETRIES)
+def picture_rooms(
+    data_dir: str, split: str, rooms: dict[str, tuple[str, ...]], scales: dict[str, float], winner: FineTune, aggregate: str, tables: str, out_dir: str, uri: str, content_key: str
+) -> list[str]:
+    """Pictures of a few rooms, logged to the winner's MLflow run under ``pictures/``: density maps
+    before and after adaptation, the pseudo-labels on a panorama, floor plans, H_MLC per epoch."""
+    mlflow = tracking.client(uri)
+    model = load_horizonnet(Path(winner.selected["checkpoint"])).to(best_device())
+    artifacts = []
+    for name in sorted(rooms)[:PICTURED_ROOMS]:
+        room = reload_room(data_dir, split, name, rooms[name], scales[name])
+        before = read_boundaries(tables, name)
+        scores = read_partition(Path(tables), "scores", name).to_pandas()
+        scores = scores[scores["run_id"] == winner.run_id].sort_values("epoch")
+        epochs = [{"epoch": int(r.epoch), "h_mlc": float(r.h_mlc), **({"iou_2d": float(r.iou_2d)} if np.isfinite(r.iou_2d) else {})} for r in scores.itertuples()]
+        pictures = room_pictures(
+            room, before, np.stack(predict_boundaries(model, room.frames)), Path(out_dir),
+            pseudo=multiview_pseudo_labels(before, room.poses, room.cam_h, aggregate), epochs=epochs, selected_epoch=winner.selected_epoch,
+        )
+        for path in pictures.values():
+            mlflow.log_artifact(winner.run_id, str(path), "pictures")
+            artifacts.append(f"pictures/{path.name}")
+    return artifacts
+
+
 @dataclass
 class StageCounts:
     computed: int = 0
@@ -344,7 +371,8 @@ class Progress:
         results = {}
         for name, future in futures.items():
             state = future.state
-            self.stages[stage].add(state)
+            if stage in self.stages:  # the pictures are not a stage of the summary
+                self.stages[stage].add(state)
             if state.is_completed():
                 results[name] = future.result()
             else:
@@ -391,7 +419,7 @@ def adapt(
     experiment = tracking.experiment_id(uri, work)  # created here, once, before any task writes
     parent = local_checkpoint(checkpoint, uri, work)
     parent_sha = file_sha256(parent)
-    stage_tasks = (("ingest", ingest_room), ("infer", infer_room), (SCALE_STAGE, scale_room), ("pseudo_labels", pseudo_label_room), ("fine_tune", fine_tune), ("score", score_room))
+    stage_tasks = (("ingest", ingest_room), ("infer", infer_room), (SCALE_STAGE, scale_room), ("pseudo_labels", pseudo_label_room), ("fine_tune", fine_tune), ("score", score_room), ("pictures", picture_rooms))
     tasks = {name: configured(t, work) for name, t in stage_tasks}
     progress = Progress()
 
@@ -447,6 +475,10 @@ def adapt(
     registered = progress.settle("register", {"register": register.submit(data, split, rooms, scales, winner, str(parent), parent_sha, data_key, tables, uri, str(work), model_name)})
     if "register" in registered:
         summary.update({k: registered["register"][k] for k in ("registered_version", "champion_version", "champion_moved")})
+    pictured = progress.settle("pictures", {"pictures": tasks["pictures"].submit(
+        data, split, rooms, scales, winner, aggregate, tables, str(work / "pictures" / winner.key[:16]), uri, content_key=digest("pictures", data_key, checkpoints_key, winner.run_id),
+    )})
+    summary["pictures"] = pictured.get("pictures", [])
     return finish(summary, progress, ingested, tables, uri, work)
 
 
@@ -484,6 +516,15 @@ def rejected_frames(tables: str, room: str) -> list[dict]:
     return [{"frame": r["frame"], "path": r["img_path"], "reason": r["reason"]} for r in rows if r["status"] == "rejected"]
 
 
+def picture_lines(summary: dict, work: Path) -> str:
+    """The markdown list of the run's pictures: MLflow artifacts of the run, and files in the work directory."""
+    if not summary.get("pictures"):
+        return ""
+    folder = work / "pictures"
+    lines = "\n".join(f"- `{artifact}`" for artifact in summary["pictures"])
+    return f"\n## Pictures\n\nIn the artifacts of MLflow run {tracking.run_link(summary['tracking_uri'], summary['experiment_id'], summary['run_id'])} (and under `{folder}`):\n\n{lines}\n"
+
+
 def finish(summary: dict, progress: Progress, ingested: dict[str, IngestedRoom], tables: str, uri: str, work: Path) -> dict:
     """Complete the summary and publish the Prefect artifacts (a per-room table and a markdown summary)."""
     rooms = list(ingested) + [room for room in progress.failed_rooms if room not in ingested]
@@ -509,6 +550,7 @@ def finish(summary: dict, progress: Progress, ingested: dict[str, IngestedRoom],
             f"# Adaptation\n\nMLflow run {tracking.run_link(uri, summary['experiment_id'], summary['run_id'])}, selected epoch {summary['selected_epoch']}, "
             f"H_MLC {summary['h_mlc']}, registered version {summary['registered_version']}, champion {summary['champion_version']}.\n\n"
             f"| stage | computed | cached | failed |\n|---|---:|---:|---:|\n{stage_lines}\n"
+            + picture_lines(summary, work)
         ),
     )
     return summary

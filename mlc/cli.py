@@ -212,8 +212,12 @@ def show(
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Pictures of one room (PNG): density maps before/after, pseudo-label overlay, floor plans."""
+    import numpy as np
+
     from mlc.inference import predict_boundaries
     from mlc.pictures import room_pictures
+    from mlc.scale import recover_scale
+    from mlc.scenes.mvl import read_scene_metadata
 
     scenes = _load_split_or_exit(data_dir, split)
     if room not in scenes.rooms:
@@ -226,6 +230,13 @@ def show(
     before = predict_boundaries(before_model, chosen.frames)
     after = before if checkpoint is None else predict_boundaries(after_model, chosen.frames)
     note = "no --checkpoint: before and after are the same model" if checkpoint is None else None
+    if read_scene_metadata(data_dir, split)["poses"] == "up-to-scale" or not chosen.cam_h_given:
+        estimate = recover_scale(np.stack(after), chosen.poses, chosen.cam_h)
+        if estimate.scale is None:
+            typer.echo(f"error: room {room} has up-to-scale poses and is unscalable: {estimate.reason}", err=True)
+            raise typer.Exit(code=2)
+        typer.echo(f"up-to-scale poses: translations x {estimate.scale:.4g} (recovered)", err=True)
+        chosen = chosen.rescaled(estimate.scale)
     pictures = room_pictures(chosen, before, after, out, note=note)  # pseudo-labels of the "after" boundaries
     emit({"room": room, "pictures": {kind: str(path) for kind, path in pictures.items()}}, as_json)
 

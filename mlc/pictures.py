@@ -22,6 +22,7 @@ This is a library module: it imports neither Prefect nor MLflow.
 from __future__ import annotations
 
 import re
+import textwrap
 from collections.abc import Mapping, Sequence
 from io import BytesIO
 from pathlib import Path
@@ -275,7 +276,7 @@ def h_mlc_curve_png(
         more_handles, more_labels = twin.get_legend_handles_labels()
         handles, labels = handles + more_handles, labels + more_labels
     ax.legend(handles, labels, loc="best", fontsize=8)
-    ax.set_title(title or "H_MLC per epoch (lower is more consistent)", fontsize=10)
+    ax.set_title(textwrap.fill(title or "H_MLC per epoch (lower is more consistent)", 80), fontsize=10)
     figure.tight_layout()
     return _save(figure, path)
 
@@ -327,7 +328,7 @@ def floor_plans_png(
     ax.set_ylabel("world z")
     ax.grid(True, lw=0.3, alpha=0.5)
     ax.legend(loc="upper right", fontsize=8)
-    ax.set_title(title or "floor plans, top view", fontsize=10)
+    ax.set_title(textwrap.fill(title or "floor plans, top view", 70), fontsize=10)
     figure.tight_layout()
     return _save(figure, path)
 

@@ -70,6 +70,21 @@ def test_reruns_are_cached_and_a_new_room_is_the_only_one_computed(harness, tmp_
     assert len(client.get_metric_history(first["run_id"], "gt_iou_2d")) == 2  # the cached re-run logged nothing twice
     assert float(newest.tags["h_mlc"]) == pytest.approx(third["h_mlc"])
 
+    # The pictures of the first three rooms (sorted by name) are artifacts of the winner's run.
+    kinds = ("density", "overlay", "floor_plan", "h_mlc")
+    pictured = sorted(rooms_of(data))[:3]
+    expected = sorted(f"pictures/{room}_{kind}.png" for room in pictured for kind in kinds)
+    assert sorted(third["pictures"]) == expected
+    artifacts = sorted(a.path for a in client.list_artifacts(third["run_id"], "pictures"))
+    assert artifacts == expected
+    local = Path(client.download_artifacts(third["run_id"], expected[0], str(tmp_path / "downloaded")))
+    assert local.read_bytes().startswith(b"\x89PNG\r\n\x1a\n")
+    assert first["pictures"] and second["pictures"] == first["pictures"]  # the cached re-run draws nothing new
+
+
+def rooms_of(data: Path) -> list[str]:
+    return [room for room in json.loads((data / "scene_list__training.json").read_text()) if not room.startswith("_")]
+
 
 def test_bad_rooms_are_reported_and_set_aside(harness, tmp_path):
     data, work = tmp_path / "data", tmp_path / "work"
