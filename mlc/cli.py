@@ -27,6 +27,13 @@ def emit(result: dict, as_json: bool) -> None:
         typer.echo(f"{key}: {value}")
 
 
+def progress_bar(total: int, desc: str, unit: str, as_json: bool):
+    """A tqdm bar on stderr when it is a terminal; silent under ``--json`` and in logs."""
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit=unit, disable=as_json or not sys.stderr.isatty())
+
+
 def version_callback(show: bool) -> None:
     if show:
         typer.echo(__version__)
@@ -89,8 +96,6 @@ def synth(
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Generate multi-view 360 rooms with exact poses and ground-truth layouts."""
-    from tqdm import tqdm
-
     from mlc.synth.generate import SynthConfig, generate_dataset
 
     if domain not in ("source", "target"):
@@ -99,7 +104,7 @@ def synth(
         config = SynthConfig(domain=domain, rooms=rooms, views=views, height=height, seed=seed, split=split, pose_noise_m=pose_noise, pose_scale=pose_scale, pose_noise_fraction=pose_noise_fraction)
     except ValueError as error:
         raise typer.BadParameter(str(error)) from error
-    with tqdm(total=rooms * views, desc=f"synth {domain}", unit="frame", disable=as_json or not sys.stderr.isatty()) as bar:
+    with progress_bar(rooms * views, f"synth {domain}", "frame", as_json) as bar:
         scene_list = generate_dataset(out_dir, config, progress=lambda done: bar.update(done - bar.n))
     result = {"out_dir": str(out_dir), "split": split, "rooms": len(scene_list), "frames": sum(map(len, scene_list.values()))}
     emit(result, as_json)
@@ -175,10 +180,16 @@ def pretrain(
 
     def report(entry: dict) -> None:
         val = entry.get("val") or {}
-        typer.echo(f"epoch {entry['epoch']}/{epochs}: loss {entry['loss']:.4f}, {entry['images_per_second']:.1f} img/s" + (f", val 2D IoU {val['iou_2d']:.3f} 3D IoU {val['iou_3d']:.3f}" if val else ""), err=True)
+        line = f"epoch {entry['epoch']}/{epochs}: loss {entry['loss']:.4f}, {entry['images_per_second']:.1f} img/s" + (f", val 2D IoU {val['iou_2d']:.3f} 3D IoU {val['iou_3d']:.3f}" if val else "")
+        if bar.disable:  # a log, not a terminal: one line per epoch
+            typer.echo(line, err=True)
+        else:
+            bar.set_postfix_str(line.split(": ", 1)[1])
+            bar.update(1)
 
     metadata = {"training_data": str(data_dir.resolve()), "split": split, "parent_sha256": None}
-    record = run_pretrain(train_rooms, val_rooms, out, config, metadata, on_epoch=report)
+    with progress_bar(epochs, "pretrain", "epoch", as_json) as bar:
+        record = run_pretrain(train_rooms, val_rooms, out, config, metadata, on_epoch=report)
     emit({"checkpoint": str(out), "best_epoch": record["best_epoch"], "best": record["best"], "train_frames": record["train_frames"], "val_rooms": len(val_rooms), "epochs": record["epochs"]} if as_json else {"checkpoint": str(out), "best_epoch": record["best_epoch"], "best": record["best"] or {}}, as_json)
 
 
@@ -196,7 +207,8 @@ def evaluate(
     scenes = _load_split_or_exit(data_dir, split)
     path, model = _load_model_or_exit(checkpoint, workdir)
     typer.echo(f"evaluating {path} on {sum(len(r.frames) for r in scenes.rooms.values())} frames of {len(scenes.rooms)} rooms", err=True)
-    result = evaluate_rooms(model, scenes.rooms).summary()
+    with progress_bar(sum(len(r.frames) for r in scenes.rooms.values()), "evaluate", "frame", as_json) as bar:
+        result = evaluate_rooms(model, scenes.rooms, progress=bar.update).summary()
     result["rejected"] = len(scenes.rejected)
     emit(result, as_json)
 
@@ -227,8 +239,9 @@ def show(
     before_path, before_model = _load_model_or_exit(None, workdir)
     after_path, after_model = (before_path, before_model) if checkpoint is None else _load_model_or_exit(checkpoint, workdir)
     typer.echo(f"drawing room {room} ({len(chosen.frames)} frames): before {before_path}, after {after_path}", err=True)
-    before = predict_boundaries(before_model, chosen.frames)
-    after = before if checkpoint is None else predict_boundaries(after_model, chosen.frames)
+    with progress_bar(len(chosen.frames) * (1 if checkpoint is None else 2), "predict", "frame", as_json) as bar:
+        before = predict_boundaries(before_model, chosen.frames, progress=bar.update)
+        after = before if checkpoint is None else predict_boundaries(after_model, chosen.frames, progress=bar.update)
     note = "no --checkpoint: before and after are the same model" if checkpoint is None else None
     if read_scene_metadata(data_dir, split)["poses"] == "up-to-scale" or not chosen.cam_h_given:
         estimate = recover_scale(np.stack(after), chosen.poses, chosen.cam_h)
@@ -251,7 +264,6 @@ def scale(
 ) -> None:
     """Recover each room's scale: the factor on the written translations that minimises H_MLC."""
     import numpy as np
-    from tqdm import tqdm
 
     from mlc.inference import predict_boundaries
     from mlc.scale import recover_scale
@@ -259,11 +271,12 @@ def scale(
     scenes = _load_split_or_exit(data_dir, split)
     _, model = _load_model_or_exit(checkpoint, workdir)
     rooms = {}
-    for name, room in tqdm(scenes.rooms.items(), desc="scale", unit="room", disable=as_json or not sys.stderr.isatty()):
-        estimate = recover_scale(np.stack(predict_boundaries(model, room.frames)), room.poses, room.cam_h)
-        rooms[name] = estimate.to_json()
-        if estimate.status != "ok":
-            typer.echo(f"{name}: unscalable: {estimate.reason}", err=True)
+    with progress_bar(sum(len(r.frames) for r in scenes.rooms.values()), "scale", "frame", as_json) as bar:
+        for name, room in scenes.rooms.items():
+            estimate = recover_scale(np.stack(predict_boundaries(model, room.frames, progress=bar.update)), room.poses, room.cam_h)
+            rooms[name] = estimate.to_json()
+            if estimate.status != "ok":
+                bar.write(f"{name}: unscalable: {estimate.reason}", file=sys.stderr)
     emit({"rooms": rooms}, as_json)
 
 

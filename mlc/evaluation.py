@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable
 import numpy as np
 
 from mlc.entropy import h_mlc
@@ -62,6 +63,6 @@ def _mean(metrics: list[dict]) -> dict[str, float]:
     return {key: float(np.mean([m[key] for m in metrics])) if metrics else float("nan") for key in keys}
 
 
-def evaluate_rooms(model: HorizonNet, rooms: dict[str, Room], batch_size: int = 8) -> Evaluation:
-    """Predict every frame of ``rooms`` with ``model`` and score the predictions."""
-    return score_predictions(rooms, room_predictions(model, rooms, batch_size))
+def evaluate_rooms(model: HorizonNet, rooms: dict[str, Room], batch_size: int = 8, progress: Callable[[int], None] | None = None) -> Evaluation:
+    """Predict every frame of ``rooms`` with ``model`` and score the predictions (``progress(n)``: n more frames predicted)."""
+    return score_predictions(rooms, room_predictions(model, rooms, batch_size, progress))

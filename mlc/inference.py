@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -23,10 +23,12 @@ def predict_boundaries(
     model: HorizonNet,
     frames: Sequence[Frame],
     batch_size: int = 8,
+    progress: Callable[[int], None] | None = None,
 ) -> list[np.ndarray]:
     """Predicted ``phi_coords`` (2, W_frame) float32 radians for every frame, in order.
 
     Images are resized to the model's input; boundaries are resampled back to each frame's width.
+    ``progress(n)`` is called after each batch with the number of frames it predicted.
     """
     device = next(model.parameters()).device
     model.eval()
@@ -37,9 +39,11 @@ def predict_boundaries(
         for phi in bon.float().cpu().numpy():
             frame = frames[len(predictions)]
             predictions.append(resample_columns(phi, frame.width))
+        if progress is not None:
+            progress(len(bon))
     return predictions
 
 
-def room_predictions(model: HorizonNet, rooms: dict[str, Room], batch_size: int = 8) -> dict[str, np.ndarray]:
-    """Predicted boundaries (N, 2, W) of every frame, per room."""
-    return {name: np.stack(predict_boundaries(model, room.frames, batch_size)) for name, room in rooms.items()}
+def room_predictions(model: HorizonNet, rooms: dict[str, Room], batch_size: int = 8, progress: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
+    """Predicted boundaries (N, 2, W) of every frame, per room (``progress`` as in :func:`predict_boundaries`)."""
+    return {name: np.stack(predict_boundaries(model, room.frames, batch_size, progress)) for name, room in rooms.items()}
