@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -11,6 +12,7 @@ import textwrap
 import time
 from pathlib import Path
 
+import pyarrow.parquet as pq
 import pytest
 
 from mlc.models.checkpoints import SHIPPED_CHECKPOINT, read_checkpoint
@@ -285,6 +287,42 @@ def file_size_limit(limit: int):
 
 
 @pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="the shipped checkpoint is missing")
+@contextlib.contextmanager
+def small_file_system(path: Path, size: str):
+    """A tmpfs of ``size`` mounted at ``path`` (root only); skips the test where mounting is not allowed."""
+    path.mkdir(parents=True, exist_ok=True)
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True, text=True)
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a small file system here: {mounted.stderr.strip()}")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], check=False)
+
+
+def test_a_full_file_system_is_a_clear_failure_that_loses_nothing(tmp_path):
+    data = tmp_path / "data"
+    generate_dataset(data, SynthConfig(rooms=2, seed=26, **TINY))
+    env = {**os.environ, "PREFECT_HOME": str(tmp_path / "prefect")}
+    with small_file_system(tmp_path / "small", "5m") as work:
+        full = subprocess.run(adapt_command(data, work, 1), capture_output=True, text=True, timeout=600, env=env)
+        assert full.returncode == 1, full.stderr[-3000:]
+        summary = json.loads(full.stdout)
+        # The tables fit in 5 MiB; the first fine-tuning checkpoint (about 6 MB) does not.
+        assert summary["failed_tasks"] == [{"stage": "fine_tune", "name": "lr=5e-05", "reason": "[Errno 28] No space left on device"}]
+        assert summary["stages"]["pseudo_labels"]["computed"] == 2 and summary["registered_version"] is None
+        assert "Retry 1/3" not in full.stderr  # a lasting error is not retried
+        assert not [p for p in work.rglob("*.pth")] and not [p for p in work.rglob("*.tmp")]  # nothing half-written is left
+        for table in work.glob("tables/*/*/*.parquet"):
+            pq.read_table(table)  # whatever was written reads whole
+
+        subprocess.run(["mount", "-o", "remount,size=512m", str(work)], check=True)  # room again
+        again = subprocess.run(adapt_command(data, work, 1), capture_output=True, text=True, timeout=600, env=env)
+        assert again.returncode == 0, again.stderr[-3000:]
+        resumed = json.loads(again.stdout)
+        assert resumed["registered_version"] == "1" and resumed["stages"]["fine_tune"]["computed"] == 1
+
+
 def test_no_room_to_write_checkpoints_is_a_clear_failure_that_loses_nothing(tmp_path):
     data, work = tmp_path / "data", tmp_path / "work"
     generate_dataset(data, SynthConfig(rooms=2, seed=25, **TINY))
