@@ -276,9 +276,15 @@ def score_room(data_dir: str, split: str, room: str, frames: tuple[str, ...], ha
 
 
 def ground_truth_by_epoch(tables: str, rooms: dict[str, tuple[str, ...]]) -> dict[str, dict[int, dict[str, float]]]:
-    """Per run and epoch, the mean GT metrics over the rooms that have labels (from the ``scores`` table)."""
-    rows = pd.concat([read_partition(Path(tables), "scores", room).to_pandas() for room in rooms])
-    rows = rows.dropna(subset=list(SCORE_METRICS))
+    """Per run and epoch, the mean GT metrics over the rooms that have labels (from the ``scores`` table;
+    a room whose scoring failed has no rows and is left out)."""
+    parts = []
+    for room in rooms:
+        with contextlib.suppress(FileNotFoundError):
+            parts.append(read_partition(Path(tables), "scores", room).to_pandas())
+    if not parts:
+        return {}
+    rows = pd.concat(parts).dropna(subset=list(SCORE_METRICS))
     means = rows.groupby(["run_id", "epoch"])[list(SCORE_METRICS)].mean()
     result: dict[str, dict[int, dict[str, float]]] = {}
     for (run_id, epoch), metrics in means.iterrows():
@@ -326,9 +332,11 @@ def picture_rooms(
     for name in sorted(rooms)[:PICTURED_ROOMS]:
         room = reload_room(data_dir, split, name, rooms[name], scales[name])
         before = read_boundaries(tables, name)
-        scores = read_partition(Path(tables), "scores", name).to_pandas()
-        scores = scores[scores["run_id"] == winner.run_id].sort_values("epoch")
-        epochs = [{"epoch": int(r.epoch), "h_mlc": float(r.h_mlc), **({"iou_2d": float(r.iou_2d)} if np.isfinite(r.iou_2d) else {})} for r in scores.itertuples()]
+        epochs = None  # a room whose scoring failed gets no H_MLC curve
+        with contextlib.suppress(FileNotFoundError):
+            scores = read_partition(Path(tables), "scores", name).to_pandas()
+            scores = scores[scores["run_id"] == winner.run_id].sort_values("epoch")
+            epochs = [{"epoch": int(r.epoch), "h_mlc": float(r.h_mlc), **({"iou_2d": float(r.iou_2d)} if np.isfinite(r.iou_2d) else {})} for r in scores.itertuples()] or None
         pictures = room_pictures(
             room, before, np.stack(predict_boundaries(model, room.frames)), Path(out_dir),
             pseudo=multiview_pseudo_labels(before, room.poses, room.cam_h, aggregate), epochs=epochs, selected_epoch=winner.selected_epoch,

@@ -187,3 +187,18 @@ def test_mlc_adapt_prints_the_summary_and_loads_the_champion_back(tmp_path):
     resumed = json.loads(again.stdout)
     assert resumed["stages"]["infer"]["computed"] == 2  # another checkpoint: boundaries are computed again
     assert resumed["champion_version"] in {"1", resumed["registered_version"]}
+
+
+def test_ground_truth_by_epoch_leaves_out_rooms_without_scores(tmp_path):
+    from flows.adapt import ground_truth_by_epoch
+    from mlc.tables import scores_table, write_partition
+
+    def row(room: str, epoch: int, iou: float | None) -> dict:
+        metrics = {} if iou is None else {"iou_2d": iou, "iou_3d": iou, "rmse": 0.1, "delta_1": 0.9}
+        return {"run_id": "r", "checkpoint": f"epoch_{epoch}.pth", "epoch": epoch, "room": room, "h_mlc": 9.0, **metrics}
+
+    write_partition(tmp_path, "scores", "a", scores_table([row("a", 0, 0.5), row("a", 1, 0.7)]))
+    write_partition(tmp_path, "scores", "unlabelled", scores_table([row("unlabelled", 0, None), row("unlabelled", 1, None)]))
+    by_epoch = ground_truth_by_epoch(str(tmp_path), {"a": ("f",), "unlabelled": ("g",), "scoring-failed": ("h",)})
+    assert by_epoch["r"][0]["iou_2d"] == pytest.approx(0.5) and by_epoch["r"][1]["iou_2d"] == pytest.approx(0.7)
+    assert ground_truth_by_epoch(str(tmp_path), {"scoring-failed": ("h",)}) == {}
