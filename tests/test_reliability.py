@@ -323,6 +323,18 @@ def test_a_full_file_system_is_a_clear_failure_that_loses_nothing(tmp_path):
         assert resumed["registered_version"] == "1" and resumed["stages"]["fine_tune"]["computed"] == 1
 
 
+def test_a_read_only_work_directory_is_a_clear_error(tmp_path):
+    data = tmp_path / "data"
+    generate_dataset(data, SynthConfig(rooms=2, seed=27, **TINY))
+    with small_file_system(tmp_path / "readonly", "8m") as work:
+        (work / "kept.txt").write_text("an earlier run's file")
+        subprocess.run(["mount", "-o", "remount,ro", str(work)], check=True)
+        refused = subprocess.run(adapt_command(data, work, 1), capture_output=True, text=True, timeout=300)
+        assert refused.returncode == 2 and refused.stdout == ""
+        assert refused.stderr.strip().splitlines() == [f"error: work directory {work} is not usable: Read-only file system"]
+        assert (work / "kept.txt").read_text() == "an earlier run's file"
+
+
 def test_no_room_to_write_checkpoints_is_a_clear_failure_that_loses_nothing(tmp_path):
     data, work = tmp_path / "data", tmp_path / "work"
     generate_dataset(data, SynthConfig(rooms=2, seed=25, **TINY))

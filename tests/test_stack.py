@@ -53,6 +53,23 @@ def test_deployment_runs_on_the_local_stack(tmp_path):
         champion = client.get_model_version_by_alias("room-layout", "champion")
         assert champion.version in ("1", 1) and float(champion.tags["h_mlc"]) > 0
         assert "model.pth" in {Path(a.path).name for a in client.list_artifacts(champion.run_id, "model")}
+
+        # Two runs at once that share only the stack (own work directories, so no common file
+        # lock): the Prefect limit `mlc-registry` makes their compare-and-set atomic, and the
+        # champion ends on the lowest H_MLC of all versions scored on these rooms.
+        runs = [
+            subprocess.Popen(
+                [str(BIN / "mlc"), "adapt", str(data), "--epochs", str(epochs), "--lr", lr, "--workdir", str(tmp_path / f"work{epochs}"), "--json"],
+                env=run_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            )
+            for epochs, lr in ((1, "1e-4"), (2, "2e-4"))
+        ]
+        outputs = [run.communicate(timeout=600) for run in runs]
+        assert [run.returncode for run in runs] == [0, 0], [err[-3000:] for _, err in outputs]
+        versions = client.search_model_versions("name = 'room-layout'")
+        assert len(versions) >= 2
+        best = min(versions, key=lambda v: float(v.tags["h_mlc"]))
+        assert client.get_model_version_by_alias("room-layout", "champion").version == best.version
     finally:
         stopped = subprocess.run(stack + ["stop"], env=env, capture_output=True, text=True, timeout=120)
         assert stopped.returncode == 0, stopped.stderr
