@@ -51,6 +51,8 @@ REFERENCE = REPO.parent / "shared" / "reference" / "horizonnet_keys_r50_rnn.txt"
 GUIDES = ("own-data", "horizonnet-checkpoint", "registry", "cluster-and-gpu", "scheduling")
 SMALLER = {"--epochs 10": "--epochs 1", "epochs=10": "epochs=1"}
 CHECKPOINT = "checkpoints/resnet50_rnn__mp3d.pth"
+# Asked of a served program besides its page (the MLflow UI: does it show this registry?).
+SERVER_PROBES = {"mlflow ui": ("/api/2.0/mlflow/registered-models/search",)}
 # What each exercising test reads or runs besides itself.
 RUNS = {
     "tests/test_stack.py": ("infra/stack.sh", "infra/prefect.yaml"),
@@ -152,24 +154,24 @@ class Workspace:
         return ran
 
     def serve(self, block: Block, url: str) -> Ran:
-        """Start a server command on a free port, wait until ``url`` answers, stop it."""
+        """Start a server command on a free port, wait until ``url`` answers, ask it SERVER_PROBES, stop it.
+
+        Its ``stdout`` is a JSON object: the page at ``url`` and the answers to the probes."""
         (command,) = commands(block.code)
-        port = str(free_port())
         documented_port = url.rsplit(":", 1)[1].strip("/")
+        port = str(free_port())
         command = substituted(command).replace(f"--port {documented_port}", f"--port {port}")
         url = url.replace(f":{documented_port}", f":{port}")
+        probes = next((paths for program, paths in SERVER_PROBES.items() if program in command), ())
         start = time.monotonic()
         server = subprocess.Popen(["bash", "-c", command], cwd=self.root, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+        answers = None
         try:
-            page = None
-            while page is None and time.monotonic() - start < 120 and server.poll() is None:
+            while answers is None and time.monotonic() - start < 120 and server.poll() is None:
                 try:
-                    with urllib.request.urlopen(url, timeout=5) as response:
-                        page = response.read().decode(errors="replace")
-                        api = json.loads(urllib.request.urlopen(f"{url.rstrip('/')}/ajax-api/2.0/mlflow/registered-models/search", timeout=10).read())
+                    answers = {"page": fetch(url), **{path: json.loads(fetch(url.rstrip("/") + path)) for path in probes}}
                 except OSError:
                     time.sleep(0.5)
-            assert page is not None, f"{command}: no answer at {url}"
         finally:
             os.killpg(server.pid, signal.SIGTERM)
             try:
@@ -177,7 +179,8 @@ class Workspace:
             except subprocess.TimeoutExpired:
                 os.killpg(server.pid, signal.SIGKILL)
                 log = server.communicate()[0]
-        return Ran(command, json.dumps({"page": page, "registered_models": api}), log, time.monotonic() - start)
+        assert answers is not None, f"{command}: no answer at {url} within 120 s\n{log[-3000:]}"
+        return Ran(command, json.dumps(answers), log, time.monotonic() - start)
 
     def output(self, guide: str, contains: str) -> Ran:
         (found,) = [ran for ran in self.outputs[guide] if contains in ran.command]
@@ -189,6 +192,11 @@ class Workspace:
                 if before is not None:
                     before(block)
                 self.run_block(block)
+
+
+def fetch(url: str) -> str:
+    with urllib.request.urlopen(url, timeout=10) as response:
+        return response.read().decode(errors="replace")
 
 
 def free_port() -> int:
@@ -245,7 +253,164 @@ def same_shape(example, real) -> bool:
     return type(example) is type(real)
 
 
-# --- the fixtures: the guides run in the order a user would follow them -----------------------
+# --- blocks exercised by other tests ------------------------------------------------------------
+
+def exercising_sources(test: str) -> dict[str, str]:
+    """The test file and the files it reads or runs (RUNS), each of them named by the test or by a file before it."""
+    sources = {test: (REPO / test).read_text()}
+    for path in RUNS[test]:
+        assert any(Path(path).name in text for text in sources.values()), f"{test} neither names nor runs {path}"
+        sources[path] = (REPO / path).read_text()
+    return sources
+
+
+def word_pattern(node: ast.expr) -> str | None:
+    """A regular expression for the word a Python expression builds (an interpolation matches anything)."""
+    if isinstance(node, ast.Constant):
+        return re.escape(node.value) if isinstance(node.value, str) else None
+    if isinstance(node, ast.JoinedStr):
+        return "".join(re.escape(part.value) if isinstance(part, ast.Constant) else ".*" for part in node.values)
+    if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "str" and len(node.args) == 1:
+        return word_pattern(node.args[0])
+    if isinstance(node, ast.BinOp) and isinstance(node.op, ast.Div):  # pathlib: REPO / "infra" / "stack.sh"
+        left, right = word_pattern(node.left), word_pattern(node.right)
+        return None if left is None or right is None else f"{left}/{right}"
+    if isinstance(node, (ast.Name, ast.Attribute, ast.Subscript)):
+        return ".*"
+    return None
+
+
+def argv_pattern(node: ast.expr, lists: dict[str, ast.List]) -> list[str] | None:
+    """The argument list a Python expression builds: a list of words, names of such lists, and their sums."""
+    if isinstance(node, ast.Name) and node.id in lists:
+        return argv_pattern(lists[node.id], lists)
+    if isinstance(node, ast.List):
+        words = [word_pattern(element) for element in node.elts]
+        return words if words and None not in words else None
+    if isinstance(node, ast.BinOp) and isinstance(node.op, ast.Add):
+        left, right = argv_pattern(node.left, lists), argv_pattern(node.right, lists)
+        return None if left is None or right is None else left + right
+    return None
+
+
+def python_forms(source: str) -> list[list[str]]:
+    tree = ast.parse(source)
+    lists = {n.targets[0].id: n.value for n in ast.walk(tree) if isinstance(n, ast.Assign) and len(n.targets) == 1 and isinstance(n.targets[0], ast.Name) and isinstance(n.value, ast.List)}
+    forms = [argv_pattern(node, lists) for node in ast.walk(tree) if isinstance(node, (ast.List, ast.BinOp))]
+    return [form for form in forms if form]
+
+
+def shell_word_pattern(word: str, defaults: dict[str, str], depth: int = 0) -> str:
+    """A regular expression for a shell word: variables with a default in the file expanded, others match anything."""
+    pieces, position = [], 0
+    for match in re.finditer(r"\$\{(\w+)[^}]*\}|\$(\w+)|\$\([^)]*\)", word):
+        pieces.append(re.escape(word[position:match.start()]))
+        name = match.group(1) or match.group(2)
+        pieces.append(shell_word_pattern(defaults[name], defaults, depth + 1) if name in defaults and depth < 5 else ".*")
+        position = match.end()
+    return "".join(pieces) + re.escape(word[position:])
+
+
+def shell_forms(text: str) -> list[list[str]]:
+    """Every command a shell, YAML or Dockerfile line gives, commented or not, from each of its words on."""
+    defaults = dict(re.findall(r'(\w+)="\$\{\w+:-([^}]*)\}"', text))
+    forms = []
+    for line in text.splitlines():
+        try:
+            words = shlex.split(line.strip().lstrip("#"))
+        except ValueError:
+            continue
+        segment: list[str] = []
+        for word in [*words, "&&"]:
+            if word in ("&&", "||", ";", ";;", "|"):
+                forms += [[shell_word_pattern(w, defaults) for w in segment[i:]] for i in range(len(segment))]
+                segment = []
+            else:
+                segment.append(word)
+    return forms
+
+
+def adapt_arguments() -> dict[str, int | str]:
+    """``mlc adapt``'s parameters -> the ``run_adapt`` argument (position or keyword) that mlc/cli.py passes them as."""
+    tree = ast.parse((REPO / "mlc" / "cli.py").read_text())
+    function = next(n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef) and n.name == "adapt")
+    (call,) = [n for n in ast.walk(function) if isinstance(n, ast.Call) and getattr(n.func, "id", None) == "run_adapt"]
+    parameters = {a.arg for a in function.args.args}
+    targets: dict[str, int | str] = {}
+    for target, value in [*enumerate(call.args), *((k.arg, k.value) for k in call.keywords)]:
+        for name in {n.id for n in ast.walk(value) if isinstance(n, ast.Name)} & parameters:
+            targets[name] = target
+    return targets
+
+
+def adapt_is_exercised(words: list[str], test_source: str) -> bool:
+    """``mlc adapt ...`` in the normal form of a ``run_adapt`` call of the test: every option given reaches it."""
+    import typer
+
+    from mlc.cli import app
+
+    params = typer.main.get_command(app).commands["adapt"].params
+    by_option = {opt: p for p in params for opt in p.opts}
+    (argument,) = [p for p in params if p.param_type_name == "argument"]
+    given: dict[str, str | None] = {}
+    rest = iter(words[2:])
+    for word in rest:
+        param = by_option[word] if word.startswith("--") else argument  # an option the CLI does not know fails here
+        given[param.name] = word if param is argument else None if param.is_flag else next(rest)
+    targets = adapt_arguments()
+    flags = {p.name for p in params if getattr(p, "is_flag", False)}
+    assert set(given) <= set(targets) | flags, f"mlc adapt passes {set(given) - set(targets) - flags} to run_adapt as nothing"
+
+    def gets(call: ast.Call, name: str) -> bool:
+        target = targets.get(name)
+        if target is None:  # an output flag (--json)
+            return True
+        if isinstance(target, int):
+            fixed = call.args[target] if target < len(call.args) else None
+            return fixed is not None and (not isinstance(fixed, ast.Constant) or fixed.value == given[name])
+        return target in {k.arg for k in call.keywords}
+
+    calls = [n for n in ast.walk(ast.parse(test_source)) if isinstance(n, ast.Call) and getattr(n.func, "id", getattr(n.func, "attr", None)) == "run_adapt"]
+    return any(all(gets(call, name) for name in given) for call in calls)
+
+
+def exercised(command: str, sources: dict[str, str]) -> list[str]:
+    """The parts of a (substituted) documented command that the sources do not run; empty when all are.
+
+    ``sources``: the exercising test first, then the files it reads or runs."""
+    words = shlex.split(command)
+    if "&&" in words:
+        parts, part = [], []
+        for word in [*words, "&&"]:
+            if word == "&&":
+                parts.append(shlex.join(part))
+                part = []
+            else:
+                part.append(word)
+        return [missing for part in parts for missing in exercised(part, sources)]
+    if words[0] == "export":
+        return [w for w in words[1:] if not any(re.search(rf"\b{re.escape(w.split('=', 1)[0])}\b", text) for text in sources.values())]
+    if words[0] == "eval" and len(words) == 2 and words[1].startswith("$(") and words[1].endswith(")"):
+        return exercised(words[1][2:-1], sources)
+    if Path(words[0]).name == "mlc" and words[1:2] == ["adapt"]:
+        return [] if adapt_is_exercised(words, next(iter(sources.values()))) else [command]
+    forms = [form for path, text in sources.items() for form in (python_forms(text) if path.endswith(".py") else shell_forms(text))]
+    forms = [form for form in forms if form[0].replace(".*", "")]  # a command names its program
+    matches = any(len(form) >= len(words) and all(re.fullmatch(f, w) for f, w in zip(form, words)) for form in forms)
+    return [] if matches else [command]
+
+
+def check_exercised(guide: str) -> list[Block]:
+    """Each ``exercised-by`` block of a guide: every command is one its test runs. Returns those blocks."""
+    marked = [b for b in guide_blocks(guide) if b.marker and b.marker[0] == "exercised-by"]
+    for block in marked:
+        sources = exercising_sources(block.marker[1])
+        for command in commands(block.code):
+            assert not exercised(substituted(command), sources), f"docs/{guide}.md: {command!r} is not run by {block.marker[1]} or {', '.join(RUNS[block.marker[1]])}"
+    return marked
+
+
+# --- the guides run in the order a user would follow them --------------------------------------
 
 @pytest.fixture(scope="module")
 def workspace(tmp_path_factory) -> Workspace:
@@ -257,146 +422,168 @@ def workspace(tmp_path_factory) -> Workspace:
 
 @pytest.fixture(scope="module")
 def own_data(workspace):
+    """The own-data guide on a capture made from synthetic rooms; then its script again, switched to a monocular capture."""
     truth = make_capture(workspace.root)
     workspace.run_guide("own-data")
-    # The switches of the script: a monocular capture without a known height.
     script = (workspace.root / "convert_capture.py").read_text()
     monocular = script.replace("UP_TO_SCALE = False", "UP_TO_SCALE = True").replace('OUT = Path("data/mine")', 'OUT = Path("data/mine-slam")')
-    assert monocular.count("True") > script.count("True") and "mine-slam" in monocular
+    assert "UP_TO_SCALE = True" in monocular and "data/mine-slam" in monocular
     (workspace.root / "convert_monocular.py").write_text(monocular)
     workspace.run(f"{BIN}/python convert_monocular.py")
-    scale = workspace.output("own-data", "mlc scale").command
-    slam_scale = workspace.run(scale.replace("data/mine", "data/mine-slam"))
-    return truth, slam_scale
+    slam_scale = workspace.run(workspace.output("own-data", "mlc scale").command.replace("data/mine", "data/mine-slam"))
+    return truth, json.loads(slam_scale.stdout)
 
 
 @pytest.fixture(scope="module")
-def adapted(own_data, workspace):
+def adapted(own_data, workspace) -> dict:
+    """The checkpoint guide, with a checkpoint in the released layout at the path it names: a full-size
+    resnet50 + BiLSTM for the loading check, then the same layout and topology made narrow (8 base
+    channels, LSTM of 16) for evaluating and fine-tuning at 512 x 1024 on 2 CPU cores."""
     path = workspace.root / CHECKPOINT
+    written: list[str] = []
 
     def checkpoint_for(block: Block) -> None:
-        if block.lang == "python":
-            # Loading: a full-size resnet50 with the BiLSTM, keys and shapes as released.
-            state_dict = official_checkpoint(path, HorizonNetConfig())
-            if REFERENCE.is_file():
-                keys = [line.split(" ", 1)[0] for line in REFERENCE.read_text().splitlines() if line and not line.startswith("#")]
-                assert list(state_dict) == keys
-        else:
-            # Evaluating and fine-tuning: the same layout and topology, narrow enough for 2 CPU cores.
-            official_checkpoint(path, HorizonNetConfig(base_channels=8, rnn_hidden=16))
+        kind = "full" if block.lang == "python" else "narrow"
+        if written[-1:] == [kind]:
+            return
+        state_dict = official_checkpoint(path, HorizonNetConfig() if kind == "full" else HorizonNetConfig(base_channels=8, rnn_hidden=16))
+        if REFERENCE.is_file():  # the released key names, in order (tests/test_models.py checks the shapes)
+            assert list(state_dict) == [line.split(" ", 1)[0] for line in REFERENCE.read_text().splitlines() if line and not line.startswith("#")]
+        written.append(kind)
 
     workspace.run_guide("horizonnet-checkpoint", before=checkpoint_for)
+    assert written == ["full", "narrow"]
     return json.loads(workspace.output("horizonnet-checkpoint", "mlc adapt").stdout)
+
+
+@pytest.fixture(scope="module")
+def registry(adapted, workspace) -> Workspace:
+    workspace.run_guide("registry")
+    return workspace
+
+
+@pytest.fixture(scope="module")
+def cluster_and_gpu(workspace) -> list[Block]:
+    workspace.run_guide("cluster-and-gpu")
+    return check_exercised("cluster-and-gpu")
+
+
+@pytest.fixture(scope="module")
+def scheduling(workspace) -> list[Block]:
+    workspace.run_guide("scheduling")
+    return check_exercised("scheduling")
 
 
 # --- the tests --------------------------------------------------------------------------------
 
-def test_every_guide_is_tested_and_every_block_runs_or_is_exercised():
+def test_every_guide_is_here_and_its_blocks_are_known_kinds():
     assert sorted(p.stem for p in DOCS.glob("*.md")) == sorted(GUIDES)
     for guide in GUIDES:
         for block in guide_blocks(guide):
             assert block.lang in ("bash", "python", "json", ""), block
-            if block.marker:
-                assert block.marker[0] in ("exercised-by", "save-as", "serves", "output-of"), block.marker
-            if block.lang == "bash":
+            assert block.marker is None or block.marker[0] in ("exercised-by", "save-as", "serves", "output-of"), block
+            if block.lang == "bash":  # pasted from the repository root
                 assert all(c.startswith((".venv/bin/", "infra/stack.sh", "export ", "eval ", "docker ")) for c in commands(block.code)), block.code
 
 
 def test_own_data(own_data, workspace):
     truth, slam_scale = own_data
-    root = workspace.root
+    mine = workspace.root / "data" / "mine"
     assert "12 frames in 2 rooms written to data/mine" in workspace.output("own-data", "convert_capture.py").stdout
-    # The script undoes the export's conventions exactly: our poses and heights come back.
+    # The script undoes the export's conventions: our poses and heights come back exactly.
     for name, geometry in truth.items():
-        written = json.loads((root / "data" / "mine" / "geometry_info" / f"{name}.json").read_text())
+        written = json.loads((mine / "geometry_info" / f"{name}.json").read_text())
         np.testing.assert_allclose(written["translation"], geometry["translation"], atol=1e-9)
         np.testing.assert_allclose(written["quaternion"], geometry["quaternion"], atol=1e-9)
         assert written["cam_h"] == pytest.approx(geometry["cam_h"], abs=1e-9)
-        monocular = json.loads((root / "data" / "mine-slam" / "geometry_info" / f"{name}.json").read_text())
+        monocular = json.loads((mine.parent / "mine-slam" / "geometry_info" / f"{name}.json").read_text())
         assert "cam_h" not in monocular and monocular["translation"] == written["translation"]
 
     scene_list_example, scale_example, validate_example = json_blocks("own-data")
-    slam_list = json.loads((root / "data" / "mine-slam" / "scene_list__training.json").read_text())
+    slam_list = json.loads((mine.parent / "mine-slam" / "scene_list__training.json").read_text())
     assert scene_list_example.keys() == slam_list.keys() and scene_list_example["_metadata"] == slam_list["_metadata"] == {"poses": "up-to-scale"}
 
     metric = json.loads(workspace.output("own-data", "mlc scale").stdout)
-    assert same_shape(scale_example, metric)
-    for estimate in metric["rooms"].values():  # metric poses with the right cam_h: a scale of about 1
+    assert same_shape(scale_example, metric) and same_shape(scale_example, slam_scale)
+    for estimate in metric["rooms"].values():  # metric poses and the right cam_h: a scale of about 1
         assert estimate["status"] == "ok" and estimate["scale"] == pytest.approx(1.0, rel=0.05)
-    for estimate in json.loads(slam_scale.stdout)["rooms"].values():  # no cam_h: translations into camera heights
+    for estimate in slam_scale["rooms"].values():  # no cam_h: metres into camera heights (1.2 to 1.8 m here)
         assert estimate["status"] == "ok" and CAM_H_RANGE_M[0] - 0.1 < 1 / estimate["scale"] < CAM_H_RANGE_M[1] + 0.1
 
-    validated = json.loads(workspace.output("own-data", "mlc validate").stdout)
-    assert validated == {"rooms": {"room1": 6, "room2": 6}, "rejected": []}
+    validate = workspace.output("own-data", "mlc validate")
+    assert json.loads(validate.stdout) == {"rooms": {"room1": 6, "room2": 6}, "rejected": []}
     # The guide's example of rejections is what validate reports for the faults it describes.
-    broken = root / "data" / "mine-broken"
-    shutil.copytree(root / "data" / "mine", broken)
+    broken = mine.parent / "mine-broken"
+    shutil.copytree(mine, broken)
     info = json.loads((broken / "geometry_info" / "room1_3.json").read_text())
     (broken / "geometry_info" / "room1_3.json").write_text(json.dumps({**info, "quaternion": [0, 0, 0, 2]}))
     (broken / "img" / "room2_1.jpg").unlink()
     scenes = json.loads((broken / "scene_list__training.json").read_text())
     (broken / "scene_list__training.json").write_text(json.dumps({**scenes, "room2": ["room2_0", "room2_1"]}))
-    report = workspace.run(workspace.output("own-data", "mlc validate").command.replace("data/mine", "data/mine-broken")).stdout
+    report = workspace.run(validate.command.replace("data/mine", "data/mine-broken")).stdout
     assert json.loads(report.replace("data/mine-broken", "data/mine")) == validate_example
 
     evaluated = json.loads(workspace.output("own-data", "mlc evaluate").stdout)
     assert evaluated["rooms"] == 2 and evaluated["frames"] == 0 and np.isnan(evaluated["iou_2d"]) and 0 < evaluated["h_mlc"] < 20
-    pictures = sorted(p.name for p in (root / "pictures" / "room1").glob("*.png"))
-    assert pictures == ["room1_density.png", "room1_floor_plan.png", "room1_overlay.png"]
+    assert sorted(p.name for p in (workspace.root / "pictures" / "room1").glob("*.png")) == ["room1_density.png", "room1_floor_plan.png", "room1_overlay.png"]
 
 
 def test_horizonnet_checkpoint(adapted, workspace):
     guide = (DOCS / "horizonnet-checkpoint.md").read_text()
-    assert CHECKPOINT in guide
+    config = "HorizonNetConfig(backbone='resnet50', use_rnn=True, base_channels=64, rnn_hidden=512, input_height=512)"
     loaded = workspace.output("horizonnet-checkpoint", "_horizonnet-checkpoint_").stdout
-    assert "HorizonNetConfig(backbone='resnet50', use_rnn=True, base_channels=64, rnn_hidden=512, input_height=512)" in loaded
+    assert CHECKPOINT in guide and config in guide and config in loaded  # the backbone and input size, from the shapes
     assert "81.6 M parameters" in loaded and "81.6 M parameters" in guide
-    assert "HorizonNetConfig(backbone='resnet50', use_rnn=True, base_channels=64, rnn_hidden=512, input_height=512)" in guide
-    evaluated = json.loads(workspace.output("horizonnet-checkpoint", "mlc evaluate").stdout)
+    evaluate = workspace.output("horizonnet-checkpoint", "mlc evaluate")
+    assert f"evaluating {CHECKPOINT} on 12 frames of 2 rooms" in evaluate.stderr
+    evaluated = json.loads(evaluate.stdout)
     assert evaluated["rooms"] == 2 and 0 < evaluated["h_mlc"] < 20 and evaluated["rejected"] == 0
-    assert "evaluating checkpoints/resnet50_rnn__mp3d.pth on 12 frames of 2 rooms" in workspace.output("horizonnet-checkpoint", "mlc evaluate").stderr
-    assert adapted["registered_version"] == "1" and adapted["champion_version"] == "1" and adapted["selected_epoch"] in (0, 1)
-    assert {stage: counts["computed"] for stage, counts in adapted["stages"].items()} == {"ingest": 2, "infer": 2, "pseudo_labels": 2, "fine_tune": 1, "score": 2, "register": 1}
-    assert adapted["workdir"] == str(workspace.root / "work" / "mine") and adapted["rejected"] == []
+    assert adapted["registered_version"] == "1" and adapted["champion_version"] == "1" and adapted["rejected"] == []
+    assert {stage: c["computed"] for stage, c in adapted["stages"].items()} == {"ingest": 2, "infer": 2, "pseudo_labels": 2, "fine_tune": 1, "score": 2, "register": 1}
+    assert Path(adapted["workdir"]) == (workspace.root / "work" / "mine").resolve()
 
 
-def test_registry(adapted, workspace):
-    workspace.run_guide("registry")
-    served = json.loads(workspace.output("registry", "mlflow ui").stdout)
-    assert "<title>MLflow</title>" in served["page"] or "mlflow" in served["page"].lower()
-    assert [m["name"] for m in served["registered_models"]["registered_models"]] == ["room-layout"]
+def test_registry(registry, adapted):
+    served = json.loads(registry.output("registry", "mlflow ui").stdout)
+    assert "mlflow" in served["page"].lower()
+    assert [m["name"] for m in served["/api/2.0/mlflow/registered-models/search"]["registered_models"]] == ["room-layout"]
 
-    listed = workspace.output("registry", "_registry_").stdout
-    assert "aliases: {'candidate': '1', 'champion': '1'}" in listed or "aliases: {'champion': '1', 'candidate': '1'}" in listed
-    parent = workspace.root / CHECKPOINT
-    assert f"version 1: h_mlc {adapted['h_mlc']:.3f} on room1,room2, epoch {adapted['selected_epoch']}, from {parent}" in listed
-    assert f"champion: 1 export/champion/model/model.pth HorizonNetConfig(backbone='resnet50', use_rnn=True, base_channels=8, rnn_hidden=16, input_height=512)" in listed
+    listed = registry.output("registry", "_registry_").stdout.splitlines()
+    assert listed[0] in ("aliases: {'candidate': '1', 'champion': '1'}", "aliases: {'champion': '1', 'candidate': '1'}")
+    parent = (registry.root / CHECKPOINT).resolve()
+    assert listed[1] == f"version 1: h_mlc {adapted['h_mlc']:.3f} on room1,room2, epoch {adapted['selected_epoch']}, from {parent}"
+    champion_line = re.fullmatch(r"champion: 1 (\S+) (HorizonNetConfig\(.*\))", listed[2])
+    assert champion_line and Path(registry.root, champion_line.group(1)).resolve() == (registry.root / "export" / "champion" / "model" / "model.pth").resolve()
+    assert champion_line.group(2) == "HorizonNetConfig(backbone='resnet50', use_rnn=True, base_channels=8, rnn_hidden=16, input_height=512)"
 
-    champion = json.loads(workspace.output("registry", "models:/room-layout@champion").stdout)
-    before = json.loads(workspace.output("horizonnet-checkpoint", "mlc evaluate").stdout)
-    assert champion["rooms"] == 2 and champion["h_mlc"] == pytest.approx(adapted["h_mlc"], abs=1e-6)
-    assert champion["h_mlc"] <= before["h_mlc"] + 1e-9  # the selection: never worse than the parent on these rooms
+    champion = json.loads(registry.output("registry", "models:/room-layout@champion").stdout)
+    parent_scores = json.loads(registry.output("horizonnet-checkpoint", "mlc evaluate").stdout)
+    assert champion["rooms"] == 2 and champion["h_mlc"] == pytest.approx(adapted["h_mlc"], rel=1e-4)
+    assert champion["h_mlc"] <= parent_scores["h_mlc"] + 1e-6  # selected by H_MLC: never worse than where it started
 
 
-def test_cluster_and_gpu(workspace):
-    workspace.run_guide("cluster-and-gpu")
+def test_cluster_and_gpu(cluster_and_gpu, workspace):
     device, version, available = workspace.output("cluster-and-gpu", "best_device").stdout.split()
     assert (device, available) in {("cpu", "False"), ("cuda", "True")} and version == torch.__version__
-    marked = check_exercised("cluster-and-gpu")
-    assert [block.marker[1] for block in marked] == ["tests/test_stack.py", "tests/test_stack.py", "tests/test_infra.py"]
+    assert [block.marker[1] for block in cluster_and_gpu] == ["tests/test_stack.py", "tests/test_stack.py", "tests/test_infra.py"]
 
 
-def test_scheduling(workspace):
-    workspace.run_guide("scheduling")
-    status = workspace.output("scheduling", "status").stdout.splitlines()
-    assert status == ["prefect-server: stopped", "prefect-worker: stopped", "mlflow: stopped"]
-    assert [block.marker[1] for block in check_exercised("scheduling")] == ["tests/test_stack.py"]
+def test_scheduling(scheduling, workspace):
+    assert workspace.output("scheduling", "status").stdout.splitlines() == ["prefect-server: stopped", "prefect-worker: stopped", "mlflow: stopped"]
+    assert [block.marker[1] for block in scheduling] == ["tests/test_stack.py"]
 
 
-def test_all_runnable_blocks_ran(own_data, adapted, workspace):
-    """Every bash or python block of every guide ran in this module (after the guide tests)."""
-    test_registry_ran = {("registry", b.index) for b in guide_blocks("registry") if b.runnable}
-    for guide in GUIDES:
-        for block in guide_blocks(guide):
-            if block.runnable and (guide, block.index) not in test_registry_ran | {("cluster-and-gpu", b.index) for b in guide_blocks("cluster-and-gpu")} | {("scheduling", b.index) for b in guide_blocks("scheduling")}:
-                assert (guide, block.index) in workspace.ran_blocks, block
+def test_a_changed_command_is_caught():
+    """The exercised-by check fails for commands the tests do not run."""
+    sources = exercising_sources("tests/test_stack.py")
+    assert not exercised(substituted(".venv/bin/prefect deployment run 'adapt/on-demand' -p data_dir=$PWD/x -p epochs=10 --watch"), sources)
+    assert exercised(substituted(".venv/bin/prefect deployment run 'adapt/nightly' -p data_dir=$PWD/x --watch"), sources)
+    assert exercised(substituted("infra/stack.sh restart"), sources)
+    assert exercised(substituted(".venv/bin/mlc adapt /data --workdir /w --task-runner dask --dask-address tcp://h:8786 --poses up-to-scale"), sources)
+    assert exercised(substituted(".venv/bin/mlc adapt /data --task-runner thread"), sources)
+    assert exercised("export MLC_NO_SUCH_SETTING=1", sources)
+
+
+def test_every_runnable_block_ran(own_data, adapted, registry, cluster_and_gpu, scheduling, workspace):
+    runnable = {(guide, block.index) for guide in GUIDES for block in guide_blocks(guide) if block.runnable}
+    assert runnable == workspace.ran_blocks

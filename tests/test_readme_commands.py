@@ -14,7 +14,7 @@ SMALLER = {"--height 256": "--height 32", "--rooms 20": "--rooms 3", "--epochs 3
 def test_readme_commands(tmp_path):
     blocks = re.findall(r"```bash\n(.*?)```", README.read_text(), re.DOTALL)[1:]  # the first is make demo / make test
     commands = [line.strip() for block in blocks for line in block.splitlines() if line.strip().startswith(".venv/bin/mlc")]
-    assert len(commands) == 8
+    assert len(commands) == 11
     outputs = []
     for command in commands:
         command = command.replace(".venv/bin/mlc", str(BIN / "mlc")).replace("data/", f"{tmp_path}/data/").replace("models/", f"{tmp_path}/models/")
@@ -30,3 +30,7 @@ def test_readme_commands(tmp_path):
     assert adapted["registered_version"] == "1" and adapted["stages"]["fine_tune"]["computed"] == 2
     champion = json.loads(outputs[7])
     assert champion["frames"] == 24 and 0 <= champion["iou_2d"] <= 1
+    shown = json.loads(outputs[8])
+    assert set(shown["pictures"]) == {"density", "overlay", "floor_plan"} and all(Path(p).is_file() for p in shown["pictures"].values())
+    scaled = json.loads(outputs[10])["rooms"]
+    assert len(scaled) == 2 and all(r["status"] in ("ok", "unscalable") for r in scaled.values())
