@@ -339,7 +339,7 @@ def picture_rooms(
             epochs = [{"epoch": int(r.epoch), "h_mlc": float(r.h_mlc), **({"iou_2d": float(r.iou_2d)} if np.isfinite(r.iou_2d) else {})} for r in scores.itertuples()] or None
         pictures = room_pictures(
             room, before, np.stack(predict_boundaries(model, room.frames)), Path(out_dir),
-            pseudo=multiview_pseudo_labels(before, room.poses, room.cam_h, aggregate), epochs=epochs, selected_epoch=winner.selected_epoch,
+            pseudo_from="before", aggregate=aggregate, epochs=epochs, selected_epoch=winner.selected_epoch,
         )
         for path in pictures.values():
             mlflow.log_artifact(winner.run_id, str(path), "pictures")

@@ -24,6 +24,7 @@ from __future__ import annotations
 import re
 import textwrap
 from collections.abc import Mapping, Sequence
+from typing import Literal
 from io import BytesIO
 from pathlib import Path
 
@@ -366,7 +367,8 @@ def room_pictures(
     before_phi: np.ndarray | Sequence[np.ndarray],
     after_phi: np.ndarray | Sequence[np.ndarray],
     out_dir: Path,
-    pseudo: PseudoLabels | None = None,
+    pseudo_from: Literal["before", "after"] = "after",
+    aggregate: str = "median",
     epochs: Sequence[Mapping[str, float]] | None = None,
     selected_epoch: int | None = None,
     note: str | None = None,
@@ -374,8 +376,10 @@ def room_pictures(
     """Write the pictures of one :class:`mlc.scenes.Room` into ``out_dir``; returns ``{kind: path}``.
 
     ``before_phi``, ``after_phi``: the room's boundaries (N, 2, W) before and after adaptation
-    (a list of (2, W_i) per frame is resampled to the first frame's width). ``pseudo``: the
-    pseudo-labels to overlay (default: computed from ``after_phi``). ``epochs``: optional
+    (a list of (2, W_i) per frame is resampled to the first frame's width). The overlay shows
+    the pseudo-labels (``aggregate`` of the votes) of ``pseudo_from``'s boundaries: ``before``
+    for the ones a fine-tune learned from, ``after`` for the ones the adapted model would
+    give. ``epochs``: optional
     per-epoch scores, each a mapping with ``"epoch"``, ``"h_mlc"`` and optionally ``"iou_2d"``
     (rows of the ``scores`` table); ``selected_epoch`` defaults to the lowest H_MLC. ``note``
     is added to the titles (e.g. that before and after are one model).
@@ -404,12 +408,12 @@ def room_pictures(
         title=f"{room.name}: floor boundaries, top view{suffix}",
     )
 
-    if pseudo is None:
-        pseudo = multiview_pseudo_labels(after, poses, cam_h)
+    voters = before if pseudo_from == "before" else after
+    pseudo = multiview_pseudo_labels(voters, poses, cam_h, aggregate)
     image = decode_rgb(frames[0].image_path.read_bytes())
     written["overlay"] = pseudo_label_overlay_png(
-        image, 0, after, poses, cam_h, pseudo, paths["overlay"],
-        title=f"{frames[0].name}: other frames re-projected, pseudo-label +- std{suffix}",
+        image, 0, voters, poses, cam_h, pseudo, paths["overlay"],
+        title=f"{frames[0].name}: other frames re-projected ({pseudo_from} adaptation), pseudo-label +- std{suffix}",
     )
 
     gt = None
