@@ -269,7 +269,7 @@ def score_room(data_dir: str, split: str, room: str, frames: tuple[str, ...], ha
         for entry in run.epochs:
             metrics: dict = {}
             if loaded is not None:
-                summary = evaluate_rooms(load_horizonnet(Path(entry["checkpoint"])), {room: loaded}).summary()
+                summary = evaluate_rooms(load_horizonnet(Path(entry["checkpoint"])).to(best_device()), {room: loaded}).summary()
                 metrics = {k: summary[k] for k in SCORE_METRICS if summary.get("frames")}
             rows.append({"run_id": run.run_id, "checkpoint": entry["checkpoint"], "epoch": entry["epoch"], "room": room, "h_mlc": entry["room_h_mlc"][room], **metrics})
     return str(write_partition(Path(tables), "scores", room, scores_table(rows)))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -16,10 +17,21 @@ from mlc import __version__
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="360-MLC: adapt 360-degree room-layout models without labels.")
 
 
+def finite_or_null(value: object) -> object:
+    """``value`` with every NaN or infinite float replaced by None: strict JSON (``jq``) has no NaN."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_or_null(v) for v in value]
+    return value
+
+
 def emit(result: dict, as_json: bool) -> None:
     """Print a result: one JSON object with ``--json``, readable lines otherwise."""
     if as_json:
-        sys.stdout.write(json.dumps(result) + "\n")
+        sys.stdout.write(json.dumps(finite_or_null(result), allow_nan=False) + "\n")
         return
     for key, value in result.items():
         if isinstance(value, dict):

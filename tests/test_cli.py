@@ -57,3 +57,9 @@ def test_long_steps_show_progress_on_a_terminal_and_stay_silent_under_json(tmp_p
     assert "evaluate" in shown and "4/4" in shown and "frame" in shown
     stdout, shown = stderr_on_a_terminal(["evaluate", str(data), "--json"])
     assert "4/4" not in shown and json.loads(stdout)["frames"] == 4
+
+
+def test_json_output_is_strict_json_without_nan():
+    from mlc.cli import finite_or_null
+
+    assert finite_or_null({"iou_2d": float("nan"), "nested": [1.5, float("inf")], "n": 3}) == {"iou_2d": None, "nested": [1.5, None], "n": 3}

@@ -21,6 +21,7 @@ examples of outputs and inputs, compared with the real ones.
 from __future__ import annotations
 
 import ast
+import contextlib
 import json
 import os
 import re
@@ -39,10 +40,14 @@ import numpy as np
 import pytest
 import torch
 
-from mlc.geometry import quaternion_to_rotation, rotation_to_quaternion
+from mlc.atomic import write_bytes_atomic
+from mlc.geometry import pose_matrix, rotation_to_quaternion, yaw_rotation
 from mlc.models import HorizonNet, HorizonNetConfig
 from mlc.models.checkpoints import SHIPPED_CHECKPOINT
-from mlc.synth.generate import CAM_H_RANGE_M, SynthConfig, generate_dataset
+from mlc.scenes.images import encode_image
+from mlc.synth.layout import sample_camera_positions
+from mlc.synth.render import render_panorama
+from mlc.synth.rooms import random_room
 
 REPO = Path(__file__).resolve().parent.parent
 DOCS = REPO / "docs"
@@ -62,6 +67,8 @@ RUNS = {
 # camera frame of x forward, y left, z up.
 WORLD = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 CAMERA = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+TRIPOD_H_M = 1.5
+SLAM_UNIT = 0.37  # metres per unit of the monocular trajectory
 
 pytestmark = pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="the shipped checkpoint is missing")
 
@@ -164,7 +171,9 @@ class Workspace:
         url = url.replace(f":{documented_port}", f":{port}")
         probes = next((paths for program, paths in SERVER_PROBES.items() if program in command), ())
         start = time.monotonic()
-        server = subprocess.Popen(["bash", "-c", command], cwd=self.root, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+        log_path = self.root / f"_{block.guide}_{block.index}.log"
+        with open(log_path, "w") as log_file:  # a file, not a pipe: a chatty server never blocks on it
+            server = subprocess.Popen(["bash", "-c", command], cwd=self.root, env=self.env, stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True)
         answers = None
         try:
             while answers is None and time.monotonic() - start < 120 and server.poll() is None:
@@ -173,12 +182,14 @@ class Workspace:
                 except OSError:
                     time.sleep(0.5)
         finally:
-            os.killpg(server.pid, signal.SIGTERM)
+            with contextlib.suppress(ProcessLookupError):  # the server's process group, all of it
+                os.killpg(server.pid, signal.SIGTERM)
             try:
-                log = server.communicate(timeout=30)[0]
+                server.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 os.killpg(server.pid, signal.SIGKILL)
-                log = server.communicate()[0]
+                server.wait()
+        log = log_path.read_text()
         assert answers is not None, f"{command}: no answer at {url} within 120 s\n{log[-3000:]}"
         return Ran(command, json.dumps(answers), log, time.monotonic() - start)
 
@@ -206,28 +217,35 @@ def free_port() -> int:
 
 
 def make_capture(root: Path) -> dict[str, dict]:
-    """A 360 capture as a scanner exports it (the own-data guide's input): panoramas, a TUM-style
-    trajectory in a z-up world with x-forward, z-up cameras, rooms.json. Returns the true geometry
-    per frame (our conventions)."""
-    synth = root / "_synth"
-    scene_list = generate_dataset(synth, SynthConfig(domain="source", rooms=2, views=6, height=128, seed=3))
-    capture = root / "capture" / "site-a"
-    (capture / "panoramas").mkdir(parents=True)
-    rooms, truth, lines = {}, {}, ["# name tx ty tz qx qy qz qw"]
-    for k, names in enumerate(scene_list.values(), start=1):
-        rooms[f"room{k}"] = []
-        for i, synth_name in enumerate(names):
-            name = f"room{k}_{i}"
-            rooms[f"room{k}"].append(name)
-            truth[name] = json.loads((synth / "geometry_info" / f"{synth_name}.json").read_text())
-            rotation = WORLD.T @ quaternion_to_rotation(np.array(truth[name]["quaternion"])) @ CAMERA.T
-            assert np.allclose(rotation[:, 2], [0, 0, 1])  # a level camera: its z axis is the world's up
+    """The own-data guide's input: a tripod capture of two synthetic rooms (6 panoramas each, the
+    lens 1.5 m above the floor) as a scanner exports it: a TUM-style trajectory in a z-up world with
+    x-forward, z-up cameras, rooms.json, panoramas/. ``capture/site-a-slam`` is the same capture
+    from monocular SLAM: translations in units of its own (SLAM_UNIT metres). Returns the true
+    geometry of every frame in our conventions."""
+    truth, rooms = {}, {}
+    lines = {"site-a": ["# name tx ty tz qx qy qz qw"], "site-a-slam": ["# name tx ty tz qx qy qz qw"]}
+    for capture in lines:
+        (root / "capture" / capture / "panoramas").mkdir(parents=True)
+    for k in (1, 2):
+        rng = np.random.default_rng([3, k])
+        spec = random_room("source", rng)
+        positions = sample_camera_positions(spec.footprint_xz, 6, rng, obstacles=tuple(b.footprint_xz for b in spec.furniture))
+        rooms[f"room{k}"] = [f"room{k}_{i}" for i in range(len(positions))]
+        for name, (x, z) in zip(rooms[f"room{k}"], positions):
+            rotation = yaw_rotation(rng.uniform(-np.pi, np.pi))
+            truth[name] = {"translation": [x, -TRIPOD_H_M, z], "quaternion": rotation_to_quaternion(rotation).tolist(), "cam_h": TRIPOD_H_M}
+            image = render_panorama(spec, pose_matrix(rotation, truth[name]["translation"]), TRIPOD_H_M, 128, noise_seed=int(rng.integers(1 << 30)))
+            export_rotation = WORLD.T @ rotation @ CAMERA.T
+            assert np.allclose(export_rotation[:, 2], [0, 0, 1])  # a level camera: its z axis is the world's up
             position = WORLD.T @ np.array(truth[name]["translation"])
-            assert position[2] == pytest.approx(truth[name]["cam_h"])  # the floor is z = 0
-            lines.append(" ".join([name, *map(repr, position.tolist()), *map(repr, rotation_to_quaternion(rotation).tolist())]))
-            shutil.copy(synth / "img" / f"{synth_name}.jpg", capture / "panoramas" / f"{name}.jpg")
-    (capture / "trajectory.txt").write_text("\n".join(lines) + "\n")
-    (capture / "rooms.json").write_text(json.dumps(rooms))
+            assert position[2] == pytest.approx(TRIPOD_H_M)  # the floor is z = 0
+            quaternion = rotation_to_quaternion(export_rotation).tolist()
+            for capture, unit in (("site-a", 1.0), ("site-a-slam", SLAM_UNIT)):
+                lines[capture].append(" ".join([name, *map(repr, (position / unit).tolist()), *map(repr, quaternion)]))
+                write_bytes_atomic(root / "capture" / capture / "panoramas" / f"{name}.jpg", encode_image(image))
+    for capture, trajectory in lines.items():
+        (root / "capture" / capture / "trajectory.txt").write_text("\n".join(trajectory) + "\n")
+        (root / "capture" / capture / "rooms.json").write_text(json.dumps(rooms))
     return truth
 
 
@@ -413,11 +431,18 @@ def check_exercised(guide: str) -> list[Block]:
 # --- the guides run in the order a user would follow them --------------------------------------
 
 @pytest.fixture(scope="module")
-def workspace(tmp_path_factory) -> Workspace:
+def workspace(tmp_path_factory):
     root = tmp_path_factory.mktemp("docs")
     env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "MLFLOW_TRACKING_URI", "PREFECT_PROFILE")}
     env.update(PREFECT_SERVER_ANALYTICS_ENABLED="false", PREFECT_HOME=str(root / ".prefect"), MLC_STACK_DIR=str(root / "stack"))
-    return Workspace(root, env)
+    # One thread per process: on a shared 2-core machine torch's default of one per core makes
+    # these tiny runs many times slower (and the benchmark beside them too).
+    env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    workspace = Workspace(root, env)
+    yield workspace
+    for guide, ran in workspace.outputs.items():  # shown with pytest -s
+        for command in ran:
+            print(f"{command.seconds:6.1f} s  {guide}: {command.command[:150]}")
 
 
 @pytest.fixture(scope="module")
@@ -426,12 +451,22 @@ def own_data(workspace):
     truth = make_capture(workspace.root)
     workspace.run_guide("own-data")
     script = (workspace.root / "convert_capture.py").read_text()
-    monocular = script.replace("UP_TO_SCALE = False", "UP_TO_SCALE = True").replace('OUT = Path("data/mine")', 'OUT = Path("data/mine-slam")')
-    assert "UP_TO_SCALE = True" in monocular and "data/mine-slam" in monocular
+    switches = {"UP_TO_SCALE = False": "UP_TO_SCALE = True", '"capture/site-a"': '"capture/site-a-slam"', '"data/mine"': '"data/mine-slam"'}
+    monocular = script
+    for documented, switched in switches.items():
+        assert script.count(documented) == 1, documented
+        monocular = monocular.replace(documented, switched)
     (workspace.root / "convert_monocular.py").write_text(monocular)
     workspace.run(f"{BIN}/python convert_monocular.py")
     slam_scale = workspace.run(workspace.output("own-data", "mlc scale").command.replace("data/mine", "data/mine-slam"))
-    return truth, json.loads(slam_scale.stdout)
+    # And with the camera axes a quarter turn off: validation passes, H_MLC shows it.
+    camera = "CAMERA = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])"
+    assert script.count(camera) == 1 and np.allclose(eval(camera.split(" = ")[1]), CAMERA)
+    wrong = CAMERA @ yaw_rotation(np.pi / 2)
+    (workspace.root / "convert_wrong.py").write_text(script.replace(camera, f"CAMERA = np.array({np.round(wrong, 12).tolist()})").replace('"data/mine"', '"data/mine-wrong"'))
+    workspace.run(f"{BIN}/python convert_wrong.py")
+    wrong_axes = workspace.run(workspace.output("own-data", "mlc evaluate").command.replace("data/mine", "data/mine-wrong"))
+    return truth, json.loads(slam_scale.stdout), json.loads(wrong_axes.stdout)
 
 
 @pytest.fixture(scope="module")
@@ -487,7 +522,7 @@ def test_every_guide_is_here_and_its_blocks_are_known_kinds():
 
 
 def test_own_data(own_data, workspace):
-    truth, slam_scale = own_data
+    truth, slam_scale, wrong_axes = own_data
     mine = workspace.root / "data" / "mine"
     assert "12 frames in 2 rooms written to data/mine" in workspace.output("own-data", "convert_capture.py").stdout
     # The script undoes the export's conventions: our poses and heights come back exactly.
@@ -497,7 +532,8 @@ def test_own_data(own_data, workspace):
         np.testing.assert_allclose(written["quaternion"], geometry["quaternion"], atol=1e-9)
         assert written["cam_h"] == pytest.approx(geometry["cam_h"], abs=1e-9)
         monocular = json.loads((mine.parent / "mine-slam" / "geometry_info" / f"{name}.json").read_text())
-        assert "cam_h" not in monocular and monocular["translation"] == written["translation"]
+        assert "cam_h" not in monocular and monocular["quaternion"] == written["quaternion"]
+        np.testing.assert_allclose(monocular["translation"], np.array(geometry["translation"]) / SLAM_UNIT, atol=1e-9)
 
     scene_list_example, scale_example, validate_example = json_blocks("own-data")
     slam_list = json.loads((mine.parent / "mine-slam" / "scene_list__training.json").read_text())
@@ -507,8 +543,8 @@ def test_own_data(own_data, workspace):
     assert same_shape(scale_example, metric) and same_shape(scale_example, slam_scale)
     for estimate in metric["rooms"].values():  # metric poses and the right cam_h: a scale of about 1
         assert estimate["status"] == "ok" and estimate["scale"] == pytest.approx(1.0, rel=0.05)
-    for estimate in slam_scale["rooms"].values():  # no cam_h: metres into camera heights (1.2 to 1.8 m here)
-        assert estimate["status"] == "ok" and CAM_H_RANGE_M[0] - 0.1 < 1 / estimate["scale"] < CAM_H_RANGE_M[1] + 0.1
+    for estimate in slam_scale["rooms"].values():  # no cam_h: SLAM units into camera heights
+        assert estimate["status"] == "ok" and estimate["scale"] == pytest.approx(SLAM_UNIT / TRIPOD_H_M, rel=0.05)
 
     validate = workspace.output("own-data", "mlc validate")
     assert json.loads(validate.stdout) == {"rooms": {"room1": 6, "room2": 6}, "rejected": []}
@@ -524,7 +560,8 @@ def test_own_data(own_data, workspace):
     assert json.loads(report.replace("data/mine-broken", "data/mine")) == validate_example
 
     evaluated = json.loads(workspace.output("own-data", "mlc evaluate").stdout)
-    assert evaluated["rooms"] == 2 and evaluated["frames"] == 0 and np.isnan(evaluated["iou_2d"]) and 0 < evaluated["h_mlc"] < 20
+    assert evaluated["rooms"] == 2 and evaluated["frames"] == 0 and evaluated["iou_2d"] is None and 0 < evaluated["h_mlc"] < 20
+    assert wrong_axes["h_mlc"] > evaluated["h_mlc"] + 0.1  # the guide: wrong axes pass validation but raise H_MLC
     assert sorted(p.name for p in (workspace.root / "pictures" / "room1").glob("*.png")) == ["room1_density.png", "room1_floor_plan.png", "room1_overlay.png"]
 
 
@@ -549,7 +586,7 @@ def test_registry(registry, adapted):
     assert [m["name"] for m in served["/api/2.0/mlflow/registered-models/search"]["registered_models"]] == ["room-layout"]
 
     listed = registry.output("registry", "_registry_").stdout.splitlines()
-    assert listed[0] in ("aliases: {'candidate': '1', 'champion': '1'}", "aliases: {'champion': '1', 'candidate': '1'}")
+    assert listed[0] in ("aliases: {'candidate': 1, 'champion': 1}", "aliases: {'champion': 1, 'candidate': 1}")
     parent = (registry.root / CHECKPOINT).resolve()
     assert listed[1] == f"version 1: h_mlc {adapted['h_mlc']:.3f} on room1,room2, epoch {adapted['selected_epoch']}, from {parent}"
     champion_line = re.fullmatch(r"champion: 1 (\S+) (HorizonNetConfig\(.*\))", listed[2])
