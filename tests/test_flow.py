@@ -128,7 +128,7 @@ def test_no_ground_truth_is_needed_and_the_tables_round_trip(harness, tmp_path):
     assert boundaries.schema.field("phi_floor").type == pa.list_(pa.float32(), 64 * 2)
     assert vector_column(boundaries, "phi_floor").shape == (6, 128)
     frames = pd.read_parquet(tables / "frames", dtype_backend="pyarrow")
-    assert set(frames.columns) == {"room", "frame", "img_path", "img_sha256", "height", "width", "translation", "quaternion", "cam_h", "has_gt", "status", "reason"}
+    assert set(frames.columns) == {"room", "frame", "img_path", "img_sha256", "height", "width", "translation", "quaternion", "cam_h", "has_gt", "status", "reason", "scale"}  # scale: issue 9
     assert not frames["has_gt"].any() and (frames["status"] == "valid").all()
     pseudo = duckdb.sql(f"SELECT room, frame, phi_floor, std_floor, support_floor FROM read_parquet('{tables}/pseudo_labels/*/*.parquet')").fetchnumpy()
     assert len(pseudo["frame"]) == 6
