@@ -481,8 +481,9 @@ def adapt(
     winner = min(fine_tunes, key=lambda run: run.selected["h_mlc"])
     summary.update(run_id=winner.run_id, selected_epoch=winner.selected_epoch, h_mlc=winner.selected["h_mlc"], lr=winner.lr)
     registered = progress.settle("register", {"register": register.submit(data, split, rooms, scales, winner, str(parent), parent_sha, data_key, tables, uri, str(work), model_name)})
-    if "register" in registered:
-        summary.update({k: registered["register"][k] for k in ("registered_version", "champion_version", "champion_moved")})
+    if "register" not in registered:  # the tracking server is what failed, most likely: the next run draws the pictures
+        return finish(summary, progress, ingested, tables, uri, work)
+    summary.update({k: registered["register"][k] for k in ("registered_version", "champion_version", "champion_moved")})
     pictured = progress.settle("pictures", {"pictures": tasks["pictures"].submit(
         data, split, rooms, scales, winner, aggregate, tables, str(work / "pictures" / winner.key[:16]), uri, content_key=digest("pictures", data_key, checkpoints_key, winner.run_id),
     )})

@@ -286,47 +286,26 @@ def file_size_limit(limit: int):
     return apply
 
 
-@pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="the shipped checkpoint is missing")
 @contextlib.contextmanager
 def small_file_system(path: Path, size: str):
-    """A tmpfs of ``size`` mounted at ``path`` (root only); skips the test where mounting is not allowed."""
+    """A tmpfs of ``size`` mounted at ``path`` (root only); None where mounting is not allowed."""
     path.mkdir(parents=True, exist_ok=True)
     mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True, text=True)
     if mounted.returncode != 0:
-        pytest.skip(f"cannot mount a small file system here: {mounted.stderr.strip()}")
+        yield None
+        return
     try:
         yield path
     finally:
         subprocess.run(["umount", "-l", str(path)], check=False)
 
 
-def test_a_full_file_system_is_a_clear_failure_that_loses_nothing(tmp_path):
-    data = tmp_path / "data"
-    generate_dataset(data, SynthConfig(rooms=2, seed=26, **TINY))
-    env = {**os.environ, "PREFECT_HOME": str(tmp_path / "prefect")}
-    with small_file_system(tmp_path / "small", "5m") as work:
-        full = subprocess.run(adapt_command(data, work, 1), capture_output=True, text=True, timeout=600, env=env)
-        assert full.returncode == 1, full.stderr[-3000:]
-        summary = json.loads(full.stdout)
-        # The tables fit in 5 MiB; the first fine-tuning checkpoint (about 6 MB) does not.
-        assert summary["failed_tasks"] == [{"stage": "fine_tune", "name": "lr=5e-05", "reason": "[Errno 28] No space left on device"}]
-        assert summary["stages"]["pseudo_labels"]["computed"] == 2 and summary["registered_version"] is None
-        assert "Retry 1/3" not in full.stderr  # a lasting error is not retried
-        assert not [p for p in work.rglob("*.pth")] and not [p for p in work.rglob("*.tmp")]  # nothing half-written is left
-        for table in work.glob("tables/*/*/*.parquet"):
-            pq.read_table(table)  # whatever was written reads whole
-
-        subprocess.run(["mount", "-o", "remount,size=512m", str(work)], check=True)  # room again
-        again = subprocess.run(adapt_command(data, work, 1), capture_output=True, text=True, timeout=600, env=env)
-        assert again.returncode == 0, again.stderr[-3000:]
-        resumed = json.loads(again.stdout)
-        assert resumed["registered_version"] == "1" and resumed["stages"]["fine_tune"]["computed"] == 1
-
-
 def test_a_read_only_work_directory_is_a_clear_error(tmp_path):
     data = tmp_path / "data"
     generate_dataset(data, SynthConfig(rooms=2, seed=27, **TINY))
     with small_file_system(tmp_path / "readonly", "8m") as work:
+        if work is None:
+            pytest.skip("cannot mount a small file system here (root only)")
         (work / "kept.txt").write_text("an earlier run's file")
         subprocess.run(["mount", "-o", "remount,ro", str(work)], check=True)
         refused = subprocess.run(adapt_command(data, work, 1), capture_output=True, text=True, timeout=300)
@@ -335,20 +314,32 @@ def test_a_read_only_work_directory_is_a_clear_error(tmp_path):
         assert (work / "kept.txt").read_text() == "an earlier run's file"
 
 
-def test_no_room_to_write_checkpoints_is_a_clear_failure_that_loses_nothing(tmp_path):
-    data, work = tmp_path / "data", tmp_path / "work"
+@pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="the shipped checkpoint is missing")
+def test_no_room_to_write_is_a_clear_failure_that_loses_nothing(tmp_path):
+    """A real full file system: the work directory on a 5 MiB tmpfs (where the tests may mount one),
+    so the tables fit and the first checkpoint (about 6 MB) does not; elsewhere a 4 MiB file-size
+    limit stands in for it (writes fail with EFBIG instead of ENOSPC)."""
+    data = tmp_path / "data"
     generate_dataset(data, SynthConfig(rooms=2, seed=25, **TINY))
-    env = {**os.environ, "PREFECT_HOME": str(tmp_path / "prefect")}  # a fresh, small Prefect database under the limit
-    full = subprocess.run(adapt_command(data, work, 1), capture_output=True, text=True, timeout=600, env=env, preexec_fn=file_size_limit(4 << 20))
-    assert full.returncode == 1, full.stderr[-3000:]
-    summary = json.loads(full.stdout)
-    [failure] = summary["failed_tasks"]
-    assert failure["stage"] == "fine_tune" and "File too large" in failure["reason"]
-    assert summary["stages"]["fine_tune"] == {"computed": 0, "cached": 0, "failed": 1} and summary["registered_version"] is None
-    assert "Retry 1/3" not in full.stderr  # a lasting error is not retried
-    assert not [p for p in work.rglob("*.pth")] and not [p for p in work.rglob("*.tmp")]  # nothing half-written is left
+    env = {**os.environ, "PREFECT_HOME": str(tmp_path / "prefect")}  # a fresh, small Prefect database
+    with small_file_system(tmp_path / "small", "5m") as mounted:
+        work = mounted or tmp_path / "work"
+        limit = None if mounted else file_size_limit(4 << 20)
+        full = subprocess.run(adapt_command(data, work, 1), capture_output=True, text=True, timeout=600, env=env, preexec_fn=limit)
+        assert full.returncode == 1, full.stderr[-3000:]
+        summary = json.loads(full.stdout)
+        [failure] = summary["failed_tasks"]
+        assert failure["stage"] == "fine_tune" and ("No space left on device" if mounted else "File too large") in failure["reason"]
+        assert summary["stages"]["pseudo_labels"]["computed"] == 2 and summary["registered_version"] is None
+        assert "Retry 1/3" not in full.stderr  # a lasting error is not retried
+        assert not [p for p in work.rglob("*.pth")] and not [p for p in work.rglob("*.tmp")]  # nothing half-written is left
+        for table in work.glob("tables/*/*/*.parquet"):
+            pq.read_table(table)  # whatever was written reads whole
 
-    again = subprocess.run(adapt_command(data, work, 1), capture_output=True, text=True, timeout=600, env=env)
-    assert again.returncode == 0, again.stderr[-3000:]
-    resumed = json.loads(again.stdout)
-    assert resumed["stages"]["infer"] == {"computed": 0, "cached": 2, "failed": 0} and resumed["registered_version"] == "1"
+        if mounted:
+            subprocess.run(["mount", "-o", "remount,size=512m", str(work)], check=True)  # room again
+        again = subprocess.run(adapt_command(data, work, 1), capture_output=True, text=True, timeout=600, env=env)
+        assert again.returncode == 0, again.stderr[-3000:]
+        resumed = json.loads(again.stdout)
+        assert resumed["stages"]["infer"] == {"computed": 0, "cached": 2, "failed": 0}
+        assert resumed["registered_version"] == "1" and resumed["stages"]["fine_tune"]["computed"] == 1
