@@ -45,7 +45,7 @@ from mlc.pictures import room_pictures
 from mlc.pseudo_labels import multiview_pseudo_labels
 from mlc.scale import recover_scale
 from mlc.scenes.mvl import POSE_KINDS, InvalidInput, Room, first_listing, load_room, read_scene_list, read_scene_metadata, room_fingerprint
-from mlc.tables import SCORE_METRICS, boundaries_table, boundary_columns, frames_table, frames_with_scale, pseudo_labels_table, read_partition, scores_table, write_partition
+from mlc.tables import SCORE_METRICS, boundaries_table, boundary_columns, frames_table, frames_with_scale, pseudo_labels_table, partition_provenance, read_partition, scores_table, write_partition
 from mlc.training.self_training import EpochScore, RoomPseudoLabels, SelfTrainingConfig, dataset_h_mlc, self_train
 
 STAGES = ("ingest", "infer", "pseudo_labels", "fine_tune", "score", "register")
@@ -140,7 +140,7 @@ def ingest_room(data_dir: str, split: str, room: str, names: list, owner: dict[s
     up_to_scale = declared_up_to_scale or (loaded is not None and not loaded.cam_h_given)
     image_sha = {f.name: file_sha256(f.image_path) for f in frames}
     rows = frames_table(room, frames, [r for r in rejected if r.frame != room], image_sha, scale=None if up_to_scale else 1.0)
-    write_partition(Path(tables), "frames", room, rows)
+    write_partition(Path(tables), "frames", room, rows, provenance=[content_key])
     for rejection in rejected:
         get_run_logger().warning("rejected %s (%s): %s", rejection.frame, rejection.path, rejection.reason)
     if loaded is None:
@@ -162,7 +162,7 @@ def infer_room(data_dir: str, split: str, room: str, frames: tuple[str, ...], ch
     loaded = reload_room(data_dir, split, room, frames)
     model = load_horizonnet(Path(checkpoint)).to(best_device())
     phi = np.stack(predict_boundaries(model, loaded.frames))
-    return str(write_partition(Path(tables), "boundaries", room, boundaries_table(room, list(frames), phi, checkpoint_sha)))
+    return str(write_partition(Path(tables), "boundaries", room, boundaries_table(room, list(frames), phi, checkpoint_sha), provenance=[content_key]))
 
 
 def read_boundaries(tables: str, room: str) -> np.ndarray:
@@ -176,7 +176,8 @@ def scale_room(data_dir: str, split: str, room: str, frames: tuple[str, ...], ta
     estimate = recover_scale(read_boundaries(tables, room), loaded.poses, loaded.cam_h)
     if estimate.scale is None:
         raise RoomUnscalable(f"unscalable: {estimate.reason}")
-    write_partition(Path(tables), "frames", room, frames_with_scale(read_partition(Path(tables), "frames", room), estimate.scale))
+    rows = frames_with_scale(read_partition(Path(tables), "frames", room), estimate.scale)
+    write_partition(Path(tables), "frames", room, rows, provenance=[*partition_provenance(Path(tables), "frames", room), content_key])
     get_run_logger().info("room %s: scale %.4g", room, estimate.scale)
     return estimate.scale
 
@@ -187,7 +188,7 @@ def pseudo_label_room(data_dir: str, split: str, room: str, frames: tuple[str, .
     loaded = reload_room(data_dir, split, room, frames, scale)
     labels = multiview_pseudo_labels(read_boundaries(tables, room), loaded.poses, loaded.cam_h, aggregate)
     rows = pseudo_labels_table(room, list(frames), labels.phi, labels.std, labels.support, digest(aggregate))
-    return str(write_partition(Path(tables), "pseudo_labels", room, rows))
+    return str(write_partition(Path(tables), "pseudo_labels", room, rows, provenance=[content_key]))
 
 
 def read_pseudo_labels(tables: str, room: Room) -> RoomPseudoLabels:
@@ -272,7 +273,7 @@ def score_room(data_dir: str, split: str, room: str, frames: tuple[str, ...], ha
                 summary = evaluate_rooms(load_horizonnet(Path(entry["checkpoint"])).to(best_device()), {room: loaded}).summary()
                 metrics = {k: summary[k] for k in SCORE_METRICS if summary.get("frames")}
             rows.append({"run_id": run.run_id, "checkpoint": entry["checkpoint"], "epoch": entry["epoch"], "room": room, "h_mlc": entry["room_h_mlc"][room], **metrics})
-    return str(write_partition(Path(tables), "scores", room, scores_table(rows)))
+    return str(write_partition(Path(tables), "scores", room, scores_table(rows), provenance=[content_key]))
 
 
 def ground_truth_by_epoch(tables: str, rooms: dict[str, tuple[str, ...]]) -> dict[str, dict[int, dict[str, float]]]:
@@ -388,6 +389,18 @@ class Progress:
         return results
 
 
+# The room table each per-room stage writes: a cached stage whose file was since replaced (by a
+# run with another checkpoint, say) or removed is run again, so the tables always hold what the
+# cached results describe.
+STAGE_TABLES = {"ingest": "frames", "infer": "boundaries", SCALE_STAGE: "frames", "pseudo_labels": "pseudo_labels", "score": "scores"}
+
+
+def submit_room_stage(stage_task, stage: str, tables: str, room: str, *args: Any, content_key: str) -> PrefectFuture:
+    """Submit a per-room stage; refresh its cache when its table no longer carries its key."""
+    current = content_key in partition_provenance(Path(tables), STAGE_TABLES[stage], room)
+    return (stage_task if current else stage_task.with_options(refresh_cache=True)).submit(*args, content_key=content_key)
+
+
 def configured(stage_task, workdir: Path):
     """The task with its results and cache records stored in the work directory."""
     return stage_task.with_options(result_storage=workdir / "prefect" / "results", cache_policy=CONTENT.configure(key_storage=str(workdir / "prefect" / "cache")))
@@ -436,22 +449,22 @@ def adapt(
     owner = first_listing(scenes)
     logger.info("%d rooms in %s (split %s, %s poses); checkpoint %s", len(scenes), data, split, "up-to-scale" if up_to_scale else "metric", parent)
     ingested = progress.settle("ingest", {
-        room: tasks["ingest"].submit(data, split, room, names, owner, up_to_scale, tables, content_key=digest("ingest", split, room, up_to_scale, listed_elsewhere(names, owner, room), room_fingerprint(Path(data), names)))
+        room: submit_room_stage(tasks["ingest"], "ingest", tables, room, data, split, room, names, owner, up_to_scale, tables, content_key=digest("ingest", split, room, up_to_scale, listed_elsewhere(names, owner, room), room_fingerprint(Path(data), names)))
         for room, names in scenes.items()
     })
     inferred = progress.settle("infer", {
-        room: tasks["infer"].submit(data, split, room, r.frames, str(parent), parent_sha, tables, content_key=digest("infer", r.images_key, parent_sha))
+        room: submit_room_stage(tasks["infer"], "infer", tables, room, data, split, room, r.frames, str(parent), parent_sha, tables, content_key=digest("infer", r.images_key, parent_sha))
         for room, r in ingested.items()
     })
     to_scale = [room for room in inferred if ingested[room].up_to_scale]
     if to_scale:
         progress.stages[SCALE_STAGE] = StageCounts()
     scales = {room: 1.0 for room in inferred if not ingested[room].up_to_scale} | progress.settle(SCALE_STAGE, {
-        room: tasks[SCALE_STAGE].submit(data, split, room, ingested[room].frames, tables, content_key=digest(SCALE_STAGE, ingested[room].images_key, ingested[room].poses_key, parent_sha))
+        room: submit_room_stage(tasks[SCALE_STAGE], SCALE_STAGE, tables, room, data, split, room, ingested[room].frames, tables, content_key=digest(SCALE_STAGE, ingested[room].images_key, ingested[room].poses_key, parent_sha))
         for room in to_scale
     })
     labelled = progress.settle("pseudo_labels", {
-        room: tasks["pseudo_labels"].submit(data, split, room, ingested[room].frames, scale, aggregate, tables, content_key=digest("pseudo_labels", ingested[room].images_key, ingested[room].poses_key, scale, parent_sha, aggregate))
+        room: submit_room_stage(tasks["pseudo_labels"], "pseudo_labels", tables, room, data, split, room, ingested[room].frames, scale, aggregate, tables, content_key=digest("pseudo_labels", ingested[room].images_key, ingested[room].poses_key, scale, parent_sha, aggregate))
         for room, scale in scales.items()
     })
     rooms = {room: ingested[room].frames for room in sorted(labelled)}
@@ -475,7 +488,7 @@ def adapt(
     fine_tunes = list(runs.values())
     checkpoints_key = digest([run.key for run in fine_tunes])
     progress.settle("score", {
-        room: tasks["score"].submit(data, split, room, frames, ingested[room].has_gt, fine_tunes, tables, content_key=digest("score", ingested[room].files_key, checkpoints_key))
+        room: submit_room_stage(tasks["score"], "score", tables, room, data, split, room, frames, ingested[room].has_gt, fine_tunes, tables, content_key=digest("score", ingested[room].files_key, checkpoints_key))
         for room, frames in rooms.items()
     })
     winner = min(fine_tunes, key=lambda run: run.selected["h_mlc"])

@@ -15,6 +15,7 @@ or the new one, never half of one; hidden files are skipped by pyarrow and by ``
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from urllib.parse import quote
 
@@ -27,6 +28,7 @@ from mlc.geometry import CEILING, FLOOR
 from mlc.scenes.mvl import Frame, Rejection
 
 PART_NAME = "part-0.parquet"
+PROVENANCE_KEY = b"mlc.provenance"  # schema metadata: the keys of the stage runs that wrote a file
 
 
 def _vectors(values: np.ndarray, value_type: pa.DataType) -> pa.FixedSizeListArray:
@@ -134,13 +136,29 @@ def partition_path(tables_dir: Path, table: str, room: str) -> Path:
     return Path(tables_dir) / table / quote(room, safe="") / PART_NAME
 
 
-def write_partition(tables_dir: Path, table: str, room: str, rows: pa.Table) -> Path:
-    """Write (or replace) one room's file of ``table`` atomically; returns its path."""
+def write_partition(tables_dir: Path, table: str, room: str, rows: pa.Table, provenance: Sequence[str] = ()) -> Path:
+    """Write (or replace) one room's file of ``table`` atomically; returns its path.
+
+    ``provenance``: the keys of what wrote these rows (kept in the file's schema metadata), so
+    that a cached stage can tell whether the file is still the one it wrote.
+    """
+    if provenance:
+        rows = rows.replace_schema_metadata({**(rows.schema.metadata or {}), PROVENANCE_KEY: "|".join(provenance).encode()})
     sink = pa.BufferOutputStream()
     pq.write_table(rows, sink)
     path = partition_path(tables_dir, table, room)
     write_bytes_atomic(path, sink.getvalue().to_pybytes())
     return path
+
+
+def partition_provenance(tables_dir: Path, table: str, room: str) -> tuple[str, ...]:
+    """The provenance keys of one room's file of ``table`` (empty when it is missing, unreadable or has none)."""
+    try:
+        metadata = pq.read_schema(partition_path(tables_dir, table, room)).metadata or {}
+    except (OSError, pa.ArrowException):
+        return ()
+    value = metadata.get(PROVENANCE_KEY)
+    return tuple(value.decode().split("|")) if value else ()
 
 
 def read_partition(tables_dir: Path, table: str, room: str) -> pa.Table:

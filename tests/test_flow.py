@@ -202,3 +202,24 @@ def test_ground_truth_by_epoch_leaves_out_rooms_without_scores(tmp_path):
     by_epoch = ground_truth_by_epoch(str(tmp_path), {"a": ("f",), "unlabelled": ("g",), "scoring-failed": ("h",)})
     assert by_epoch["r"][0]["iou_2d"] == pytest.approx(0.5) and by_epoch["r"][1]["iou_2d"] == pytest.approx(0.7)
     assert ground_truth_by_epoch(str(tmp_path), {"scoring-failed": ("h",)}) == {}
+
+
+def test_a_table_replaced_or_removed_behind_the_cache_is_written_again(harness, tmp_path):
+    from mlc.tables import partition_path, partition_provenance, read_partition, write_partition
+
+    data, work = tmp_path / "data", tmp_path / "work"
+    generate_dataset(data, SynthConfig(rooms=2, seed=4, **TINY))
+    first = run(data, work)
+    room_a, room_b = sorted(rooms_of(data))
+    tables = work / "tables"
+    pseudo_b = read_partition(tables, "pseudo_labels", room_b)
+    partition_path(tables, "boundaries", room_a).unlink()  # removed by hand
+    write_partition(tables, "pseudo_labels", room_b, pseudo_b.slice(0, 1), provenance=["another run"])  # replaced by another run
+
+    second = run(data, work)
+    assert computed(second)["infer"] == 1 and computed(second)["pseudo_labels"] == 1  # those two files, nothing else
+    assert second["stages"]["ingest"]["cached"] == 2 and second["stages"]["fine_tune"]["cached"] == 1
+    assert read_partition(tables, "boundaries", room_a).num_rows == 3
+    assert read_partition(tables, "pseudo_labels", room_b).equals(pseudo_b)  # the same rows as the first run wrote
+    assert partition_provenance(tables, "pseudo_labels", room_b) != ("another run",)
+    assert second["h_mlc"] == first["h_mlc"]
