@@ -32,7 +32,8 @@ from mlc.evaluation import evaluate_rooms  # noqa: E402
 from mlc.inference import room_predictions  # noqa: E402
 from mlc.inference import best_device  # noqa: E402
 from mlc.models.checkpoints import SHIPPED_CHECKPOINT, load_horizonnet  # noqa: E402
-from mlc.scenes import load_split, read_label  # noqa: E402
+from mlc.scenes import load_split  # noqa: E402
+from mlc.scenes.mvl import read_room_labels  # noqa: E402
 from mlc.scenes.dataset import LayoutSample  # noqa: E402
 from mlc.synth.generate import SynthConfig, generate_dataset  # noqa: E402
 from mlc.training.mean_teacher import MeanTeacherConfig, mean_teacher_train  # noqa: E402
@@ -93,7 +94,7 @@ def supervised_run(model, rooms, out: Path, config: SelfTrainingConfig):
     """The upper bound: the same fine-tuning budget on the training rooms' ground truth (plain L1)."""
     labels = {}
     for name, room in rooms.items():
-        phi = np.stack([read_label(f.label_path, f.width) for f in room.frames])
+        phi = read_room_labels(room)
         labels[name] = RoomPseudoLabels(room=room, phi=phi, std=np.zeros_like(phi))
     return self_train(model, rooms, labels, out, replace(config, loss="l1"))
 

@@ -25,7 +25,8 @@ from mlc.entropy import h_mlc, h_mlc_scale_free  # noqa: E402
 from mlc.geometry import FLOOR  # noqa: E402
 from mlc.inference import room_predictions  # noqa: E402
 from mlc.models.checkpoints import load_horizonnet  # noqa: E402
-from mlc.scenes import load_split, read_label  # noqa: E402
+from mlc.scenes import load_split  # noqa: E402
+from mlc.scenes.mvl import read_room_labels  # noqa: E402
 from mlc.synth.generate import SynthConfig, generate_dataset  # noqa: E402
 
 METHODS = ("Supervised upper bound", "360-MLC (Setting 2)")
@@ -36,7 +37,7 @@ def distance_ratio(rooms, predictions) -> float:
     """Median over labelled floor columns of predicted / true floor distance (cam_h / tan(phi))."""
     ratios = []
     for name, room in rooms.items():
-        truth = np.stack([read_label(f.label_path, f.width) for f in room.frames])[:, FLOOR]
+        truth = read_room_labels(room)[:, FLOOR]
         predicted = predictions[name][:, FLOOR]
         usable = (truth > 0.05) & (predicted > 0.05)
         ratios.append(np.tan(truth[usable]) / np.tan(predicted[usable]))

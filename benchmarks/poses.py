@@ -31,7 +31,8 @@ from common import write_section  # noqa: E402
 from mlc.inference import best_device, room_predictions  # noqa: E402
 from mlc.models.checkpoints import load_horizonnet  # noqa: E402
 from mlc.scale import recover_scale  # noqa: E402
-from mlc.scenes import load_split, read_label  # noqa: E402
+from mlc.scenes import load_split  # noqa: E402
+from mlc.scenes.mvl import read_room_labels  # noqa: E402
 from mlc.synth.generate import SynthConfig, generate_dataset  # noqa: E402
 from mlc.training.self_training import SelfTrainingConfig, pseudo_label_rooms, self_train  # noqa: E402
 
@@ -94,7 +95,7 @@ def rescaled(rooms: dict, estimates: list[dict]) -> dict:
 
 
 def ground_truth(rooms: dict) -> dict[str, np.ndarray]:
-    return {name: np.stack([read_label(f.label_path, f.width) for f in room.frames]) for name, room in rooms.items()}
+    return {name: read_room_labels(room) for name, room in rooms.items()}
 
 
 def adapt(rooms: dict, out: Path, config: SelfTrainingConfig, test_rooms: dict) -> list[dict]:

@@ -137,7 +137,7 @@ def ingest_room(data_dir: str, split: str, room: str, names: list, owner: dict[s
     """Validate one room and write its ``frames`` rows (rejected frames with their reasons)."""
     loaded, rejected = load_room(Path(data_dir), split, room, names, owner)
     frames = list(loaded.frames) if loaded else []
-    up_to_scale = declared_up_to_scale or (loaded is not None and not loaded.cam_h_given)
+    up_to_scale = loaded is not None and loaded.needs_scale(declared_up_to_scale)
     image_sha = {f.name: file_sha256(f.image_path) for f in frames}
     rows = frames_table(room, frames, [r for r in rejected if r.frame != room], image_sha, scale=None if up_to_scale else 1.0)
     write_partition(Path(tables), "frames", room, rows, provenance=[content_key])

@@ -255,7 +255,7 @@ def show(
         before = predict_boundaries(before_model, chosen.frames, progress=bar.update)
         after = before if checkpoint is None else predict_boundaries(after_model, chosen.frames, progress=bar.update)
     note = "no --checkpoint: before and after are the same model" if checkpoint is None else None
-    if read_scene_metadata(data_dir, split)["poses"] == "up-to-scale" or not chosen.cam_h_given:
+    if chosen.needs_scale(read_scene_metadata(data_dir, split)["poses"] == "up-to-scale"):
         estimate = recover_scale(np.stack(after), chosen.poses, chosen.cam_h)
         if estimate.scale is None:
             typer.echo(f"error: room {room} has up-to-scale poses and is unscalable: {estimate.reason}", err=True)
@@ -311,12 +311,13 @@ def adapt(
     from flows.adapt import UnusableWorkdir, run_adapt, writable_workdir
     from mlc.models.checkpoints import CheckpointError
     from mlc.scenes import DataDirError
+    from mlc.scenes.mvl import POSE_KINDS
 
     if task_runner not in ("thread", "dask"):
         typer.echo(f"error: --task-runner must be thread or dask, got {task_runner!r}", err=True)
         raise typer.Exit(code=2)
-    if poses not in (None, "metric", "up-to-scale"):
-        typer.echo(f"error: --poses must be metric or up-to-scale, got {poses!r}", err=True)
+    if poses not in (None, *POSE_KINDS):
+        typer.echo(f"error: --poses must be one of {', '.join(POSE_KINDS)}, got {poses!r}", err=True)
         raise typer.Exit(code=2)
     try:
         writable_workdir(str(workdir))  # before a Prefect server starts, so the error is one line

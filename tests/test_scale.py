@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -12,8 +13,8 @@ from typer.testing import CliRunner
 from mlc.cli import app
 from mlc.models.checkpoints import SHIPPED_CHECKPOINT
 from mlc.scale import camera_spread, recover_scale, scaled_poses
-from mlc.scenes import load_split, read_label
-from mlc.scenes.mvl import parse_geometry, read_scene_metadata
+from mlc.scenes import load_split
+from mlc.scenes.mvl import InvalidInput, parse_geometry, read_room_labels, read_scene_metadata
 from mlc.synth.generate import SynthConfig, generate_dataset
 
 POSE_SCALE = 3.7
@@ -25,10 +26,6 @@ def up_to_scale_data(tmp_path_factory) -> Path:
     data = tmp_path_factory.mktemp("up_to_scale")
     generate_dataset(data, SynthConfig(domain="source", rooms=2, views=6, height=128, seed=3, pose_scale=POSE_SCALE))
     return data
-
-
-def ground_truth(room) -> np.ndarray:
-    return np.stack([read_label(f.label_path, f.width) for f in room.frames])
 
 
 def test_the_generator_declares_up_to_scale_poses_and_scales_the_translations(up_to_scale_data, tmp_path):
@@ -45,7 +42,7 @@ def test_the_generator_declares_up_to_scale_poses_and_scales_the_translations(up
 
 def test_exact_boundaries_recover_the_scale_within_2_percent(up_to_scale_data):
     for room in load_split(up_to_scale_data).rooms.values():
-        estimate = recover_scale(ground_truth(room), room.poses, room.cam_h)
+        estimate = recover_scale(read_room_labels(room), room.poses, room.cam_h)
         assert estimate.status == "ok", estimate.reason
         assert 1 / estimate.scale == pytest.approx(POSE_SCALE, rel=0.02)
         # The curve has its minimum there: a wrong scale is less consistent.
@@ -66,7 +63,7 @@ def test_cameras_at_one_place_are_unscalable(up_to_scale_data):
     room = next(iter(load_split(up_to_scale_data).rooms.values()))
     poses = room.poses.copy()
     poses[:, :3, 3] = poses[0, :3, 3]
-    estimate = recover_scale(ground_truth(room), poses, room.cam_h)
+    estimate = recover_scale(read_room_labels(room), poses, room.cam_h)
     assert estimate.status == "unscalable" and "one place" in estimate.reason
 
 
@@ -133,3 +130,11 @@ def test_bad_scene_list_metadata_is_an_error_of_the_data_directory(tmp_path):
     with pytest.raises(DataDirError, match="poses must be one of metric, up-to-scale"):
         read_scene_metadata(data, "training")
     assert list(load_split(data).rooms) == list(scenes)  # the metadata is not a room
+
+
+def test_read_room_labels_needs_a_label_for_every_frame(up_to_scale_data):
+    room = next(iter(load_split(up_to_scale_data).rooms.values()))
+    assert read_room_labels(room).shape == (6, 2, 256)
+    unlabelled = replace(room, frames=(replace(room.frames[0], label_path=None), *room.frames[1:]))
+    with pytest.raises(InvalidInput, match="frames without labels"):
+        read_room_labels(unlabelled)

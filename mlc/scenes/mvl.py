@@ -122,6 +122,10 @@ class Room:
         """Whether the files give the camera heights (else 1.0 stands in and the poses are up to scale)."""
         return all(frame.geometry.cam_h_given for frame in self.frames)
 
+    def needs_scale(self, declared_up_to_scale: bool) -> bool:
+        """Whether the room's translations are up to scale: declared so, or its frames give no cam_h."""
+        return declared_up_to_scale or not self.cam_h_given
+
     def rescaled(self, scale: float) -> Room:
         """The room with every frame's translation multiplied by ``scale`` (a recovered scale, :mod:`mlc.scale`)."""
         frames = tuple(replace(f, geometry=replace(f.geometry, translation=f.geometry.translation * scale)) for f in self.frames)
@@ -258,6 +262,14 @@ def read_geometry(path: Path) -> FrameGeometry:
     except ValueError as error:
         raise InvalidInput(f"malformed JSON: {error}") from error
     return parse_geometry(info)
+
+
+def read_room_labels(room: Room) -> np.ndarray:
+    """The ground-truth ``phi_coords`` (N, 2, W) of a room whose frames all have labels."""
+    missing = [f.name for f in room.frames if f.label_path is None]
+    if missing:
+        raise InvalidInput(f"room {room.name}: frames without labels: {', '.join(missing)}")
+    return np.stack([read_label(f.label_path, f.width) for f in room.frames])
 
 
 def read_label(path: Path, width: int) -> np.ndarray:
