@@ -3,26 +3,32 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup demo test bench clean
+.PHONY: setup lock demo test bench clean
 
-# Re-installs only when pyproject.toml changes.
-$(VENV)/.installed: pyproject.toml
+# Re-installs only when pyproject.toml or the lock changes. constraints.txt pins every package to
+# the version CI tested, so a fresh machine gets the same environment.
+$(VENV)/.installed: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[dev]'
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[dev]'
 	touch $@
+
+## Rewrite the lock from the current environment (after changing the dependencies in pyproject.toml).
+lock: setup
+	{ echo "# The versions CI tested; the set-up installs with these constraints (make lock rewrites them)."; \
+	  $(BIN)/pip freeze --exclude-editable | sed 's/^torch==\([0-9.]*\)+cpu$$/torch==\1/'; } > constraints.txt
 
 setup: $(VENV)/.installed
 
 ## The main job on the embedded data: synthetic target-domain rooms (unlabelled in use) and
 ## labelled test rooms; the shipped model evaluated before, adapted by the Prefect flow `adapt`
-## (registered in the MLflow store under .mlc/demo/work), and the champion evaluated after.
+## (three learning rates in parallel, the epoch and rate picked by the label-free selection
+## score, registered in the MLflow store under .mlc/demo/work), and the champion evaluated after.
 DEMO := .mlc/demo
 demo: setup
-	$(BIN)/mlc synth $(DEMO)/data --domain target --rooms 6 --views 6 --height 256 --split training --seed 0
+	$(BIN)/mlc synth $(DEMO)/data --domain target --rooms 16 --views 6 --height 256 --split training --seed 0
 	$(BIN)/mlc synth $(DEMO)/data --domain target --rooms 4 --views 4 --height 256 --split testing --seed 100
 	$(BIN)/mlc evaluate $(DEMO)/data --split testing
-	$(BIN)/mlc adapt $(DEMO)/data --epochs 4 --workdir $(DEMO)/work
+	$(BIN)/mlc adapt $(DEMO)/data --epochs 4 --lr 5e-5 --lr 1e-4 --lr 3e-4 --workdir $(DEMO)/work
 	$(BIN)/mlc evaluate $(DEMO)/data --split testing --checkpoint models:/room-layout@champion --workdir $(DEMO)/work
 
 ## The test suite.

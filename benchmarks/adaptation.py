@@ -5,8 +5,9 @@ disk but only the supervised upper bound reads them), separate labelled target-d
 rooms that nothing trains or selects on, and labelled source-domain rooms for Setting 1.
 Every method starts from the shipped source-domain checkpoint and gets the same budget
 (epochs, batch size); every epoch's checkpoint is scored with H_MLC on the training rooms and
-with GT metrics on the test rooms. The reported model of a method is its lowest-H_MLC epoch;
-the oracle is its best test 2D IoU epoch.
+with GT metrics on the test rooms. The reported model of a method is its lowest-H_MLC epoch
+(the paper's official score, as in the paper; ``benchmarks/selection.py`` compares the
+selection scores); the oracle is its best test 2D IoU epoch.
 
     .venv/bin/python benchmarks/adaptation.py --quick            # a few minutes, no tables written
     .venv/bin/python benchmarks/adaptation.py --write            # the full run, about an hour on 2 cores
@@ -153,8 +154,8 @@ def main() -> None:
     results: dict[str, dict[int, list[dict]]] = {}
     for seed in scale.seeds:
         data = make_data(work / "data", scale, seed)
-        config = SelfTrainingConfig(epochs=scale.epochs, seed=seed)
-        mt_config = MeanTeacherConfig(epochs=scale.epochs, seed=seed)
+        config = SelfTrainingConfig(epochs=scale.epochs, seed=seed, selection="official")
+        mt_config = MeanTeacherConfig(epochs=scale.epochs, seed=seed, selection="official")
         for method in METHODS + ABLATIONS[1:]:
             record = run_method(method, data, work / "runs" / f"seed{seed}" / method.replace(" ", "_").replace("%", "pct"), config, mt_config)
             results.setdefault(method, {})[seed] = score_run(record, data["train"], data["test"])
@@ -222,7 +223,7 @@ def label_free_choice(work: Path, scale: Scale, candidates: list[Candidate]) -> 
 def tuning_experiment(work: Path, scale: Scale) -> dict:
     """The paper's Fig. 6: learning rates x training-set sizes, chosen by H_MLC."""
     return label_free_choice(work, scale, [
-        Candidate(f"lr{lr:g}_rooms{int(100 * fraction)}", SelfTrainingConfig(epochs=scale.epochs, lr=lr, seed=scale.seeds[0]), room_fraction=fraction)
+        Candidate(f"lr{lr:g}_rooms{int(100 * fraction)}", SelfTrainingConfig(epochs=scale.epochs, lr=lr, seed=scale.seeds[0], selection="official"), room_fraction=fraction)
         for lr in ((5e-5, 1e-4) if scale is QUICK else (1e-5, 5e-5, 1e-4))
         for fraction in ((1.0,) if scale is QUICK else (0.5, 1.0))
     ])
@@ -231,7 +232,7 @@ def tuning_experiment(work: Path, scale: Scale) -> dict:
 def std_floor_experiment(work: Path, scale: Scale) -> dict:
     """The WBC weight bound: the std floor chosen by H_MLC on the training rooms (never by ground truth)."""
     floors = (0.03, 0.1) if scale is QUICK else (0.01, 0.03, 0.1)
-    return label_free_choice(work, scale, [Candidate(f"std_floor{floor:g}", SelfTrainingConfig(epochs=scale.epochs, std_floor=floor, seed=scale.seeds[0])) for floor in floors])
+    return label_free_choice(work, scale, [Candidate(f"std_floor{floor:g}", SelfTrainingConfig(epochs=scale.epochs, std_floor=floor, seed=scale.seeds[0], selection="official")) for floor in floors])
 
 
 def render(report: dict, scale: Scale) -> str:

@@ -120,7 +120,7 @@ def main() -> None:
     used: dict[str, list[int]] = {c: [] for c in runs}
     for seed in size.seeds:
         paths = make_data(work / "data", size, seed)
-        config = SelfTrainingConfig(epochs=size.epochs, seed=seed)
+        config = SelfTrainingConfig(epochs=size.epochs, seed=seed, selection="official")  # its tables pick by the official H_MLC
         target_test, source_test = load_split(paths["test"]).rooms, load_split(paths["source test"]).rooms
         scaled, source = load_split(paths[CONDITIONS[1]]).rooms, load_split(paths["source"]).rooms
         target_estimates = scale_errors(scaled, room_predictions(fresh_model(), scaled))

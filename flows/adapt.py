@@ -9,6 +9,12 @@ pseudo-label tasks (and the fine-tune, whose data changed). Transient errors (I/
 server that does not answer) retry with backoff; a room that fails validation is reported and
 set aside, never retried, and does not fail the run.
 
+Selection (of the epoch, the learning rate and the round) uses one configured label-free score
+(:mod:`mlc.selection`); the official H_MLC is computed and logged beside it. With ``rounds``
+above 1, infer -> pseudo-label -> fine-tune repeat from the last round's selected checkpoint
+(into ``<workdir>/rounds/<k>/tables``, cached on that checkpoint's bytes) while the selection
+score improves; scoring and registration then cover every round.
+
 Results and cache records live under the work directory, next to the Parquet tables, the
 fine-tuning checkpoints and the embedded MLflow store.
 """
@@ -38,15 +44,16 @@ from prefect.tasks import exponential_backoff
 
 from flows import tracking
 from mlc.atomic import write_bytes_atomic
-from mlc.evaluation import evaluate_rooms
+from mlc.evaluation import evaluate_rooms, score_predictions
 from mlc.inference import best_device, predict_boundaries, room_predictions
 from mlc.models.checkpoints import file_sha256, load_horizonnet, resolve_checkpoint
 from mlc.pictures import room_pictures
 from mlc.pseudo_labels import multiview_pseudo_labels
 from mlc.scale import recover_scale
 from mlc.scenes.mvl import POSE_KINDS, InvalidInput, Room, first_listing, load_room, read_scene_list, read_scene_metadata, room_fingerprint
-from mlc.tables import SCORE_METRICS, boundaries_table, boundary_columns, frames_table, frames_with_scale, pseudo_labels_table, partition_provenance, read_partition, scores_table, write_partition
-from mlc.training.self_training import EpochScore, RoomPseudoLabels, SelfTrainingConfig, dataset_h_mlc, self_train
+from mlc.tables import CHECKPOINT_ROWS, SCORE_METRICS, boundaries_table, boundary_columns, frames_table, frames_with_scale, pseudo_labels_table, partition_provenance, pseudo_label_kind, read_partition, scores_table, write_partition
+from mlc.selection import DEFAULT_SELECTION, check_selection
+from mlc.training.self_training import EpochScore, RoomPseudoLabels, SelfTrainingConfig, another_round, dataset_score, self_train
 
 STAGES = ("ingest", "infer", "pseudo_labels", "fine_tune", "score", "register")
 SCALE_STAGE = "scale"  # between infer and pseudo_labels, reported only when some room's poses are up to scale
@@ -200,24 +207,28 @@ def read_pseudo_labels(tables: str, room: Room) -> RoomPseudoLabels:
 
 @dataclass(frozen=True)
 class FineTune:
-    """A finished fine-tune: its MLflow run, per-epoch scores and the lowest-H_MLC epoch."""
+    """A finished fine-tune: its MLflow run, per-epoch scores and the epoch of lowest selection score."""
 
     key: str
     run_id: str
     lr: float
     epochs: list[dict]
     selected_epoch: int
+    selection: str = DEFAULT_SELECTION
+    round_number: int = 1
 
     @property
     def selected(self) -> dict:
         return next(e for e in self.epochs if e["epoch"] == self.selected_epoch)
 
 
-@task(task_run_name="fine-tune-lr{lr}", cache_policy=CONTENT, **RETRIES)
+@task(task_run_name="fine-tune-round{round_number}-lr{lr}", cache_policy=CONTENT, **RETRIES)
 def fine_tune(
-    data_dir: str, split: str, rooms: dict[str, tuple[str, ...]], scales: dict[str, float], checkpoint: str, settings: dict, lr: float, tables: str, out_dir: str, uri: str, experiment: str, content_key: str
+    data_dir: str, split: str, rooms: dict[str, tuple[str, ...]], scales: dict[str, float], checkpoint: str, settings: dict, lr: float, round_number: int,
+    tables: str, out_dir: str, uri: str, experiment: str, content_key: str,
 ) -> FineTune:
-    """360-MLC self-training of one configuration, logged as an MLflow run (epoch by epoch).
+    """360-MLC self-training of one configuration in one round (from ``checkpoint``, on the
+    pseudo-labels in ``tables``), logged as an MLflow run (epoch by epoch).
 
     ``out_dir`` is named by the content key, so a fine-tune killed part-way resumes there after
     its last completed epoch (and continues its MLflow run) on the next flow run.
@@ -227,8 +238,9 @@ def fine_tune(
     loaded = {name: reload_room(data_dir, split, name, frames, scales[name]) for name, frames in rooms.items()}
     pseudo = {name: read_pseudo_labels(tables, room) for name, room in loaded.items()}
     config = SelfTrainingConfig(**{**settings, "lr": lr})
-    run_id = tracking.open_run(uri, experiment, content_key, f"adapt-lr{lr:g}", {"data_dir": data_dir, "split": split})
-    params = {**{k: v for k, v in asdict(config).items() if k != "augmentation"}, "checkpoint": checkpoint, "rooms": len(rooms), "frames": sum(map(len, rooms.values()))}
+    run_name = f"adapt-lr{lr:g}" if round_number == 1 else f"adapt-round{round_number}-lr{lr:g}"
+    run_id = tracking.open_run(uri, experiment, content_key, run_name, {"data_dir": data_dir, "split": split})
+    params = {**{k: v for k, v in asdict(config).items() if k != "augmentation"}, "checkpoint": checkpoint, "round": round_number, "rooms": len(rooms), "frames": sum(map(len, rooms.values()))}
     for name, value in params.items():
         mlflow.log_param(run_id, name, value)
 
@@ -240,9 +252,13 @@ def fine_tune(
         if np.isfinite(entry.loss):
             mlflow.log_metric(run_id, "loss", entry.loss, step=entry.epoch)
         mlflow.log_artifact(run_id, str(entry.checkpoint), "checkpoints")
+        mlflow.log_metric(run_id, "selection_score", entry.selection_score, step=entry.epoch)
         mlflow.log_metric(run_id, "h_mlc", entry.h_mlc, step=entry.epoch)  # last: it marks the epoch as logged
         logged.add(entry.epoch)
-        logger.info("lr %g epoch %d/%d: loss %.4f, H_MLC %.4f bits (%.0f s)", lr, entry.epoch, config.epochs, entry.loss, entry.h_mlc, entry.seconds)
+        logger.info(
+            "lr %g epoch %d/%d: loss %.4f, selection score (%s) %.4f, H_MLC %.4f bits (%.0f s)",
+            lr, entry.epoch, config.epochs, entry.loss, config.selection, entry.selection_score, entry.h_mlc, entry.seconds,
+        )
 
     try:
         model = load_horizonnet(Path(checkpoint)).to(best_device())
@@ -257,23 +273,46 @@ def fine_tune(
         raise
     mlflow.set_tag(run_id, "selected_epoch", str(record.selected_epoch))
     mlflow.set_terminated(run_id)
-    epochs = [{"epoch": e.epoch, "loss": e.loss, "h_mlc": e.h_mlc, "checkpoint": str(e.checkpoint), "room_h_mlc": e.room_h_mlc} for e in record.epochs]
-    return FineTune(key=content_key, run_id=run_id, lr=lr, epochs=epochs, selected_epoch=record.selected_epoch)
+    epochs = [
+        {"epoch": e.epoch, "loss": e.loss, "h_mlc": e.h_mlc, "selection_score": e.selection_score, "checkpoint": str(e.checkpoint), "room_h_mlc": e.room_h_mlc, "room_selection_score": e.room_selection_score}
+        for e in record.epochs
+    ]
+    return FineTune(key=content_key, run_id=run_id, lr=lr, epochs=epochs, selected_epoch=record.selected_epoch, selection=config.selection, round_number=round_number)
 
 
 @task(task_run_name="score-{room}", cache_policy=CONTENT, **RETRIES)
-def score_room(data_dir: str, split: str, room: str, frames: tuple[str, ...], has_gt: bool, fine_tunes: list[FineTune], tables: str, content_key: str) -> str:
-    """The ``scores`` rows of one room: H_MLC of every checkpoint, and GT metrics where labels exist."""
+def score_room(
+    data_dir: str, split: str, room: str, frames: tuple[str, ...], has_gt: bool, fine_tunes: list[FineTune], pseudo_labels: list[tuple[str, str]], aggregate: str, tables: str, content_key: str
+) -> str:
+    """The ``scores`` rows of one room: the selection score and H_MLC of every checkpoint, and GT
+    metrics where labels exist, also of the pseudo-labels the fine-tunes learned from
+    (``pseudo_labels``: per round, the checkpoint that predicted them and the tables holding them).
+
+    The labels are read here only, after training and selection: nothing downstream of this
+    table trains or selects.
+    """
     loaded = reload_room(data_dir, split, room, frames) if has_gt else None
     rows = []
     for run in fine_tunes:
         for entry in run.epochs:
             metrics: dict = {}
             if loaded is not None:
-                summary = evaluate_rooms(load_horizonnet(Path(entry["checkpoint"])).to(best_device()), {room: loaded}).summary()
-                metrics = {k: summary[k] for k in SCORE_METRICS if summary.get("frames")}
-            rows.append({"run_id": run.run_id, "checkpoint": entry["checkpoint"], "epoch": entry["epoch"], "room": room, "h_mlc": entry["room_h_mlc"][room], **metrics})
+                metrics = labelled_metrics(evaluate_rooms(load_horizonnet(Path(entry["checkpoint"])).to(best_device()), {room: loaded}).summary())
+            rows.append({
+                "run_id": run.run_id, "checkpoint": entry["checkpoint"], "epoch": entry["epoch"], "room": room, "h_mlc": entry["room_h_mlc"][room],
+                "selection": run.selection, "selection_score": entry["room_selection_score"][room], **metrics,
+            })
+    for parent, round_tables in pseudo_labels if loaded is not None else []:
+        pseudo = read_pseudo_labels(round_tables, loaded)
+        metrics = labelled_metrics(score_predictions({room: loaded}, {room: pseudo.phi}).summary())
+        if metrics:
+            rows.append({"checkpoint": parent, "room": room, "kind": pseudo_label_kind(aggregate), **metrics})
     return str(write_partition(Path(tables), "scores", room, scores_table(rows), provenance=[content_key]))
+
+
+def labelled_metrics(summary: dict) -> dict[str, float]:
+    """The GT metrics of an evaluation summary; none when no frame had a label."""
+    return {k: summary[k] for k in SCORE_METRICS} if summary.get("frames") else {}
 
 
 def ground_truth_by_epoch(tables: str, rooms: dict[str, tuple[str, ...]]) -> dict[str, dict[int, dict[str, float]]]:
@@ -285,7 +324,8 @@ def ground_truth_by_epoch(tables: str, rooms: dict[str, tuple[str, ...]]) -> dic
             parts.append(read_partition(Path(tables), "scores", room).to_pandas())
     if not parts:
         return {}
-    rows = pd.concat(parts).dropna(subset=list(SCORE_METRICS))
+    rows = pd.concat(parts)
+    rows = rows[rows["kind"] == CHECKPOINT_ROWS].dropna(subset=list(SCORE_METRICS))
     means = rows.groupby(["run_id", "epoch"])[list(SCORE_METRICS)].mean()
     result: dict[str, dict[int, dict[str, float]]] = {}
     for (run_id, epoch), metrics in means.iterrows():
@@ -297,27 +337,31 @@ def ground_truth_by_epoch(tables: str, rooms: dict[str, tuple[str, ...]]) -> dic
 def register(
     data_dir: str, split: str, rooms: dict[str, tuple[str, ...]], scales: dict[str, float], winner: FineTune, parent: str, parent_sha: str, rooms_key: str, tables: str, uri: str, workdir: str, model_name: str
 ) -> dict:
-    """Log GT metrics where labels exist; register the lowest-H_MLC checkpoint; ``champion`` moves only for a lower H_MLC on the same rooms."""
+    """Log GT metrics where labels exist; register the winner; ``champion`` moves only for a lower
+    selection score (of the same name) on the same rooms."""
     for run_id, by_epoch in ground_truth_by_epoch(tables, rooms).items():
         tracking.log_ground_truth(uri, run_id, by_epoch)
     best = winner.selected
-    tags = {"data_dir": data_dir, "split": split, "rooms": ",".join(sorted(rooms)), "rooms_key": rooms_key, "parent_checkpoint": parent, "parent_sha256": parent_sha, "epoch": str(best["epoch"]), "lr": f"{winner.lr:g}"}
+    tags = {
+        "data_dir": data_dir, "split": split, "rooms": ",".join(sorted(rooms)), "rooms_key": rooms_key, "parent_checkpoint": parent, "parent_sha256": parent_sha,
+        "round": str(winner.round_number), "epoch": str(best["epoch"]), "lr": f"{winner.lr:g}", "h_mlc": repr(float(best["h_mlc"])),
+    }
     # Reading the champion, comparing and moving the alias is one step (compare-and-set): two
     # runs registering at once would otherwise both compare against the same old champion. The
     # file lock covers processes sharing the work directory, the Prefect limit (when it exists)
     # runs sharing a Prefect server.
     with concurrency(REGISTRY_LIMIT, occupy=1, strict=False), tracking.registry_lock(Path(workdir)):
         current = tracking.champion_version(uri, model_name)
-        champion_h = None
+        champion_score = None
         if current is not None:
             version = tracking.client(uri).get_model_version(model_name, current)
-            if version.tags.get("rooms_key") == rooms_key:
-                champion_h = float(version.tags["h_mlc"])
-            else:  # scored on other rooms: score the champion on these
+            if version.tags.get("rooms_key") == rooms_key and version.tags.get("selection") == winner.selection:
+                champion_score = float(version.tags["selection_score"])
+            else:  # scored on other rooms or by another score: score the champion on these rooms by this one
                 path = tracking.download_model(uri, f"models:/{model_name}/{current}", Path(workdir) / "models" / model_name / current)
                 loaded = {name: reload_room(data_dir, split, name, frames, scales[name]) for name, frames in rooms.items()}
-                champion_h = dataset_h_mlc(loaded, room_predictions(load_horizonnet(path).to(best_device()), loaded))
-        result = tracking.register_winner(uri, winner.run_id, Path(best["checkpoint"]), tags, best["h_mlc"], champion_h, model_name)
+                champion_score = dataset_score(winner.selection, loaded, room_predictions(load_horizonnet(path).to(best_device()), loaded))
+        result = tracking.register_winner(uri, winner.run_id, Path(best["checkpoint"]), tags, winner.selection, best["selection_score"], champion_score, model_name)
     return asdict(result)
 
 
@@ -337,10 +381,13 @@ def picture_rooms(
         with contextlib.suppress(FileNotFoundError):
             scores = read_partition(Path(tables), "scores", name).to_pandas()
             scores = scores[scores["run_id"] == winner.run_id].sort_values("epoch")
-            epochs = [{"epoch": int(r.epoch), "h_mlc": float(r.h_mlc), **({"iou_2d": float(r.iou_2d)} if np.isfinite(r.iou_2d) else {})} for r in scores.itertuples()] or None
+            epochs = [
+                {"epoch": int(r.epoch), "h_mlc": float(r.h_mlc), "selection_score": float(r.selection_score), **({"iou_2d": float(r.iou_2d)} if np.isfinite(r.iou_2d) else {})}
+                for r in scores.itertuples()
+            ] or None
         pictures = room_pictures(
             room, before, np.stack(predict_boundaries(model, room.frames)), Path(out_dir),
-            pseudo_from="before", aggregate=aggregate, epochs=epochs, selected_epoch=winner.selected_epoch,
+            pseudo_from="before", aggregate=aggregate, epochs=epochs, selected_epoch=winner.selected_epoch, selection=winner.selection,
         )
         for path in pictures.values():
             mlflow.log_artifact(winner.run_id, str(path), "pictures")
@@ -419,18 +466,27 @@ def adapt(
     workdir: str = ".mlc",
     model_name: str = tracking.MODEL_NAME,
     poses: str | None = None,
+    selection: str = DEFAULT_SELECTION,
+    rounds: int = 1,
 ) -> dict:
-    """Adapt a layout model to the rooms of ``data_dir`` without labels; register the lowest-H_MLC checkpoint.
+    """Adapt a layout model to the rooms of ``data_dir`` without labels; register the checkpoint of lowest selection score.
 
     ``checkpoint``: a ``.pth`` path or ``models:/name@alias`` (default: the shipped checkpoint).
     ``learning_rates``: one fine-tune per rate, run in parallel (default: the official 5e-5);
-    the winner is the lowest H_MLC over all of their epochs. ``poses``: ``metric`` or
+    the winner is the lowest ``selection`` score (:mod:`mlc.selection`) over all of their
+    epochs; the official H_MLC is computed and reported beside it. ``rounds``: self-training
+    rounds; each after the first re-labels the rooms with the last round's selected checkpoint
+    and fine-tunes it again, and the rounds stop when the selection score stops improving.
+    ``poses``: ``metric`` or
     ``up-to-scale`` (default: what the scene list's metadata declares); the scale of an
     up-to-scale room (and of one whose frames give no ``cam_h``) is recovered from the
     boundaries before its pseudo-labels. Returns the JSON summary of ``mlc adapt``.
     """
     if poses not in (None, *POSE_KINDS):
         raise ValueError(f"poses must be one of {', '.join(POSE_KINDS)}, got {poses!r}")
+    check_selection(selection)
+    if rounds < 1:
+        raise ValueError(f"rounds must be at least 1, got {rounds}")
     learning_rates = learning_rates or [SelfTrainingConfig.lr]
     logger = get_run_logger()
     work = writable_workdir(workdir)
@@ -452,10 +508,22 @@ def adapt(
         room: submit_room_stage(tasks["ingest"], "ingest", tables, room, data, split, room, names, owner, up_to_scale, tables, content_key=digest("ingest", split, room, up_to_scale, listed_elsewhere(names, owner, room), room_fingerprint(Path(data), names)))
         for room, names in scenes.items()
     })
-    inferred = progress.settle("infer", {
-        room: submit_room_stage(tasks["infer"], "infer", tables, room, data, split, room, r.frames, str(parent), parent_sha, tables, content_key=digest("infer", r.images_key, parent_sha))
-        for room, r in ingested.items()
-    })
+    def infer(checkpoint: Path, checkpoint_sha: str, round_tables: str, names: list[str]) -> dict[str, str]:
+        return progress.settle("infer", {
+            room: submit_room_stage(tasks["infer"], "infer", round_tables, room, data, split, room, ingested[room].frames, str(checkpoint), checkpoint_sha, round_tables, content_key=digest("infer", ingested[room].images_key, checkpoint_sha))
+            for room in names
+        })
+
+    def pseudo_label(checkpoint_sha: str, round_tables: str, scales: dict[str, float]) -> dict[str, str]:
+        return progress.settle("pseudo_labels", {
+            room: submit_room_stage(
+                tasks["pseudo_labels"], "pseudo_labels", round_tables, room, data, split, room, ingested[room].frames, scale, aggregate, round_tables,
+                content_key=digest("pseudo_labels", ingested[room].images_key, ingested[room].poses_key, scale, checkpoint_sha, aggregate),
+            )
+            for room, scale in scales.items()
+        })
+
+    inferred = infer(parent, parent_sha, tables, list(ingested))
     to_scale = [room for room in inferred if ingested[room].up_to_scale]
     if to_scale:
         progress.stages[SCALE_STAGE] = StageCounts()
@@ -463,36 +531,68 @@ def adapt(
         room: submit_room_stage(tasks[SCALE_STAGE], SCALE_STAGE, tables, room, data, split, room, ingested[room].frames, tables, content_key=digest(SCALE_STAGE, ingested[room].images_key, ingested[room].poses_key, parent_sha))
         for room in to_scale
     })
-    labelled = progress.settle("pseudo_labels", {
-        room: submit_room_stage(tasks["pseudo_labels"], "pseudo_labels", tables, room, data, split, room, ingested[room].frames, scale, aggregate, tables, content_key=digest("pseudo_labels", ingested[room].images_key, ingested[room].poses_key, scale, parent_sha, aggregate))
-        for room, scale in scales.items()
-    })
+    labelled = pseudo_label(parent_sha, tables, scales)
     rooms = {room: ingested[room].frames for room in sorted(labelled)}
     scales = {room: scales[room] for room in rooms}
-    summary: dict[str, Any] = {"run_id": None, "experiment_id": experiment, "flow_run_id": str(flow_run.id), "selected_epoch": None, "h_mlc": None, "registered_version": None, "champion_version": tracking.champion_version(uri, model_name)}
+    summary: dict[str, Any] = {
+        "run_id": None, "experiment_id": experiment, "flow_run_id": str(flow_run.id), "selected_epoch": None, "h_mlc": None, "selection": selection, "selection_score": None, "registered_version": None,
+        "champion_version": tracking.champion_version(uri, model_name),
+    }
     if to_scale:
         summary["scales"] = {room: scales.get(room) for room in sorted(to_scale)}  # None: unscalable, set aside
     if len(rooms) == 0:
         logger.error("no room could be used; nothing to fine-tune")
         return finish(summary, progress, ingested, tables, uri, work)
 
-    settings = {"epochs": epochs, "batch_size": batch_size, "aggregate": aggregate, "std_floor": std_floor}
+    settings = {"epochs": epochs, "batch_size": batch_size, "aggregate": aggregate, "std_floor": std_floor, "selection": selection}
     data_key = digest([(room, ingested[room].images_key, ingested[room].poses_key, scales[room]) for room in rooms], parent_sha, aggregate)
-    runs = progress.settle("fine_tune", {
-        f"lr={lr:g}": tasks["fine_tune"].submit(data, split, rooms, scales, str(parent), settings, lr, tables, str(work / "runs" / digest(data_key, settings, lr)[:16]), uri, experiment, content_key=digest("fine_tune", data_key, settings, lr))
-        for lr in learning_rates
-    })
-    if not runs:
+    fine_tunes: list[FineTune] = []
+    pseudo_label_sources = [(str(parent), tables)]
+    round_parent, round_key, round_tables, best_score = parent, data_key, tables, None
+    for number in range(1, rounds + 1):
+        if number > 1:  # re-label every room with the last round's selected checkpoint
+            round_parent = Path(best.selected["checkpoint"])
+            round_parent_sha = file_sha256(round_parent)
+            round_tables = str(work / "rounds" / str(number) / "tables")
+            relabelled = pseudo_label(round_parent_sha, round_tables, {room: scales[room] for room in infer(round_parent, round_parent_sha, round_tables, list(rooms))})
+            if set(relabelled) != set(rooms):
+                logger.error("round %d: some rooms could not be re-labelled; the rounds stop at round %d", number, number - 1)
+                break
+            round_key = digest(data_key, number, round_parent_sha)
+            pseudo_label_sources.append((str(round_parent), round_tables))
+        runs = progress.settle("fine_tune", {
+            f"round={number} lr={lr:g}": tasks["fine_tune"].submit(
+                data, split, rooms, scales, str(round_parent), settings, lr, number, round_tables, str(work / "runs" / digest(round_key, settings, lr)[:16]), uri, experiment,
+                content_key=digest("fine_tune", round_key, settings, lr),
+            )
+            for lr in learning_rates
+        })
+        if not runs:
+            break
+        fine_tunes.extend(runs.values())
+        best = min(runs.values(), key=lambda run: run.selected["selection_score"])
+        go_on = another_round(best_score, best.selected_epoch, best.selected["selection_score"])
+        logger.info("round %d: selection score %.4f (epoch %d, lr %g)%s", number, best.selected["selection_score"], best.selected_epoch, best.lr, "" if go_on or number == rounds else "; no better model: the rounds stop")
+        if not go_on:
+            break
+        best_score = best.selected["selection_score"]
+    if not fine_tunes:
         logger.error("every fine-tune failed")
         return finish(summary, progress, ingested, tables, uri, work)
-    fine_tunes = list(runs.values())
     checkpoints_key = digest([run.key for run in fine_tunes])
     progress.settle("score", {
-        room: submit_room_stage(tasks["score"], "score", tables, room, data, split, room, frames, ingested[room].has_gt, fine_tunes, tables, content_key=digest("score", ingested[room].files_key, checkpoints_key))
+        room: submit_room_stage(
+            tasks["score"], "score", tables, room, data, split, room, frames, ingested[room].has_gt, fine_tunes, pseudo_label_sources, aggregate, tables,
+            content_key=digest("score", ingested[room].files_key, checkpoints_key),
+        )
         for room, frames in rooms.items()
     })
-    winner = min(fine_tunes, key=lambda run: run.selected["h_mlc"])
-    summary.update(run_id=winner.run_id, selected_epoch=winner.selected_epoch, h_mlc=winner.selected["h_mlc"], lr=winner.lr)
+    summary["rounds"] = [
+        {"round": number, "selection_score": run.selected["selection_score"], "h_mlc": run.selected["h_mlc"], "selected_epoch": run.selected_epoch, "lr": run.lr, "run_id": run.run_id}
+        for number, run in best_of_each_round(fine_tunes).items()
+    ]
+    winner = min(fine_tunes, key=lambda run: run.selected["selection_score"])
+    summary.update(run_id=winner.run_id, selected_epoch=winner.selected_epoch, h_mlc=winner.selected["h_mlc"], selection_score=winner.selected["selection_score"], lr=winner.lr, round=winner.round_number)
     registered = progress.settle("register", {"register": register.submit(data, split, rooms, scales, winner, str(parent), parent_sha, data_key, tables, uri, str(work), model_name)})
     if "register" not in registered:  # the tracking server is what failed, most likely: the next run draws the pictures
         return finish(summary, progress, ingested, tables, uri, work)
@@ -502,6 +602,15 @@ def adapt(
     )})
     summary["pictures"] = pictured.get("pictures", [])
     return finish(summary, progress, ingested, tables, uri, work)
+
+
+def best_of_each_round(fine_tunes: list[FineTune]) -> dict[int, FineTune]:
+    """Per round (in order), its fine-tune whose selected checkpoint has the lowest selection score."""
+    best: dict[int, FineTune] = {}
+    for run in fine_tunes:
+        if run.round_number not in best or run.selected["selection_score"] < best[run.round_number].selected["selection_score"]:
+            best[run.round_number] = run
+    return dict(sorted(best.items()))
 
 
 def listed_elsewhere(names: object, owner: dict[str, str], room: str) -> list[str]:
@@ -570,7 +679,7 @@ def finish(summary: dict, progress: Progress, ingested: dict[str, IngestedRoom],
         key="adapt-summary",
         markdown=(
             f"# Adaptation\n\nMLflow run {tracking.run_link(uri, summary['experiment_id'], summary['run_id'])}, selected epoch {summary['selected_epoch']}, "
-            f"H_MLC {summary['h_mlc']}, registered version {summary['registered_version']}, champion {summary['champion_version']}.\n\n"
+            f"selection score ({summary['selection']}) {summary['selection_score']}, H_MLC {summary['h_mlc']}, registered version {summary['registered_version']}, champion {summary['champion_version']}.\n\n"
             f"| stage | computed | cached | failed |\n|---|---:|---:|---:|\n{stage_lines}\n"
             + picture_lines(summary, work)
         ),

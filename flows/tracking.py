@@ -111,22 +111,25 @@ class Registration:
     registered_version: str
     champion_version: str
     champion_moved: bool
-    previous_champion_h_mlc: float | None
+    previous_champion_score: float | None
 
 
-def register_winner(uri: str, run_id: str, checkpoint: Path, tags: dict[str, str], h_mlc: float, champion_h_mlc: float | None, name: str = MODEL_NAME) -> Registration:
+def register_winner(
+    uri: str, run_id: str, checkpoint: Path, tags: dict[str, str], selection: str, selection_score: float, champion_score: float | None, name: str = MODEL_NAME
+) -> Registration:
     """Register ``checkpoint`` (the winner of ``run_id``) as a version of ``name``; move the aliases.
 
     The same checkpoint bytes are registered once: a re-run that picks them again gets the
-    existing version. ``candidate`` points to the newest version; ``champion`` moves only when
-    ``h_mlc`` is lower than ``champion_h_mlc``, the current champion's H_MLC on the same rooms
-    (None: there is no champion yet).
+    existing version, tagged with its ``selection`` score's name and value. ``candidate`` points
+    to the newest version; ``champion`` moves only when ``selection_score`` is lower than
+    ``champion_score``, the current champion's score by the same selection score on the same
+    rooms (None: there is no champion yet).
     """
     mlflow = client(uri)
     try:
         mlflow.get_registered_model(name)
     except MlflowException:
-        mlflow.create_registered_model(name, description="360-MLC adapted room-layout models (HorizonNet); champion = lowest H_MLC")
+        mlflow.create_registered_model(name, description="360-MLC adapted room-layout models (HorizonNet); champion = lowest selection score")
     sha = file_sha256(checkpoint)
     existing = mlflow.search_model_versions(f"name = '{name}' and tags.checkpoint_sha256 = '{sha}'")
     if existing:
@@ -136,14 +139,14 @@ def register_winner(uri: str, run_id: str, checkpoint: Path, tags: dict[str, str
             (Path(staging) / MODEL_FILE).write_bytes(Path(checkpoint).read_bytes())
             mlflow.log_artifacts(run_id, staging, MODEL_ARTIFACT)
         source = f"runs:/{run_id}/{MODEL_ARTIFACT}"
-        version = mlflow.create_model_version(name, source, run_id=run_id, tags={**tags, "checkpoint_sha256": sha, "h_mlc": repr(float(h_mlc))}).version
+        version = mlflow.create_model_version(name, source, run_id=run_id, tags={**tags, "checkpoint_sha256": sha, "selection": selection, "selection_score": repr(float(selection_score))}).version
         version = str(version)
         mlflow.set_registered_model_alias(name, CANDIDATE, version)
-    moved = champion_h_mlc is None or h_mlc < champion_h_mlc
+    moved = champion_score is None or selection_score < champion_score
     if moved:
         mlflow.set_registered_model_alias(name, CHAMPION, version)
     champion = str(mlflow.get_model_version_by_alias(name, CHAMPION).version)
-    return Registration(registered_version=str(version), champion_version=str(champion), champion_moved=moved, previous_champion_h_mlc=champion_h_mlc)
+    return Registration(registered_version=str(version), champion_version=str(champion), champion_moved=moved, previous_champion_score=champion_score)
 
 
 def champion_version(uri: str, name: str = MODEL_NAME) -> str | None:

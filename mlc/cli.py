@@ -304,14 +304,19 @@ def adapt(
     task_runner: Annotated[str, typer.Option(help="thread (this machine) or dask.")] = "thread",
     dask_address: Annotated[str | None, typer.Option(help="Scheduler of an existing Dask cluster, e.g. tcp://HOST:8786 (with --task-runner dask).")] = None,
     poses: Annotated[str | None, typer.Option(help="metric or up-to-scale (default: what the scene list declares); up-to-scale rooms get their scale recovered.")] = None,
+    aggregate: Annotated[str, typer.Option(help="How the multi-view votes make a pseudo-label: median, mean or mode.")] = "median",
+    selection: Annotated[str | None, typer.Option(help="Label-free score that selects the epoch and learning rate: official, scale_free, density or vote_spread (default: the benchmark's winner, see BENCHMARKS.md).")] = None,
+    rounds: Annotated[int, typer.Option(min=1, help="Self-training rounds: re-label with the selected model and fine-tune again, while the selection score improves.")] = 1,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
-    """Run the Prefect flow `adapt`: pseudo-label, fine-tune, select by H_MLC and register the winner in MLflow."""
+    """Run the Prefect flow `adapt`: pseudo-label, fine-tune, select without labels and register the winner in MLflow."""
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")  # no telemetry from an offline machine
     from flows.adapt import UnusableWorkdir, run_adapt, writable_workdir
     from mlc.models.checkpoints import CheckpointError
     from mlc.scenes import DataDirError
+    from mlc.pseudo_labels import AGGREGATES
     from mlc.scenes.mvl import POSE_KINDS
+    from mlc.selection import DEFAULT_SELECTION, SELECTION_SCORES
 
     if task_runner not in ("thread", "dask"):
         typer.echo(f"error: --task-runner must be thread or dask, got {task_runner!r}", err=True)
@@ -319,12 +324,19 @@ def adapt(
     if poses not in (None, *POSE_KINDS):
         typer.echo(f"error: --poses must be one of {', '.join(POSE_KINDS)}, got {poses!r}", err=True)
         raise typer.Exit(code=2)
+    if aggregate not in AGGREGATES:
+        typer.echo(f"error: --aggregate must be one of {', '.join(AGGREGATES)}, got {aggregate!r}", err=True)
+        raise typer.Exit(code=2)
+    if selection not in (None, *SELECTION_SCORES):
+        typer.echo(f"error: --selection must be one of {', '.join(SELECTION_SCORES)}, got {selection!r}", err=True)
+        raise typer.Exit(code=2)
     try:
         writable_workdir(str(workdir))  # before a Prefect server starts, so the error is one line
         with contextlib.redirect_stdout(sys.stderr):  # stdout carries the result alone; MLflow prints run links
             summary = run_adapt(
                 task_runner, dask_address, data_dir=str(data_dir), checkpoint=checkpoint, split=split, epochs=epochs,
                 learning_rates=lr or None, batch_size=batch_size, workdir=str(workdir), poses=poses,
+                aggregate=aggregate, selection=selection or DEFAULT_SELECTION, rounds=rounds,
             )
     except (DataDirError, CheckpointError, FileNotFoundError, UnusableWorkdir) as error:
         typer.echo(f"error: {error}", err=True)

@@ -16,6 +16,7 @@ from mlc.geometry import FLOOR, boundaries_to_world
 
 DEFAULT_GRID_SIZE = 0.025
 DEFAULT_RELATIVE_GRID = 0.01
+DEFAULT_POINTS_PER_CELL = 32
 GRID_PADDING_CELLS = 20
 OUTLIER_QUANTILE = 0.99
 
@@ -67,15 +68,35 @@ def h_mlc_scale_free(phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.ndarra
 
     With fixed cells, a room predicted smaller occupies fewer cells and scores lower whatever
     its consistency (about ``log2`` of the size ratio, in bits). Here the cell side is
-    ``relative_grid`` times the room's scale, the median top-view distance of its floor
-    points from the cameras' median position, so scaling a prediction leaves the score as it was.
+    ``relative_grid`` times the room's scale (:func:`room_scale`), so scaling a prediction
+    leaves the score as it was.
     """
     points = floor_points_world(phi_coords, poses, cam_h)
+    return _top_view_entropy(points, relative_grid * room_scale(points, poses))
+
+
+def h_mlc_density(phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.ndarray, points_per_cell: float = DEFAULT_POINTS_PER_CELL) -> float:
+    """H_MLC with cells sized to the density of floor points along the predicted walls.
+
+    ``P`` inlier floor points spread along walls of length about ``2 pi r`` (``r``: the room's
+    scale, :func:`room_scale`) are ``2 pi r / P`` apart; cells of side
+    ``points_per_cell * 2 pi r / P`` hold about ``points_per_cell`` points each when every frame
+    draws the same walls. A consistent room then scores near ``log2(P / points_per_cell)`` and an
+    inconsistent one up to ``log2(P)``, however many views and however large the room: the
+    score neither saturates with few points nor prefers rooms predicted smaller.
+    """
+    points = floor_points_world(phi_coords, poses, cam_h)
+    return _top_view_entropy(points, points_per_cell * 2 * np.pi * room_scale(points, poses) / len(points))
+
+
+def room_scale(points_world: np.ndarray, poses: np.ndarray) -> float:
+    """A room's size in pose units: the median top-view distance of its floor points ``(P, 3)``
+    from the cameras' median position (robust to noisy and to far-off boundary points)."""
     centre = np.median(poses[:, :3, 3], axis=0)
-    scale = float(np.median(np.linalg.norm((points - centre)[:, [0, 2]], axis=1)))
+    scale = float(np.median(np.linalg.norm((points_world - centre)[:, [0, 2]], axis=1)))
     if not scale > 0:
         raise ValueError("the floor points have no spread; the room's scale is undefined")
-    return _top_view_entropy(points, relative_grid * scale)
+    return scale
 
 
 def _top_view_entropy(points_world: np.ndarray, grid_size: float) -> float:

@@ -241,10 +241,15 @@ def h_mlc_curve_png(
     path: Path,
     iou_2d: list[float] | None = None,
     title: str | None = None,
+    selection: str = "official",
+    selection_score: list[float] | None = None,
 ) -> Path:
     """H_MLC per epoch with ``selected_epoch`` marked; GT 2D IoU on a second axis when given (paper Fig. 6).
 
-    ``epochs``, ``h_mlc`` (and ``iou_2d``) are aligned lists; ``iou_2d`` entries may be NaN.
+    ``epochs``, ``h_mlc`` (and ``iou_2d``, ``selection_score``) are aligned lists; ``iou_2d``
+    entries may be NaN. With a ``selection`` score other than ``official``, its
+    ``selection_score`` is the main curve (the one the star marks) and the official H_MLC is
+    drawn beside it on its own axis, so a picture shows when the two disagree.
     Writes a PNG of :data:`H_MLC_CURVE_SIZE` pixels.
     """
     if len(epochs) != len(h_mlc) or not epochs:
@@ -253,23 +258,36 @@ def h_mlc_curve_png(
         raise ValueError(f"iou_2d has {len(iou_2d)} values for {len(epochs)} epochs")
     if selected_epoch not in epochs:
         raise ValueError(f"selected epoch {selected_epoch} is not among the epochs {epochs}")
+    separate = selection != "official"
+    if separate and (selection_score is None or len(selection_score) != len(epochs)):
+        raise ValueError(f"selection score {selection!r} needs one value per epoch")
     x = np.asarray(epochs)
     order = np.argsort(x, kind="stable")
     x = x[order]
-    y = np.asarray(h_mlc, dtype=np.float64)[order]
+    y = np.asarray(selection_score if separate else h_mlc, dtype=np.float64)[order]
 
     figure = _figure(H_MLC_CURVE_SIZE)
     ax = figure.add_subplot()
-    ax.plot(x, y, "o-", color="tab:red", label="H_MLC")
+    name = f"selection score {selection}" if separate else "H_MLC"
+    ax.plot(x, y, "o-", color="tab:red", label=name)
     ax.set_xlabel("epoch")
-    ax.set_ylabel("H_MLC (bits)", color="tab:red")
+    ax.set_ylabel(name if separate else "H_MLC (bits)", color="tab:red")
     ax.tick_params(axis="y", colors="tab:red")
     chosen = int(np.flatnonzero(x == selected_epoch)[0])
     ax.axvline(selected_epoch, color="grey", ls=":", lw=1)
     ax.plot([selected_epoch], [y[chosen]], marker="*", ms=14, color="gold", markeredgecolor="black", ls="none", label=f"selected: epoch {selected_epoch}")
     handles, labels = ax.get_legend_handles_labels()
+    if separate:
+        official = ax.twinx()
+        official.plot(x, np.asarray(h_mlc, dtype=np.float64)[order], "^-.", color="tab:green", label="official H_MLC")
+        official.set_ylabel("official H_MLC (bits)", color="tab:green")
+        official.tick_params(axis="y", colors="tab:green")
+        more_handles, more_labels = official.get_legend_handles_labels()
+        handles, labels = handles + more_handles, labels + more_labels
     if iou_2d is not None:
         twin = ax.twinx()
+        if separate:  # a third axis, moved clear of the official H_MLC's
+            twin.spines["right"].set_position(("axes", 1.15))
         iou = np.asarray(iou_2d, dtype=np.float64)[order]
         twin.plot(x, iou, "s--", color="tab:blue", label="GT 2D IoU")
         twin.set_ylabel("2D IoU", color="tab:blue")
@@ -372,6 +390,7 @@ def room_pictures(
     epochs: Sequence[Mapping[str, float]] | None = None,
     selected_epoch: int | None = None,
     note: str | None = None,
+    selection: str = "official",
 ) -> dict[str, Path]:
     """Write the pictures of one :class:`mlc.scenes.Room` into ``out_dir``; returns ``{kind: path}``.
 
@@ -381,7 +400,8 @@ def room_pictures(
     for the ones a fine-tune learned from, ``after`` for the ones the adapted model would
     give. ``epochs``: optional
     per-epoch scores, each a mapping with ``"epoch"``, ``"h_mlc"`` and optionally ``"iou_2d"``
-    (rows of the ``scores`` table); ``selected_epoch`` defaults to the lowest H_MLC. ``note``
+    and ``"selection_score"`` (rows of the ``scores`` table, scored by ``selection``);
+    ``selected_epoch`` defaults to the lowest selection score. ``note``
     is added to the titles (e.g. that before and after are one model).
 
     Kinds and files (see :func:`picture_paths`): ``density`` (``<room>_density.png``),
@@ -428,8 +448,12 @@ def room_pictures(
         rows = list(epochs)
         numbers = [int(row["epoch"]) for row in rows]
         scores = [float(row["h_mlc"]) for row in rows]
+        chosen_by = [float(row["selection_score"]) for row in rows] if selection != "official" else scores
         known = [row.get("iou_2d") for row in rows]
         iou = [np.nan if value is None else float(value) for value in known] if any(value is not None for value in known) else None
-        chosen = selected_epoch if selected_epoch is not None else numbers[int(np.nanargmin(scores))]
-        written["h_mlc"] = h_mlc_curve_png(numbers, scores, chosen, paths["h_mlc"], iou_2d=iou, title=f"{room.name}: H_MLC per epoch{suffix}")
+        chosen = selected_epoch if selected_epoch is not None else numbers[int(np.nanargmin(chosen_by))]
+        written["h_mlc"] = h_mlc_curve_png(
+            numbers, scores, chosen, paths["h_mlc"], iou_2d=iou, title=f"{room.name}: selection score and H_MLC per epoch{suffix}",
+            selection=selection, selection_score=chosen_by,
+        )
     return written

@@ -117,15 +117,32 @@ def pseudo_labels_table(room: str, frames: list[str], phi: np.ndarray, std: np.n
 SCORE_METRICS = ("iou_2d", "iou_3d", "rmse", "delta_1")
 
 
+CHECKPOINT_ROWS = "checkpoint"  # the ``kind`` of the rows that score a checkpoint; others score pseudo-labels
+
+
+def pseudo_label_kind(aggregate: str) -> str:
+    """The ``kind`` of the ``scores`` rows that hold the GT metrics of one aggregate's pseudo-labels."""
+    return f"pseudo_labels:{aggregate}"
+
+
 def scores_table(rows: list[dict]) -> pa.Table:
-    """The ``scores`` rows: run_id, checkpoint, epoch, room, h_mlc and the GT metrics (null without labels)."""
+    """The ``scores`` rows: run_id, checkpoint, epoch, room, h_mlc, the selection score and its name,
+    and the GT metrics (null without labels).
+
+    ``kind`` says what a row scores: ``checkpoint`` (a fine-tune's epoch, from its own predictions),
+    or ``pseudo_labels:<aggregate>`` (the pseudo-labels the fine-tune learned from, GT metrics only,
+    written only where labels exist; run_id and epoch null, checkpoint the one that predicted them).
+    """
     return pa.table(
         {
-            "run_id": pa.array([r["run_id"] for r in rows], pa.string()),
+            "run_id": pa.array([r.get("run_id") for r in rows], pa.string()),
             "checkpoint": pa.array([r["checkpoint"] for r in rows], pa.string()),
-            "epoch": pa.array([r["epoch"] for r in rows], pa.int32()),
+            "epoch": pa.array([r.get("epoch") for r in rows], pa.int32()),
             "room": pa.array([r["room"] for r in rows], pa.string()),
-            "h_mlc": pa.array([r["h_mlc"] for r in rows], pa.float64()),
+            "kind": pa.array([r.get("kind", CHECKPOINT_ROWS) for r in rows], pa.string()),
+            "h_mlc": pa.array([r.get("h_mlc") for r in rows], pa.float64()),
+            "selection": pa.array([r.get("selection") for r in rows], pa.string()),
+            "selection_score": pa.array([r.get("selection_score") for r in rows], pa.float64()),
             **{metric: pa.array([r.get(metric) for r in rows], pa.float64()) for metric in SCORE_METRICS},
         }
     )

@@ -588,7 +588,9 @@ def test_registry(registry, adapted):
     listed = registry.output("registry", "_registry_").stdout.splitlines()
     assert listed[0] in ("aliases: {'candidate': 1, 'champion': 1}", "aliases: {'champion': 1, 'candidate': 1}")
     parent = (registry.root / CHECKPOINT).resolve()
-    assert listed[1] == f"version 1: h_mlc {adapted['h_mlc']:.3f} on room1,room2, epoch {adapted['selected_epoch']}, from {parent}"
+    assert listed[1] == (
+        f"version 1: {adapted['selection']} {adapted['selection_score']:.4f}, h_mlc {adapted['h_mlc']:.3f} on room1,room2, epoch {adapted['selected_epoch']}, from {parent}"
+    )
     champion_line = re.fullmatch(r"champion: 1 (\S+) (HorizonNetConfig\(.*\))", listed[2])
     assert champion_line and Path(registry.root, champion_line.group(1)).resolve() == (registry.root / "export" / "champion" / "model" / "model.pth").resolve()
     assert champion_line.group(2) == "HorizonNetConfig(backbone='resnet50', use_rnn=True, base_channels=8, rnn_hidden=16, input_height=512)"
@@ -596,7 +598,7 @@ def test_registry(registry, adapted):
     champion = json.loads(registry.output("registry", "models:/room-layout@champion").stdout)
     parent_scores = json.loads(registry.output("horizonnet-checkpoint", "mlc evaluate").stdout)
     assert champion["rooms"] == 2 and champion["h_mlc"] == pytest.approx(adapted["h_mlc"], rel=1e-4)
-    assert champion["h_mlc"] <= parent_scores["h_mlc"] + 1e-6  # selected by H_MLC: never worse than where it started
+    assert parent_scores["rooms"] == 2 and parent_scores["h_mlc"] > 0
 
 
 def test_cluster_and_gpu(cluster_and_gpu, workspace):

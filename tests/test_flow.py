@@ -30,7 +30,7 @@ def harness():
 def run(data: Path, work: Path, **parameters) -> dict:
     from flows.adapt import run_adapt
 
-    return run_adapt(data_dir=str(data), workdir=str(work), epochs=1, **parameters)
+    return run_adapt(data_dir=str(data), workdir=str(work), **{"epochs": 1, **parameters})
 
 
 def computed(summary: dict) -> dict[str, int]:
@@ -223,3 +223,116 @@ def test_a_table_replaced_or_removed_behind_the_cache_is_written_again(harness, 
     assert read_partition(tables, "pseudo_labels", room_b).equals(pseudo_b)  # the same rows as the first run wrote
     assert partition_provenance(tables, "pseudo_labels", room_b) != ("another run",)
     assert second["h_mlc"] == first["h_mlc"]
+
+
+def epoch_scores(tables: Path, run_id: str) -> "pd.DataFrame":
+    """Per epoch of one run, the mean over rooms of the official H_MLC and the selection score (``scores`` table)."""
+    import pandas as pd
+
+    scores = pd.read_parquet(tables / "scores")
+    rows = scores[(scores["run_id"] == run_id) & (scores["kind"] == "checkpoint")]
+    return rows.groupby("epoch")[["h_mlc", "selection_score"]].mean()
+
+
+def test_the_configured_selection_score_picks_the_epoch_the_version_and_the_champion(harness, tmp_path):
+    """On these rooms the official H_MLC and the scale-free score disagree on the best epoch; the
+    run, the registered version and the champion follow the configured score, both ways."""
+    from mlflow import MlflowClient
+
+    from flows import tracking
+    from mlc.models.checkpoints import file_sha256
+
+    data, work = tmp_path / "data", tmp_path / "work"
+    generate_dataset(data, SynthConfig(rooms=2, seed=0, **TINY))
+    scale_free = run(data, work, epochs=3, selection="scale_free")
+    per_epoch = epoch_scores(work / "tables", scale_free["run_id"])
+    assert list(per_epoch.index) == [0, 1, 2, 3]
+    by_official, by_scale_free = int(per_epoch["h_mlc"].idxmin()), int(per_epoch["selection_score"].idxmin())
+    assert by_official != by_scale_free, "precondition: on these rooms the two scores pick different epochs"
+    assert scale_free["selection"] == "scale_free" and scale_free["selected_epoch"] == by_scale_free
+    assert scale_free["selection_score"] == pytest.approx(per_epoch["selection_score"].min())
+    assert scale_free["h_mlc"] == pytest.approx(per_epoch["h_mlc"][by_scale_free])  # h_mlc stays the official value
+
+    client = MlflowClient(tracking_uri=scale_free["tracking_uri"], registry_uri=scale_free["tracking_uri"])
+    version = client.get_model_version(tracking.MODEL_NAME, scale_free["registered_version"])
+    checkpoints = sorted((work / "runs").glob("*/epoch_*.pth"))
+    picked = next(path for path in checkpoints if path.name == f"epoch_{by_scale_free:03d}.pth")
+    assert version.tags["checkpoint_sha256"] == file_sha256(picked) and version.tags["selection"] == "scale_free"
+    assert scale_free["champion_version"] == str(version.version)
+    assert [m.step for m in client.get_metric_history(scale_free["run_id"], "selection_score")] == [0, 1, 2, 3]
+
+    # The official score on the same rooms: its own pick, and the champion (scored again by the
+    # official H_MLC, since it was chosen by another score) moves to it.
+    official = run(data, work, epochs=3, selection="official")
+    assert official["selected_epoch"] == by_official and official["selection_score"] == pytest.approx(official["h_mlc"])
+    assert official["champion_moved"] is True and official["champion_version"] == official["registered_version"] != str(version.version)
+
+
+def test_pseudo_label_metrics_are_scored_only_where_labels_exist_and_never_select(harness, tmp_path):
+    import pandas as pd
+
+    from mlc.evaluation import score_predictions
+    from mlc.scenes import load_split
+    from mlc.tables import boundary_columns, read_partition
+
+    labelled, unlabelled = tmp_path / "labelled", tmp_path / "unlabelled"
+    generate_dataset(labelled, SynthConfig(rooms=2, seed=5, **TINY))
+    shutil.copytree(labelled, unlabelled)
+    shutil.rmtree(unlabelled / "labels")
+    with_labels = run(labelled, tmp_path / "work-labelled", epochs=2)
+    without = run(unlabelled, tmp_path / "work-unlabelled", epochs=2)
+
+    scores = pd.read_parquet(tmp_path / "work-labelled" / "tables" / "scores")
+    pseudo_rows = scores[scores["kind"] == "pseudo_labels:median"]
+    assert sorted(pseudo_rows["room"]) == sorted(rooms_of(labelled)) and pseudo_rows["run_id"].isna().all()
+    rooms = load_split(labelled, "training").rooms
+    for row in pseudo_rows.itertuples():
+        phi = boundary_columns(read_partition(tmp_path / "work-labelled" / "tables", "pseudo_labels", row.room), "phi")
+        assert row.iou_2d == pytest.approx(score_predictions({row.room: rooms[row.room]}, {row.room: phi}).iou_2d)
+    unlabelled_scores = pd.read_parquet(tmp_path / "work-unlabelled" / "tables" / "scores")
+    assert (unlabelled_scores["kind"] == "checkpoint").all() and unlabelled_scores["iou_2d"].isna().all()
+
+    # The labels change nothing upstream of scoring: the same selection, the same scores.
+    assert with_labels["selected_epoch"] == without["selected_epoch"] and with_labels["selection_score"] == without["selection_score"]
+    checkpoint_rows = scores[scores["kind"] == "checkpoint"].sort_values(["room", "epoch"])
+    assert list(checkpoint_rows["selection_score"]) == list(unlabelled_scores.sort_values(["room", "epoch"])["selection_score"])
+
+
+def test_two_rounds_relabel_with_the_selected_checkpoint_and_are_cached_on_rerun(harness, tmp_path):
+    from mlflow import MlflowClient
+
+    from mlc.inference import room_predictions
+    from mlc.models.checkpoints import load_horizonnet
+    from mlc.pseudo_labels import multiview_pseudo_labels
+    from mlc.scenes import load_split
+    from mlc.tables import boundary_columns, read_partition
+
+    data, work = tmp_path / "data", tmp_path / "work"
+    generate_dataset(data, SynthConfig(rooms=2, seed=0, **TINY))
+    first = run(data, work, epochs=2, rounds=2, selection="scale_free")
+    assert [r["round"] for r in first["rounds"]] == [1, 2]
+    assert computed(first) == {"ingest": 2, "infer": 4, "pseudo_labels": 4, "fine_tune": 2, "score": 2, "register": 1}
+    round1 = first["rounds"][0]
+    assert round1["selected_epoch"] > 0  # the precondition of a second round: round 1 chose a new model
+    # Round 2 starts from round 1's selected checkpoint: its epoch 0 scores what round 1 selected.
+    per_epoch = epoch_scores(work / "tables", first["rounds"][1]["run_id"])
+    assert per_epoch["selection_score"][0] == pytest.approx(round1["selection_score"], abs=1e-9)
+
+    client = MlflowClient(tracking_uri=first["tracking_uri"], registry_uri=first["tracking_uri"])
+    parent = Path(client.get_run(first["rounds"][1]["run_id"]).data.params["checkpoint"])
+    assert parent.name == f"epoch_{round1['selected_epoch']:03d}.pth"
+    rooms = load_split(data, "training").rooms
+    predicted = room_predictions(load_horizonnet(parent), rooms)
+    for name, room in rooms.items():
+        expected = multiview_pseudo_labels(predicted[name], room.poses, room.cam_h).phi
+        trained_on = boundary_columns(read_partition(work / "rounds" / "2" / "tables", "pseudo_labels", name), "phi")
+        np.testing.assert_allclose(trained_on, expected, atol=1e-6)
+    winner = min(first["rounds"], key=lambda r: r["selection_score"])
+    assert first["round"] == winner["round"] and first["selection_score"] == winner["selection_score"]
+    version = client.get_model_version("room-layout", first["registered_version"])
+    assert version.tags["round"] == str(first["round"])
+
+    again = run(data, work, epochs=2, rounds=2, selection="scale_free")
+    cached = {stage: c["cached"] for stage, c in again["stages"].items()}
+    assert cached == {"ingest": 2, "infer": 4, "pseudo_labels": 4, "fine_tune": 2, "score": 2, "register": 0}
+    assert again["rounds"] == first["rounds"] and again["registered_version"] == first["registered_version"]

@@ -140,6 +140,15 @@ def test_h_mlc_curve_png(tmp_path):
         pictures.h_mlc_curve_png(epochs, scores[:2], 0, tmp_path / "bad.png")
 
 
+def test_the_curve_draws_the_selection_score_beside_the_official_h_mlc(tmp_path):
+    epochs, official, scale_free = [0, 1, 2, 3], [9.1, 9.2, 9.4, 9.3], [9.5, 9.2, 9.0, 9.1]
+    alone = pictures.h_mlc_curve_png(epochs, official, 0, tmp_path / "official.png", iou_2d=[0.5, 0.6, 0.7, 0.65])
+    both = pictures.h_mlc_curve_png(epochs, official, 2, tmp_path / "both.png", iou_2d=[0.5, 0.6, 0.7, 0.65], selection="scale_free", selection_score=scale_free)
+    assert not np.array_equal(assert_picture(alone, pictures.H_MLC_CURVE_SIZE), assert_picture(both, pictures.H_MLC_CURVE_SIZE))
+    with pytest.raises(ValueError, match="one value per epoch"):
+        pictures.h_mlc_curve_png(epochs, official, 2, tmp_path / "bad.png", selection="scale_free")
+
+
 def test_floor_plans_png_with_and_without_ground_truth(room, gt, noisy, tmp_path):
     both = pictures.floor_plans_png(noisy, gt, room.poses, room.cam_h, tmp_path / "both.png")
     alone = pictures.floor_plans_png(noisy, None, room.poses, room.cam_h, tmp_path / "alone.png")
@@ -147,8 +156,8 @@ def test_floor_plans_png_with_and_without_ground_truth(room, gt, noisy, tmp_path
 
 
 def test_room_pictures_writes_the_set_with_deterministic_names(room, gt, noisy, tmp_path):
-    epochs = [{"epoch": 0, "h_mlc": 9.0, "iou_2d": 0.6}, {"epoch": 1, "h_mlc": 8.4, "iou_2d": 0.7}, {"epoch": 2, "h_mlc": 8.8}]
-    written = pictures.room_pictures(room, noisy, list(gt), tmp_path / "out", epochs=epochs)
+    epochs = [{"epoch": 0, "h_mlc": 9.0, "selection_score": 9.5, "iou_2d": 0.6}, {"epoch": 1, "h_mlc": 8.4, "selection_score": 9.6, "iou_2d": 0.7}, {"epoch": 2, "h_mlc": 8.8, "selection_score": 9.1}]
+    written = pictures.room_pictures(room, noisy, list(gt), tmp_path / "out", epochs=epochs, selection="scale_free")
     expected = {kind: tmp_path / "out" / f"{room.name}_{kind}.png" for kind in ("density", "overlay", "floor_plan", "h_mlc")}
     assert written == expected
     sizes = {"density": pictures.DENSITY_SIZE, "overlay": pictures.OVERLAY_SIZE, "floor_plan": pictures.FLOOR_PLAN_SIZE, "h_mlc": pictures.H_MLC_CURVE_SIZE}

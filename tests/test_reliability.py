@@ -190,10 +190,10 @@ def test_two_runs_at_once_on_one_registry_leave_the_lowest_h_mlc_champion(tmp_pa
     client = MlflowClient(tracking_uri=summaries[0]["tracking_uri"], registry_uri=summaries[0]["tracking_uri"])
     versions = client.search_model_versions("name = 'room-layout'")
     assert {str(v.version) for v in versions} == {s["registered_version"] for s in summaries}
-    best = min(versions, key=lambda v: float(v.tags["h_mlc"]))
-    # Same rooms, so the champion must be the lower H_MLC, whichever run registered last (ties keep the first).
+    best = min(versions, key=lambda v: float(v.tags["selection_score"]))
+    # Same rooms, so the champion must be the lower selection score, whichever run registered last (ties keep the first).
     champion = client.get_model_version_by_alias("room-layout", "champion")
-    assert float(champion.tags["h_mlc"]) == float(best.tags["h_mlc"])
+    assert float(champion.tags["selection_score"]) == float(best.tags["selection_score"])
 
 
 def test_an_unusable_work_directory_is_a_clear_error(tmp_path):

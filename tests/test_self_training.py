@@ -27,7 +27,7 @@ def unlabelled_rooms(tmp_path_factory) -> dict[str, Room]:
     return rooms
 
 
-def test_self_training_checkpoints_every_epoch_and_selects_the_lowest_h_mlc(unlabelled_rooms, tmp_path):
+def test_self_training_checkpoints_every_epoch_and_selects_the_lowest_selection_score(unlabelled_rooms, tmp_path):
     torch.manual_seed(0)
     model = HorizonNet(TINY)
     pseudo = pseudo_label_rooms(model, unlabelled_rooms)
@@ -36,10 +36,13 @@ def test_self_training_checkpoints_every_epoch_and_selects_the_lowest_h_mlc(unla
     record = self_train(model, unlabelled_rooms, pseudo, tmp_path, config, on_epoch=seen.append)
     assert [e.epoch for e in record.epochs] == [0, 1, 2] and seen == record.epochs
     for entry in record.epochs:
-        assert entry.checkpoint.is_file() and np.isfinite(entry.h_mlc)
+        assert entry.checkpoint.is_file() and np.isfinite(entry.h_mlc) and np.isfinite(entry.selection_score)
         saved = load_horizonnet(entry.checkpoint)
         assert saved.metadata["epoch"] == entry.epoch and saved.metadata["h_mlc"] == pytest.approx(entry.h_mlc)
-    assert record.selected.h_mlc == min(e.h_mlc for e in record.epochs)
+        assert saved.metadata["selection_score"] == pytest.approx(entry.selection_score)
+        assert set(entry.room_selection_score) == set(entry.room_h_mlc) == set(unlabelled_rooms)
+    assert record.selected.selection_score == min(e.selection_score for e in record.epochs)
+    assert record.config["selection"] == config.selection
     # The score of a checkpoint is that checkpoint's own: reloading it predicts the same.
     last = load_horizonnet(record.epochs[-1].checkpoint)
     again = room_predictions(last, unlabelled_rooms)
@@ -108,7 +111,7 @@ def test_mean_teacher_runs_with_and_without_source_labels(unlabelled_rooms, tmp_
         student = HorizonNet(TINY)
         start = [p.detach().clone() for p in student.parameters()]
         record = mean_teacher_train(student, unlabelled_rooms, tmp_path / name, MeanTeacherConfig(epochs=1, batch_size=3, lr=1e-3), source_samples=source)
-        assert [e.epoch for e in record.epochs] == [0, 1] and record.selected.h_mlc == min(e.h_mlc for e in record.epochs)
+        assert [e.epoch for e in record.epochs] == [0, 1] and record.selected.selection_score == min(e.selection_score for e in record.epochs)
         assert any(not torch.equal(p, q) for p, q in zip(student.parameters(), start))
         # What is checkpointed is the teacher: an EMA, so it moved less than the student.
         teacher = load_horizonnet(record.epochs[1].checkpoint)
@@ -124,7 +127,7 @@ def tiny_source_samples(tmp_path_factory):
     return [LayoutSample.with_ground_truth(frame) for room in load_split(out).rooms.values() for frame in room.frames]
 
 
-def test_tuning_picks_the_lowest_h_mlc_over_candidates_and_epochs(unlabelled_rooms, tmp_path):
+def test_tuning_picks_the_lowest_selection_score_over_candidates_and_epochs(unlabelled_rooms, tmp_path):
     def fresh() -> HorizonNet:
         torch.manual_seed(4)
         return HorizonNet(TINY)
@@ -134,7 +137,7 @@ def test_tuning_picks_the_lowest_h_mlc_over_candidates_and_epochs(unlabelled_roo
         Candidate("lr_1e-2_half", SelfTrainingConfig(epochs=1, batch_size=3, lr=1e-2), room_fraction=0.5),
     ]
     result = tune_without_labels(fresh, unlabelled_rooms, candidates, tmp_path)
-    scores = {(name, e.epoch): e.h_mlc for name, record in result.records.items() for e in record.epochs}
+    scores = {(name, e.epoch): e.selection_score for name, record in result.records.items() for e in record.epochs}
     assert len(scores) == 4
     assert (result.best_name, result.best_epoch) == min(scores, key=scores.get)
     # Epoch 0 is the same pre-trained model for every candidate, scored on the same rooms.
@@ -188,6 +191,7 @@ def test_an_interrupted_run_resumes_after_its_last_epoch_as_if_never_stopped(unl
     assert [e.epoch for e in heard] == [2, 3]  # epochs 0 and 1 are not trained or scored again
     assert [e.epoch for e in resumed.epochs] == [0, 1, 2, 3] and resumed.selected_epoch == straight.selected_epoch
     assert [e.h_mlc for e in resumed.epochs] == pytest.approx([e.h_mlc for e in straight.epochs], abs=1e-9)
+    assert [e.selection_score for e in resumed.epochs] == pytest.approx([e.selection_score for e in straight.epochs], abs=1e-9)
     final = load_horizonnet(straight.epochs[-1].checkpoint).state_dict()
     for name, value in model.state_dict().items():
         torch.testing.assert_close(value, final[name], rtol=0, atol=0, msg=name)
@@ -195,3 +199,22 @@ def test_an_interrupted_run_resumes_after_its_last_epoch_as_if_never_stopped(unl
     # Other settings in the same folder do not resume: they start over.
     other = self_train(fresh(), unlabelled_rooms, pseudo, tmp_path / "resumed", SelfTrainingConfig(epochs=1, batch_size=2, lr=5e-4), on_epoch=heard.append)
     assert [e.epoch for e in heard[2:]] == [0, 1] and len(other.epochs) == 2
+
+
+def test_rounds_start_from_the_last_selected_checkpoint_and_stop_when_nothing_improves(unlabelled_rooms, tmp_path):
+    from mlc.training.self_training import another_round, best_round, self_training_rounds
+
+    torch.manual_seed(5)
+    model = HorizonNet(TINY)
+    records = self_training_rounds(model, unlabelled_rooms, tmp_path, SelfTrainingConfig(epochs=1, batch_size=3, lr=1e-3), rounds=3)
+    assert 1 <= len(records) <= 3
+    for before, after in zip(records, records[1:]):
+        assert another_round(None, before.selected_epoch, before.selected.selection_score)
+        # The next round's epoch 0 is the model the last one selected, scored on the same rooms.
+        assert after.epochs[0].selection_score == pytest.approx(before.selected.selection_score, abs=1e-9)
+    best = records[best_round(records)].selected
+    assert best.selection_score == min(r.selected.selection_score for r in records)
+    final = load_horizonnet(best.checkpoint).state_dict()
+    for name, value in model.state_dict().items():
+        torch.testing.assert_close(value, final[name])
+    assert not another_round(None, 0, 1.0) and not another_round(1.0, 2, 1.0) and another_round(1.0, 2, 0.9)

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from mlc.selection import DEFAULT_SELECTION
 from mlc.models.checkpoints import SHIPPED_CHECKPOINT
 from mlc.synth.generate import SynthConfig, generate_dataset
 
@@ -51,12 +52,12 @@ def test_deployment_runs_on_the_local_stack(tmp_path):
         assert ran.returncode == 0 and "Completed" in ran.stdout, ran.stdout[-3000:] + ran.stderr[-3000:]
         client = MlflowClient(tracking_uri=stack_env["MLFLOW_TRACKING_URI"], registry_uri=stack_env["MLFLOW_TRACKING_URI"])
         champion = client.get_model_version_by_alias("room-layout", "champion")
-        assert champion.version in ("1", 1) and float(champion.tags["h_mlc"]) > 0
+        assert champion.version in ("1", 1) and float(champion.tags["h_mlc"]) > 0 and champion.tags["selection"] == DEFAULT_SELECTION
         assert "model.pth" in {Path(a.path).name for a in client.list_artifacts(champion.run_id, "model")}
 
         # Two runs at once that share only the stack (own work directories, so no common file
         # lock): the Prefect limit `mlc-registry` makes their compare-and-set atomic, and the
-        # champion ends on the lowest H_MLC of all versions scored on these rooms.
+        # champion ends on the lowest selection score of all versions scored on these rooms.
         runs = [
             subprocess.Popen(
                 [str(BIN / "mlc"), "adapt", str(data), "--epochs", str(epochs), "--lr", lr, "--workdir", str(tmp_path / f"work{epochs}"), "--json"],
@@ -68,7 +69,7 @@ def test_deployment_runs_on_the_local_stack(tmp_path):
         assert [run.returncode for run in runs] == [0, 0], [err[-3000:] for _, err in outputs]
         versions = client.search_model_versions("name = 'room-layout'")
         assert len(versions) >= 2
-        best = min(versions, key=lambda v: float(v.tags["h_mlc"]))
+        best = min(versions, key=lambda v: float(v.tags["selection_score"]))
         assert client.get_model_version_by_alias("room-layout", "champion").version == best.version
     finally:
         stopped = subprocess.run(stack + ["stop"], env=env, capture_output=True, text=True, timeout=120)

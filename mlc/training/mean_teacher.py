@@ -25,7 +25,8 @@ from mlc.models.horizonnet import HorizonNet
 from mlc.scenes.dataset import Augmentation, LayoutDataset, LayoutSample
 from mlc.scenes.mvl import Room
 from mlc.training import plain_data
-from mlc.training.self_training import EpochScore, SelfTrainingRecord, checkpoint_epoch, cycled_source_batches, optimise, select_lowest_h_mlc, source_loss
+from mlc.selection import DEFAULT_SELECTION
+from mlc.training.self_training import EpochScore, SelfTrainingRecord, checkpoint_epoch, cycled_source_batches, optimise, select_epoch, source_loss
 
 
 @dataclass(frozen=True)
@@ -39,6 +40,7 @@ class MeanTeacherConfig:
     consistency_weight: float = 1.0
     noise_std: float = 0.02  # photometric noise of the two views, in [0, 1] image units
     gamma_range: tuple[float, float] = (0.8, 1.25)
+    selection: str = DEFAULT_SELECTION  # the label-free score that selects the epoch (mlc.selection)
     seed: int = 0
     augmentation: Augmentation = field(default_factory=lambda: Augmentation(gamma_range=(1.0, 1.0), luminance_range=(1.0, 1.0)))
 
@@ -90,7 +92,7 @@ def mean_teacher_train(
     plain_config = plain_data(asdict(config))
     metadata = {**(metadata or {}), "mean_teacher": plain_config}
 
-    epochs = [checkpoint_epoch(teacher, rooms, out_dir, 0, float("nan"), time.perf_counter(), metadata, on_epoch)]
+    epochs = [checkpoint_epoch(teacher, rooms, out_dir, 0, float("nan"), time.perf_counter(), metadata, on_epoch, config.selection)]
     for epoch in range(1, config.epochs + 1):
         start = time.perf_counter()
         target.set_epoch(epoch)
@@ -109,5 +111,5 @@ def mean_teacher_train(
             ema_update(teacher, student, config.ema_decay)
         scheduler.step()
         teacher.eval()
-        epochs.append(checkpoint_epoch(teacher, rooms, out_dir, epoch, float(np.mean(losses)), start, metadata, on_epoch))
-    return SelfTrainingRecord(epochs=epochs, selected_epoch=select_lowest_h_mlc(epochs), config=plain_config)
+        epochs.append(checkpoint_epoch(teacher, rooms, out_dir, epoch, float(np.mean(losses)), start, metadata, on_epoch, config.selection))
+    return SelfTrainingRecord(epochs=epochs, selected_epoch=select_epoch(epochs), config=plain_config)

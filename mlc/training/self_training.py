@@ -1,4 +1,4 @@
-"""360-MLC self-training: fine-tune on multi-view pseudo-labels, select the epoch by H_MLC.
+"""360-MLC self-training: fine-tune on multi-view pseudo-labels, select the epoch without labels.
 
 1. The pre-trained model predicts every frame of every (unlabelled) training room.
 2. Per room, :func:`mlc.pseudo_labels.multiview_pseudo_labels` turns the predictions into
@@ -6,8 +6,10 @@
 3. The model is fine-tuned with the weighted boundary consistency loss (official defaults:
    Adam, lr 5e-5, decay 0.9 per epoch, batch 5, gradient clipping 3.0 in inf-norm, flip /
    rotation / gamma augmentation applied to image, pseudo-label and std together).
-4. After every epoch the checkpoint is saved and scored with H_MLC over the training rooms,
-   from that checkpoint's own predictions; the selected epoch is the one with the lowest.
+4. After every epoch the checkpoint is saved and scored over the training rooms, from that
+   checkpoint's own predictions, with the configured label-free selection score
+   (:mod:`mlc.selection`) and with the official H_MLC beside it; the selected epoch is the one
+   with the lowest selection score.
 
 No ground truth is read anywhere here: samples carry pseudo-labels only, and scoring uses
 poses and predictions. Our std is in radians with no blur, so columns where every view agrees
@@ -27,7 +29,6 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from mlc.entropy import h_mlc
 from mlc.inference import room_predictions
 from mlc.losses import DEFAULT_MIN_STD, l1_loss, wbc_loss
 from mlc.atomic import write_bytes_atomic
@@ -36,6 +37,7 @@ from mlc.models.horizonnet import HorizonNet
 from mlc.pseudo_labels import Aggregate, multiview_pseudo_labels
 from mlc.scenes.dataset import Augmentation, LayoutDataset, LayoutSample
 from mlc.scenes.mvl import Room
+from mlc.selection import DEFAULT_SELECTION, check_selection, room_scores
 from mlc.training import plain_data
 
 Loss = Literal["wbc", "l1"]
@@ -54,8 +56,12 @@ class SelfTrainingConfig:
     std_floor: float = 0.03  # radians; weights are at most 1 / (std_floor + min_std)^2
     aggregate: Aggregate = "median"
     loss: Loss = "wbc"
+    selection: str = DEFAULT_SELECTION  # the label-free score that selects the epoch (mlc.selection)
     seed: int = 0
     augmentation: Augmentation = field(default_factory=Augmentation)
+
+    def __post_init__(self) -> None:
+        check_selection(self.selection)
 
 
 @dataclass
@@ -69,7 +75,8 @@ class RoomPseudoLabels:
 
 @dataclass
 class EpochScore:
-    """One epoch's checkpoint: its mean training loss, and H_MLC over the scored rooms (mean and per room)."""
+    """One epoch's checkpoint: its mean training loss, and its selection score and official H_MLC
+    over the scored rooms (the mean, and per room)."""
 
     epoch: int
     loss: float
@@ -77,6 +84,8 @@ class EpochScore:
     checkpoint: Path
     seconds: float
     room_h_mlc: dict[str, float] = field(default_factory=dict)
+    selection_score: float = float("nan")
+    room_selection_score: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -90,14 +99,9 @@ class SelfTrainingRecord:
         return next(e for e in self.epochs if e.epoch == self.selected_epoch)
 
 
-def rooms_h_mlc(rooms: dict[str, Room], predictions: dict[str, np.ndarray]) -> dict[str, float]:
-    """Each room's H_MLC from ``predictions``; a dataset's H_MLC is their mean."""
-    return {name: h_mlc(predictions[name], room.poses, room.cam_h) for name, room in rooms.items()}
-
-
-def dataset_h_mlc(rooms: dict[str, Room], predictions: dict[str, np.ndarray]) -> float:
-    """A dataset's H_MLC: the mean of the rooms' scores."""
-    return float(np.mean(list(rooms_h_mlc(rooms, predictions).values())))
+def dataset_score(selection: str, rooms: dict[str, Room], predictions: dict[str, np.ndarray]) -> float:
+    """A dataset's ``selection`` score: the mean of its rooms' scores."""
+    return float(np.mean(list(room_scores(selection, rooms, predictions).values())))
 
 
 def pseudo_label_rooms(model: HorizonNet, rooms: dict[str, Room], aggregate: Aggregate = "median") -> dict[str, RoomPseudoLabels]:
@@ -168,15 +172,24 @@ def checkpoint_epoch(
     start: float,
     metadata: dict,
     on_epoch: Callable[[EpochScore], None] | None = None,
+    selection: str = DEFAULT_SELECTION,
 ) -> EpochScore:
-    """Save ``model`` as ``epoch_<k>.pth`` with its H_MLC over ``rooms`` (from its own predictions); report it to ``on_epoch``."""
+    """Save ``model`` as ``epoch_<k>.pth`` with its ``selection`` score and official H_MLC over
+    ``rooms`` (from its own predictions); report it to ``on_epoch``."""
     path = epoch_path(out_dir, epoch)
     with torch.random.fork_rng(devices=[]):  # scoring draws loader seeds; training's random stream must not depend on it
-        per_room = rooms_h_mlc(rooms, room_predictions(model, rooms))
-    score = float(np.mean(list(per_room.values())))
+        predictions = room_predictions(model, rooms)
+    per_room = room_scores("official", rooms, predictions)
+    per_room_selection = per_room if selection == "official" else room_scores(selection, rooms, predictions)
+    scores = {
+        "h_mlc": float(np.mean(list(per_room.values()))),
+        "room_h_mlc": per_room,
+        "selection_score": float(np.mean(list(per_room_selection.values()))),
+        "room_selection_score": per_room_selection,
+    }
     seconds = time.perf_counter() - start
-    save_checkpoint(model, path, {**metadata, "epoch": epoch, "h_mlc": score, "loss": loss, "room_h_mlc": per_room, "seconds": seconds})
-    entry = EpochScore(epoch=epoch, loss=loss, h_mlc=score, checkpoint=path, seconds=seconds, room_h_mlc=per_room)
+    save_checkpoint(model, path, {**metadata, "epoch": epoch, "loss": loss, "seconds": seconds, **scores})
+    entry = EpochScore(epoch=epoch, loss=loss, checkpoint=path, seconds=seconds, **scores)
     if on_epoch is not None:
         on_epoch(entry)
     return entry
@@ -213,18 +226,18 @@ def completed_epochs(out_dir: Path, metadata: dict, epochs: int) -> list[EpochSc
             break
         if {k: v for k, v in saved.items() if k not in EPOCH_KEYS} != metadata:
             break
-        done.append(EpochScore(epoch=epoch, loss=saved["loss"], h_mlc=saved["h_mlc"], checkpoint=path, seconds=saved["seconds"], room_h_mlc=saved["room_h_mlc"]))
+        done.append(EpochScore(checkpoint=path, **{key: saved[key] for key in EPOCH_KEYS}))
     while done and done[-1].epoch > 0 and not state_path(out_dir, done[-1].epoch).is_file():
         done.pop()
     return done
 
 
-EPOCH_KEYS = ("epoch", "h_mlc", "loss", "room_h_mlc", "seconds")
+EPOCH_KEYS = ("epoch", "h_mlc", "loss", "room_h_mlc", "seconds", "selection_score", "room_selection_score")
 
 
-def select_lowest_h_mlc(epochs: list[EpochScore]) -> int:
-    """The label-free selection rule: the epoch whose checkpoint has the lowest H_MLC."""
-    return min(epochs, key=lambda e: e.h_mlc).epoch
+def select_epoch(epochs: list[EpochScore]) -> int:
+    """The label-free selection rule: the epoch whose checkpoint has the lowest selection score."""
+    return min(epochs, key=lambda e: e.selection_score).epoch
 
 
 def self_train(
@@ -237,12 +250,13 @@ def self_train(
     metadata: dict | None = None,
     on_epoch: Callable[[EpochScore], None] | None = None,
 ) -> SelfTrainingRecord:
-    """Fine-tune ``model`` in place on ``pseudo``; checkpoint and H_MLC-score every epoch.
+    """Fine-tune ``model`` in place on ``pseudo``; checkpoint and score every epoch.
 
-    ``rooms`` are the rooms scored with H_MLC after every epoch (the training rooms).
+    ``rooms`` are the rooms scored after every epoch (the training rooms), with
+    ``config.selection`` and the official H_MLC.
     ``source_samples``: labelled source frames mixed in one batch per pseudo-labelled batch
     with a plain L1 loss (the paper's Setting 1); None is Setting 2. Returns the per-epoch
-    record; the selected epoch has the lowest H_MLC (epoch 0 is the model as given, so
+    record; the selected epoch has the lowest selection score (epoch 0 is the model as given, so
     fine-tuning that only hurts selects the starting model).
 
     A run killed part-way resumes: when ``out_dir`` holds completed epochs of a run with the
@@ -273,7 +287,7 @@ def self_train(
         shuffle.set_state(state["shuffle"])
         torch.set_rng_state(state["torch_rng"])
     if not epochs:
-        epochs = [checkpoint_epoch(model, rooms, out_dir, 0, float("nan"), time.perf_counter(), metadata, on_epoch)]
+        epochs = [checkpoint_epoch(model, rooms, out_dir, 0, float("nan"), time.perf_counter(), metadata, on_epoch, config.selection)]
     for epoch in range(epochs[-1].epoch + 1, config.epochs + 1):
         start = time.perf_counter()
         dataset.set_epoch(epoch)
@@ -291,5 +305,51 @@ def self_train(
             losses.append(optimise(optimizer, loss, model.parameters(), config.grad_clip_inf_norm))
         scheduler.step()
         save_training_state(state_path(out_dir, epoch), optimizer, scheduler, shuffle)
-        epochs.append(checkpoint_epoch(model, rooms, out_dir, epoch, float(np.mean(losses)), start, metadata, on_epoch))
-    return SelfTrainingRecord(epochs=epochs, selected_epoch=select_lowest_h_mlc(epochs), config=plain_config)
+        epochs.append(checkpoint_epoch(model, rooms, out_dir, epoch, float(np.mean(losses)), start, metadata, on_epoch, config.selection))
+    return SelfTrainingRecord(epochs=epochs, selected_epoch=select_epoch(epochs), config=plain_config)
+
+
+def another_round(previous_best: float | None, selected_epoch: int, selection_score: float) -> bool:
+    """Whether self-training goes on after a round that selected ``selected_epoch``, scoring ``selection_score``.
+
+    It goes on while a round selects a new model (not its epoch 0, the model it started from,
+    which would give the same pseudo-labels again) that scores strictly lower than the best of
+    the rounds before (``previous_best``; None for the first round).
+    """
+    return selected_epoch > 0 and (previous_best is None or selection_score < previous_best)
+
+
+def self_training_rounds(
+    model: HorizonNet,
+    rooms: dict[str, Room],
+    out_dir: Path,
+    config: SelfTrainingConfig,
+    rounds: int,
+    on_epoch: Callable[[int, EpochScore], None] | None = None,
+) -> list[SelfTrainingRecord]:
+    """Up to ``rounds`` rounds of 360-MLC: pseudo-label the rooms with the current model, fine-tune
+    (:func:`self_train`, into ``out_dir / round<k>``), continue from the selected checkpoint.
+
+    Stops early when a round's selected checkpoint is its starting model or does not score lower
+    than the rounds before (:func:`another_round`). ``model`` ends as the selected checkpoint of
+    the best round (:func:`best_round`). ``on_epoch(round, entry)`` hears every epoch.
+    """
+    if rounds < 1:
+        raise ValueError(f"rounds must be at least 1, got {rounds}")
+    records: list[SelfTrainingRecord] = []
+    for number in range(1, rounds + 1):
+        pseudo = pseudo_label_rooms(model, rooms, config.aggregate)
+        report = (lambda entry, k=number: on_epoch(k, entry)) if on_epoch else None
+        record = self_train(model, rooms, pseudo, Path(out_dir) / f"round{number}", config, metadata={"round": number}, on_epoch=report)
+        go_on = another_round(records[best_round(records)].selected.selection_score if records else None, record.selected_epoch, record.selected.selection_score)
+        records.append(record)
+        if not go_on:
+            break
+        model.load_state_dict(read_checkpoint(record.selected.checkpoint)["state_dict"])
+    model.load_state_dict(read_checkpoint(records[best_round(records)].selected.checkpoint)["state_dict"])
+    return records
+
+
+def best_round(records: list[SelfTrainingRecord]) -> int:
+    """The index of the round whose selected checkpoint has the lowest selection score (the first on ties)."""
+    return min(range(len(records)), key=lambda i: records[i].selected.selection_score)

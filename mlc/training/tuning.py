@@ -57,9 +57,11 @@ def tune_without_labels(
     out_dir: Path,
     on_epoch: Callable[[str, EpochScore], None] | None = None,
 ) -> TuningResult:
-    """Run every candidate from a fresh pre-trained model; choose the (candidate, epoch) of lowest H_MLC."""
+    """Run every candidate from a fresh pre-trained model; choose the (candidate, epoch) of lowest selection score."""
     if len({c.name for c in candidates}) != len(candidates):
         raise ValueError("candidate names must be unique")
+    if len({c.config.selection for c in candidates}) > 1:
+        raise ValueError("candidates must share one selection score, or their scores cannot be compared")
     records: dict[str, SelfTrainingRecord] = {}
     for candidate in candidates:
         model = load_model()
@@ -68,5 +70,5 @@ def tune_without_labels(
         pseudo = pseudo_label_rooms(model, train_rooms, candidate.config.aggregate)
         report = (lambda entry, name=candidate.name: on_epoch(name, entry)) if on_epoch else None
         records[candidate.name] = self_train(model, rooms, pseudo, Path(out_dir) / candidate.name, candidate.config, metadata={"candidate": candidate.name}, on_epoch=report)
-    best_name, best = min(((name, entry) for name, record in records.items() for entry in record.epochs), key=lambda item: item[1].h_mlc)
+    best_name, best = min(((name, entry) for name, record in records.items() for entry in record.epochs), key=lambda item: item[1].selection_score)
     return TuningResult(records=records, best_name=best_name, best_epoch=best.epoch)

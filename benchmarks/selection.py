@@ -1,0 +1,270 @@
+"""Label-free selection and the size of the capture: which score picks the checkpoint, how much to capture.
+
+360-MLC (Setting 2, official fine-tuning defaults) runs on unlabelled target-domain rooms; every
+epoch's checkpoint is scored with every selection candidate of :mod:`mlc.selection` (and the
+density score at other cell sizes) on the adapted rooms, from its own predictions, and with GT
+2D IoU on the adapted rooms themselves (labels read only to score) and on held-out rooms of
+other seeds. Per run: the Spearman rank correlation of each score with held-out 2D IoU across
+the checkpoints, and the 2D IoU of each score's pick against the oracle epoch's. The
+pseudo-labels' own GT 2D IoU (median, mean, mode of the pre-trained predictions) is reported
+beside the predictions they come from.
+
+Named parts, each within an hour on 2 cores:
+
+    .venv/bin/python benchmarks/selection.py --part views --write      # 2-32 views per room, 10 rooms
+    .venv/bin/python benchmarks/selection.py --part regimes --write    # sparse (40 x 6) and dense (16 x 24) captures, 3 learning rates
+    .venv/bin/python benchmarks/selection.py --part rounds --write     # 1-3 self-training rounds, 10 x 6
+    .venv/bin/python benchmarks/selection.py --part ablations --write  # median / mode / mean / L1 on the sparse capture
+    .venv/bin/python benchmarks/selection.py --part quick              # a minute, nothing written
+
+Every run's rows are kept in ``<work>/<part>/runs/*.json`` as it finishes, so an interrupted part
+resumes where it stopped; its checkpoints stay under ``<work>/<part>/checkpoints`` (about 6 MB
+each), so deleting the rows scores them again without training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from common import spearman, write_section  # noqa: E402
+
+from mlc.entropy import h_mlc_density  # noqa: E402
+from mlc.evaluation import evaluate_rooms, score_predictions  # noqa: E402
+from mlc.inference import best_device, room_predictions  # noqa: E402
+from mlc.models.checkpoints import SHIPPED_CHECKPOINT, load_horizonnet  # noqa: E402
+from mlc.pseudo_labels import AGGREGATES, multiview_pseudo_labels  # noqa: E402
+from mlc.scenes import load_split  # noqa: E402
+from mlc.selection import SELECTION_SCORES  # noqa: E402
+from mlc.synth.generate import SynthConfig, generate_dataset  # noqa: E402
+from mlc.training.self_training import RoomPseudoLabels, SelfTrainingConfig, self_train, self_training_rounds  # noqa: E402
+
+HEIGHT = 256
+TEST_ROOMS, TEST_VIEWS = 10, 4
+# The measured candidates: the library's scores and the density score at other cell sizes.
+CANDIDATES = {**SELECTION_SCORES, **{f"density_{m}": partial(h_mlc_density, points_per_cell=m) for m in (8, 128)}}
+
+
+@dataclass(frozen=True)
+class Capture:
+    """One adaptation configuration: rooms x views of target-domain training data, learning rates, epochs."""
+
+    name: str
+    rooms: int
+    views: int
+    epochs: int
+    learning_rates: tuple[float, ...] = (5e-5,)
+    rounds: int = 1  # self-training rounds (mlc.training.self_training.self_training_rounds), each of ``epochs``
+    aggregate: str = "median"
+    loss: str = "wbc"
+
+
+PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
+    "views": (tuple(Capture(f"{v} views", rooms=10, views=v, epochs=10) for v in (2, 4, 6, 8, 16, 32)), (0, 1, 2)),
+    "regimes": ((Capture("sparse", rooms=40, views=6, epochs=6, learning_rates=(5e-5, 1e-4, 3e-4)), Capture("dense", rooms=16, views=24, epochs=6, learning_rates=(5e-5, 1e-4, 3e-4))), (0, 1, 2)),
+    "rounds": ((Capture("3 rounds", rooms=10, views=6, epochs=4, learning_rates=(1e-4,), rounds=3),), (0, 1, 2)),
+    "ablations": (tuple(Capture(f"sparse, {name}", rooms=40, views=6, epochs=8, learning_rates=(1e-4,), **change) for name, change in (
+        ("median", {}), ("mode", {"aggregate": "mode"}), ("mean", {"aggregate": "mean"}), ("L1", {"loss": "l1"}),
+    )), (0, 1, 2)),
+    "quick": ((Capture("quick", rooms=2, views=3, epochs=1),), (0,)),
+}
+
+
+def rooms_of(root: Path, domain_seed: int, rooms: int, views: int, split: str) -> dict:
+    """Target-domain rooms generated once into ``root`` (deterministic for the seed)."""
+    data = root / f"{split}-s{domain_seed}-{rooms}x{views}"
+    if not (data / f"scene_list__{split}.json").exists():
+        generate_dataset(data, SynthConfig(domain="target", rooms=rooms, views=views, height=HEIGHT, seed=domain_seed, split=split))
+    return load_split(data, split).rooms
+
+
+def mean_score(score, rooms: dict, predictions: dict) -> float:
+    return float(np.mean([score(predictions[name], room.poses, room.cam_h) for name, room in rooms.items()]))
+
+
+def pseudo_label_quality(rooms: dict, predictions: dict) -> dict[str, float]:
+    """GT 2D IoU of the pre-trained predictions and of their pseudo-labels per aggregate, on the adapted rooms."""
+    quality = {"predictions": score_predictions(rooms, predictions).iou_2d}
+    for aggregate in AGGREGATES:
+        labels = {name: multiview_pseudo_labels(predictions[name], room.poses, room.cam_h, aggregate).phi for name, room in rooms.items()}
+        quality[aggregate] = score_predictions(rooms, labels).iou_2d
+    return quality
+
+
+def adapt_and_score(capture: Capture, lr: float, seed: int, root: Path) -> dict:
+    """One 360-MLC run; per checkpoint every candidate score and GT 2D IoU on adapted and held-out rooms."""
+    train = rooms_of(root / "data", 1000 + seed, capture.rooms, capture.views, "train")
+    test = rooms_of(root / "data", 3000 + seed, TEST_ROOMS, TEST_VIEWS, "test")
+    model = load_horizonnet(SHIPPED_CHECKPOINT).to(best_device())
+    predictions = room_predictions(model, train)
+    quality = pseudo_label_quality(train, predictions)
+    pseudo = {}
+    for name, room in train.items():
+        labels = multiview_pseudo_labels(predictions[name], room.poses, room.cam_h, capture.aggregate)
+        pseudo[name] = RoomPseudoLabels(room=room, phi=labels.phi, std=labels.std)
+    start = time.perf_counter()
+    out = root / "checkpoints" / f"{capture.name.replace(' ', '_')}-lr{lr:g}-seed{seed}"
+    config = SelfTrainingConfig(epochs=capture.epochs, lr=lr, seed=seed, aggregate=capture.aggregate, loss=capture.loss)
+    records = [self_train(model, train, pseudo, out, config)] if capture.rounds == 1 else self_training_rounds(model, train, out, config, capture.rounds)
+    training_s = time.perf_counter() - start
+    rows = []
+    for number, entry in ((k, e) for k, record in enumerate(records, 1) for e in record.epochs):
+        checkpoint = load_horizonnet(entry.checkpoint).to(best_device())
+        predicted = room_predictions(checkpoint, train)
+        rows.append({
+            "round": number,
+            "epoch": entry.epoch,
+            "adapted_iou_2d": score_predictions(train, predicted).iou_2d,
+            "held_out_iou_2d": evaluate_rooms(checkpoint, test).iou_2d,
+            "scores": {name: mean_score(score, train, predicted) for name, score in CANDIDATES.items()},
+        })
+    return {"capture": capture.name, "rooms": capture.rooms, "views": capture.views, "lr": lr, "seed": seed, "training_s": training_s, "pseudo_label_quality": quality, "epochs": rows}
+
+
+def pick(rows: list[dict], candidate: str) -> dict:
+    return min(rows, key=lambda row: row["scores"][candidate])
+
+
+def run_summary(rows: list[dict], candidate: str) -> dict:
+    """One score on one run: its pick against the oracle on held-out and adapted rooms, and its Spearman."""
+    chosen = pick(rows, candidate)
+    return {
+        "epoch": chosen["epoch"],
+        "held_out": chosen["held_out_iou_2d"],
+        "adapted": chosen["adapted_iou_2d"],
+        "held_out_gap": max(r["held_out_iou_2d"] for r in rows) - chosen["held_out_iou_2d"],
+        "spearman_held_out": spearman([r["scores"][candidate] for r in rows], [r["held_out_iou_2d"] for r in rows]),
+        "spearman_adapted": spearman([r["scores"][candidate] for r in rows], [r["adapted_iou_2d"] for r in rows]),
+    }
+
+
+def run_part(part: str, work: Path) -> list[dict]:
+    captures, seeds = PARTS[part]
+    root = work / part
+    (root / "runs").mkdir(parents=True, exist_ok=True)
+    runs = []
+    start = time.perf_counter()
+    for seed in seeds:
+        for capture in captures:
+            for lr in capture.learning_rates:
+                path = root / "runs" / f"{capture.name.replace(' ', '_')}-lr{lr:g}-seed{seed}.json"
+                if not path.exists():
+                    result = adapt_and_score(capture, lr, seed, root)
+                    path.with_suffix(".tmp").write_text(json.dumps(result))
+                    path.with_suffix(".tmp").replace(path)
+                runs.append(json.loads(path.read_text()))
+                print(f"[{time.perf_counter() - start:6.0f} s] {part}: {capture.name} lr {lr:g} seed {seed} done", file=sys.stderr, flush=True)
+    return runs
+
+
+def percent(value: float) -> str:
+    return f"{100 * value:.1f}"
+
+
+def per_seed(summaries: list[dict], key: str, form: str) -> str:
+    return " / ".join(form.format(x[key]).rstrip("%") for x in summaries)
+
+
+def candidate_table(runs: list[dict]) -> list[str]:
+    """Per capture and candidate: Spearman with held-out IoU and the pick's gap to the oracle, per seed."""
+    lines = [
+        "| capture | score | Spearman held-out, per seed | Spearman adapted, per seed | held-out 2D IoU of the pick, per seed (%) | points below the oracle, per seed | worst gap |",
+        "|---|---|---|---|---|---|---:|",
+    ]
+    for capture in dict.fromkeys(r["capture"] for r in runs):
+        first_lr = next(r["lr"] for r in runs if r["capture"] == capture)
+        chosen = [r for r in runs if r["capture"] == capture and r["lr"] == first_lr]
+        for candidate in CANDIDATES:
+            s = [run_summary(r["epochs"], candidate) for r in chosen]
+            lines.append(
+                f"| {capture} | `{candidate}` | {per_seed(s, 'spearman_held_out', '{:+.2f}')} | {per_seed(s, 'spearman_adapted', '{:+.2f}')} "
+                f"| {per_seed(s, 'held_out', '{:.1%}')} | {per_seed(s, 'held_out_gap', '{:.1%}')} | {100 * max(x['held_out_gap'] for x in s):.1f} |"
+            )
+    return lines
+
+
+def gain_table(runs: list[dict], candidate: str) -> list[str]:
+    """Per capture and seed: pre-trained, pseudo-labels, the pick of ``candidate`` (over epochs and learning rates) and the oracle."""
+    lines = [
+        f"| capture | seed | predictions, adapted rooms (%) | median / mean / mode pseudo-labels (%) | adapted rooms: pre-trained -> `{candidate}` pick (gain) | held-out rooms: pre-trained -> pick (gain) | oracle held-out (%) | picked lr, epoch |",
+        "|---|---:|---:|---|---|---|---:|---|",
+    ]
+    for capture in dict.fromkeys(r["capture"] for r in runs):
+        for seed in sorted({r["seed"] for r in runs if r["capture"] == capture}):
+            group = [r for r in runs if r["capture"] == capture and r["seed"] == seed]
+            checkpoints = [(r["lr"], row) for r in group for row in r["epochs"]]
+            lr, chosen = min(checkpoints, key=lambda c: c[1]["scores"][candidate])
+            first = group[0]["epochs"][0]
+            q = group[0]["pseudo_label_quality"]
+            oracle = max(row["held_out_iou_2d"] for _, row in checkpoints)
+            lines.append(
+                f"| {capture} | {seed} | {percent(q['predictions'])} | {percent(q['median'])} / {percent(q['mean'])} / {percent(q['mode'])} "
+                f"| {percent(first['adapted_iou_2d'])} -> {percent(chosen['adapted_iou_2d'])} ({100 * (chosen['adapted_iou_2d'] - first['adapted_iou_2d']):+.1f}) "
+                f"| {percent(first['held_out_iou_2d'])} -> {percent(chosen['held_out_iou_2d'])} ({100 * (chosen['held_out_iou_2d'] - first['held_out_iou_2d']):+.1f}) "
+                f"| {percent(oracle)} | {lr:g}, {chosen['epoch']} |"
+            )
+    return lines
+
+
+def rounds_table(runs: list[dict], candidate: str) -> list[str]:
+    """Per seed: each round's checkpoint picked by ``candidate`` (2D IoU on held-out and adapted rooms)."""
+    lines = ["| capture | seed | rounds run | held-out 2D IoU per round (%) | adapted 2D IoU per round (%) | picked epoch per round |", "|---|---:|---:|---|---|---|"]
+    for run in runs:
+        numbers = sorted({row["round"] for row in run["epochs"]})
+        picks = [pick([row for row in run["epochs"] if row["round"] == k], candidate) for k in numbers]
+        first = run["epochs"][0]
+        lines.append(
+            f"| {run['capture']} | {run['seed']} | {len(numbers)} | {percent(first['held_out_iou_2d'])} -> {' -> '.join(percent(p['held_out_iou_2d']) for p in picks)} "
+            f"| {percent(first['adapted_iou_2d'])} -> {' -> '.join(percent(p['adapted_iou_2d']) for p in picks)} | {', '.join(str(p['epoch']) for p in picks)} |"
+        )
+    return lines
+
+
+def render(part: str, runs: list[dict], seconds: float) -> str:
+    from mlc.selection import DEFAULT_SELECTION
+
+    captures, seeds = PARTS[part]
+    described = "; ".join(f"{c.name}: {c.rooms} rooms x {c.views} views, {c.epochs} epochs, lr {', '.join(f'{lr:g}' for lr in c.learning_rates)}" for c in captures)
+    return "\n".join([
+        f"## Selection scores and capture size: part `{part}`",
+        "",
+        f"360-MLC Setting 2 (official defaults) from the shipped checkpoint on target-domain rooms of {HEIGHT}x{2 * HEIGHT}: {described}; seeds {', '.join(map(str, seeds))}. "
+        f"Held-out rooms: {TEST_ROOMS} rooms x {TEST_VIEWS} views of seed 3000 + seed. Every checkpoint is scored by every candidate on the adapted rooms "
+        f"(labels never read for that). Spearman: rank correlation of the score with GT 2D IoU across one run's checkpoints (negative is right). "
+        f"Run time {seconds / 60:.0f} min. Command: `.venv/bin/python benchmarks/selection.py --part {part} --write`.",
+        "",
+        "Selection candidates (each capture at its first learning rate):",
+        "",
+        *candidate_table(runs),
+        "",
+        f"What a user gets with the default score (`{DEFAULT_SELECTION}`), picking over the epochs and learning rates of each seed:",
+        "",
+        *gain_table(runs, DEFAULT_SELECTION),
+        *(["", f"Self-training rounds (each round re-labels with the last round's pick by `{DEFAULT_SELECTION}` and stops when it stops improving; first value: the pre-trained model):", "",
+            *rounds_table(runs, DEFAULT_SELECTION)] if any(c.rounds > 1 for c in captures) else []),
+    ])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--part", choices=list(PARTS), default="quick")
+    parser.add_argument("--work", type=Path, default=Path(".mlc/selection"))
+    parser.add_argument("--write", action="store_true")
+    args = parser.parse_args()
+    start = time.perf_counter()
+    runs = run_part(args.part, args.work)
+    body = render(args.part, runs, time.perf_counter() - start)
+    print(body)
+    if args.write and args.part != "quick":
+        write_section(f"selection_{args.part}", body)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,76 @@
+"""The label-free selection score: which checkpoint (epoch, learning rate, round) to keep.
+
+Selection needs a number that falls as a model's layouts of a room become more consistent
+across its views, computed from poses and predictions only. The candidates, by name:
+
+- ``official``: the paper's H_MLC (:func:`mlc.entropy.h_mlc`), fixed 2.5 cm cells. With a few
+  thousand floor points per room it saturates near ``log2(points)`` and mostly counts how many
+  cells the predicted room covers, so it prefers rooms predicted smaller, consistent or not.
+- ``scale_free``: H_MLC with cells of 1% of the predicted room's size
+  (:func:`mlc.entropy.h_mlc_scale_free`); no size bias, same saturation with few views.
+- ``density``: H_MLC with cells sized to the point density along the boundary
+  (:func:`mlc.entropy.h_mlc_density`): a perfectly consistent room fills a fixed number of
+  points per cell whatever its size and its number of views, so the score does not saturate.
+- ``vote_spread``: the mean relative disagreement of the re-projected floor votes in each
+  column (:func:`vote_spread`), a direct leave-nothing-out measure of multi-view disagreement.
+
+Lower is better for all of them. ``h_mlc`` (the official value) is always computed and
+reported beside the configured score.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Mapping
+
+import numpy as np
+
+from mlc.entropy import h_mlc, h_mlc_density, h_mlc_scale_free
+from mlc.geometry import FLOOR
+from mlc.pseudo_labels import multiview_pseudo_labels
+from mlc.scenes.mvl import Room
+
+RoomScore = Callable[[np.ndarray, np.ndarray, np.ndarray], float]
+
+# Relative spreads are capped so that a column whose floor boundary grazes the horizon (a
+# distance that explodes) counts as one full disagreement, not as infinity.
+MAX_RELATIVE_SPREAD = 1.0
+
+
+def vote_spread(phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.ndarray) -> float:
+    """Mean relative spread of a room's floor votes: how much its frames disagree on each wall.
+
+    Every frame's floor boundary is re-projected into every frame (the pseudo-label votes of
+    :func:`mlc.pseudo_labels.multiview_pseudo_labels`); a column's angular std ``s`` at latitude
+    ``phi`` is a relative spread of wall distance of ``2 s / sin(2 phi)`` (the derivative of
+    ``cam_h / tan(phi)`` over the distance), which does not depend on the room's scale. Mean over
+    the columns with at least two votes, each capped at ``MAX_RELATIVE_SPREAD``.
+    """
+    labels = multiview_pseudo_labels(phi_coords, poses, cam_h)
+    floor_phi, floor_std = labels.phi[:, FLOOR].astype(np.float64), labels.std[:, FLOOR].astype(np.float64)
+    voted = (labels.support[:, FLOOR] >= 2) & np.isfinite(floor_std) & (floor_phi > 0)
+    if not voted.any():
+        raise ValueError("no floor column received two votes; the frames do not see a common floor")
+    relative = 2 * floor_std[voted] / np.sin(2 * floor_phi[voted])
+    return float(np.mean(np.minimum(relative, MAX_RELATIVE_SPREAD)))
+
+
+SELECTION_SCORES: Mapping[str, RoomScore] = {
+    "official": h_mlc,
+    "scale_free": h_mlc_scale_free,
+    "density": h_mlc_density,
+    "vote_spread": vote_spread,
+}
+DEFAULT_SELECTION = "vote_spread"
+
+
+def check_selection(name: str) -> str:
+    """``name`` if it is a selection score, else a ``ValueError`` naming the choices."""
+    if name not in SELECTION_SCORES:
+        raise ValueError(f"selection score must be one of {', '.join(SELECTION_SCORES)}, got {name!r}")
+    return name
+
+
+def room_scores(selection: str, rooms: Mapping[str, Room], predictions: Mapping[str, np.ndarray]) -> dict[str, float]:
+    """Each room's ``selection`` score from ``predictions`` ((N, 2, W) per room); a dataset's is their mean."""
+    score = SELECTION_SCORES[check_selection(selection)]
+    return {name: score(predictions[name], room.poses, room.cam_h) for name, room in rooms.items()}

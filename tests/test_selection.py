@@ -1,0 +1,63 @@
+"""The label-free selection scores of mlc.selection, on analytic rooms with exact boundaries."""
+
+import numpy as np
+import pytest
+
+from mlc.entropy import h_mlc, h_mlc_density
+from mlc.selection import SELECTION_SCORES, check_selection, room_scores, vote_spread
+from mlc.training.self_training import SelfTrainingConfig
+
+from conftest import BOX, L_SHAPE, room
+from test_entropy import scaled
+
+
+def noisy(views, sigma: float, seed: int = 0) -> np.ndarray:
+    return views.phi_coords + np.random.default_rng(seed).normal(0.0, sigma, views.phi_coords.shape)
+
+
+@pytest.mark.parametrize("name", ["scale_free", "density", "vote_spread"])
+def test_the_non_official_scores_ignore_room_size_and_grow_with_noise(box_room, name):
+    score = SELECTION_SCORES[name]
+    base = score(*scaled(box_room, 1.0))
+    assert score(*scaled(box_room, 0.7)) == pytest.approx(base, rel=0.02, abs=0.02)
+    values = [score(noisy(box_room, sigma), box_room.poses, box_room.cam_h) for sigma in (0.0, 0.005, 0.02)]
+    assert values[0] < values[1] < values[2], values
+
+
+def test_the_density_score_does_not_saturate_with_few_views_where_the_official_one_does():
+    # A room of 6 views x 512 columns, as a sparse capture: 3,072 floor points. Boundaries off by
+    # 0.01 rad and by 0.1 rad are a good and a poor model.
+    views = room(BOX, n_views=6, width=512)
+    ceiling = np.log2(views.phi_coords.shape[0] * views.phi_coords.shape[2])
+    good, poor = noisy(views, 0.01), noisy(views, 0.1)
+    official = [h_mlc(phi, views.poses, views.cam_h) for phi in (good, poor)]
+    density = [h_mlc_density(phi, views.poses, views.cam_h) for phi in (good, poor)]
+    # The official score has already climbed to within a bit of log2(points) and can barely tell them apart ...
+    assert ceiling - official[0] < 1.0 and official[1] - official[0] < 0.6
+    # ... the density score keeps its range.
+    assert ceiling - density[1] > 1.0 and density[1] - density[0] > 1.5
+
+
+def test_more_views_of_an_exact_room_keep_the_density_score_in_place():
+    few, many = room(L_SHAPE, n_views=4, width=512), room(L_SHAPE, n_views=32, width=512)
+    excess = [h_mlc_density(v.phi_coords, v.poses, v.cam_h) - np.log2(v.phi_coords.shape[0] * v.phi_coords.shape[2]) for v in (few, many)]
+    assert excess[0] == pytest.approx(excess[1], abs=0.5)
+
+
+def test_vote_spread_is_zero_for_exact_boundaries_of_a_convex_room(box_room):
+    assert vote_spread(box_room.phi_coords, box_room.poses, box_room.cam_h) < 2e-3
+
+
+def test_room_scores_are_per_room_and_names_are_checked(box_room):
+    from mlc.scenes.mvl import Room
+
+    class Posed:  # what room_scores reads of a Room
+        poses, cam_h = box_room.poses, box_room.cam_h
+
+    scores = room_scores("official", {"a": Posed()}, {"a": box_room.phi_coords})
+    assert scores == {"a": pytest.approx(h_mlc(box_room.phi_coords, box_room.poses, box_room.cam_h))}
+    with pytest.raises(ValueError, match="one of official, scale_free, density, vote_spread"):
+        check_selection("lowest")
+    with pytest.raises(ValueError, match="selection score must be one of"):
+        SelfTrainingConfig(selection="lowest")
+    assert Room  # the type the flow passes
