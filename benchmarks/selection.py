@@ -125,7 +125,7 @@ def adapt_and_score(capture: Capture, lr: float, seed: int, root: Path) -> dict:
             "held_out_iou_2d": evaluate_rooms(checkpoint, test).iou_2d,
             "scores": {name: mean_score(score, train, predicted) for name, score in CANDIDATES.items()},
         })
-    return {"capture": capture.name, "rooms": capture.rooms, "views": capture.views, "lr": lr, "seed": seed, "training_s": training_s, "pseudo_label_quality": quality, "epochs": rows}
+    return {"capture": capture.name, "rooms": capture.rooms, "views": capture.views, "lr": lr, "seed": seed, "aggregate": capture.aggregate, "loss": capture.loss, "training_s": training_s, "pseudo_label_quality": quality, "epochs": rows}
 
 
 def pick(rows: list[dict], candidate: str) -> dict:
@@ -145,7 +145,8 @@ def run_summary(rows: list[dict], candidate: str) -> dict:
     }
 
 
-def run_part(part: str, work: Path) -> list[dict]:
+def run_part(part: str, work: Path, train: bool = True) -> list[dict]:
+    """Every run of ``part`` (trained and scored when missing; with ``train=False`` only the stored ones)."""
     captures, seeds = PARTS[part]
     root = work / part
     (root / "runs").mkdir(parents=True, exist_ok=True)
@@ -155,6 +156,8 @@ def run_part(part: str, work: Path) -> list[dict]:
         for capture in captures:
             for lr in capture.learning_rates:
                 path = root / "runs" / f"{capture.name.replace(' ', '_')}-lr{lr:g}-seed{seed}.json"
+                if not path.exists() and not train:
+                    continue
                 if not path.exists():
                     result = adapt_and_score(capture, lr, seed, root)
                     path.with_suffix(".tmp").write_text(json.dumps(result))
@@ -190,11 +193,29 @@ def candidate_table(runs: list[dict]) -> list[str]:
     return lines
 
 
+def candidate_summary(runs: list[dict]) -> list[str]:
+    """Per candidate over every run (all captures, seeds and learning rates): how far its pick falls
+    below the oracle epoch, and how well it ranks the checkpoints."""
+    lines = [
+        "| score | mean points below the oracle | worst | runs within 1.5 points | mean Spearman, held-out | mean Spearman, adapted | runs with Spearman <= -0.6 |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for candidate in CANDIDATES:
+        s = [run_summary(r["epochs"], candidate) for r in runs]
+        gaps = np.array([x["held_out_gap"] for x in s]) * 100
+        rho = np.array([x["spearman_held_out"] for x in s])
+        lines.append(
+            f"| `{candidate}` | {gaps.mean():.1f} | {gaps.max():.1f} | {np.sum(gaps <= 1.5)} of {len(s)} | {np.nanmean(rho):+.2f} "
+            f"| {np.nanmean([x['spearman_adapted'] for x in s]):+.2f} | {np.sum(rho <= -0.6)} of {len(s)} |"
+        )
+    return lines
+
+
 def gain_table(runs: list[dict], candidate: str) -> list[str]:
     """Per capture and seed: pre-trained, pseudo-labels, the pick of ``candidate`` (over epochs and learning rates) and the oracle."""
     lines = [
-        f"| capture | seed | predictions, adapted rooms (%) | median / mean / mode pseudo-labels (%) | adapted rooms: pre-trained -> `{candidate}` pick (gain) | held-out rooms: pre-trained -> pick (gain) | oracle held-out (%) | picked lr, epoch |",
-        "|---|---:|---:|---|---|---|---:|---|",
+        f"| capture | seed | predictions, adapted rooms (%) | median / mean / mode pseudo-labels (%) | adapted rooms: pre-trained -> `{candidate}` pick (gain) | share of the pseudo-labels' gain kept | held-out rooms: pre-trained -> pick (gain) | oracle held-out (%) | picked lr, epoch |",
+        "|---|---:|---:|---|---|---:|---|---:|---|",
     ]
     for capture in dict.fromkeys(r["capture"] for r in runs):
         for seed in sorted({r["seed"] for r in runs if r["capture"] == capture}):
@@ -207,6 +228,7 @@ def gain_table(runs: list[dict], candidate: str) -> list[str]:
             lines.append(
                 f"| {capture} | {seed} | {percent(q['predictions'])} | {percent(q['median'])} / {percent(q['mean'])} / {percent(q['mode'])} "
                 f"| {percent(first['adapted_iou_2d'])} -> {percent(chosen['adapted_iou_2d'])} ({100 * (chosen['adapted_iou_2d'] - first['adapted_iou_2d']):+.1f}) "
+                f"| {(chosen['adapted_iou_2d'] - first['adapted_iou_2d']) / (q[group[0].get('aggregate', 'median')] - first['adapted_iou_2d']):.0%} "
                 f"| {percent(first['held_out_iou_2d'])} -> {percent(chosen['held_out_iou_2d'])} ({100 * (chosen['held_out_iou_2d'] - first['held_out_iou_2d']):+.1f}) "
                 f"| {percent(oracle)} | {lr:g}, {chosen['epoch']} |"
             )
@@ -227,20 +249,30 @@ def rounds_table(runs: list[dict], candidate: str) -> list[str]:
     return lines
 
 
+def expected_runs(part: str) -> int:
+    captures, seeds = PARTS[part]
+    return len(seeds) * sum(len(c.learning_rates) for c in captures)
+
+
 def render(part: str, runs: list[dict], seconds: float) -> str:
     from mlc.selection import DEFAULT_SELECTION
 
     captures, seeds = PARTS[part]
+    partial = f" (PARTIAL: {len(runs)} of {expected_runs(part)} runs, seeds {', '.join(str(s) for s in sorted({r['seed'] for r in runs}))})" if len(runs) < expected_runs(part) else ""
     described = "; ".join(f"{c.name}: {c.rooms} rooms x {c.views} views, {c.epochs} epochs, lr {', '.join(f'{lr:g}' for lr in c.learning_rates)}" for c in captures)
     return "\n".join([
-        f"## Selection scores and capture size: part `{part}`",
+        f"## Selection scores and capture size: part `{part}`{partial}",
         "",
         f"360-MLC Setting 2 (official defaults) from the shipped checkpoint on target-domain rooms of {HEIGHT}x{2 * HEIGHT}: {described}; seeds {', '.join(map(str, seeds))}. "
         f"Held-out rooms: {TEST_ROOMS} rooms x {TEST_VIEWS} views of seed 3000 + seed. Every checkpoint is scored by every candidate on the adapted rooms "
         f"(labels never read for that). Spearman: rank correlation of the score with GT 2D IoU across one run's checkpoints (negative is right). "
-        f"Run time {seconds / 60:.0f} min. Command: `.venv/bin/python benchmarks/selection.py --part {part} --write`.",
+        f"Fine-tuning time summed over the runs {sum(r['training_s'] for r in runs) / 60:.0f} min (scoring every checkpoint comes on top; this invocation {seconds / 60:.0f} min). Command: `.venv/bin/python benchmarks/selection.py --part {part} --write`.",
         "",
-        "Selection candidates (each capture at its first learning rate):",
+        "Selection candidates over all runs of the part:",
+        "",
+        *candidate_summary(runs),
+        "",
+        "Per capture and seed (each capture at its first learning rate):",
         "",
         *candidate_table(runs),
         "",
@@ -257,9 +289,10 @@ def main() -> None:
     parser.add_argument("--part", choices=list(PARTS), default="quick")
     parser.add_argument("--work", type=Path, default=Path(".mlc/selection"))
     parser.add_argument("--write", action="store_true")
+    parser.add_argument("--stored", action="store_true", help="only the runs already stored (the table says when it is partial)")
     args = parser.parse_args()
     start = time.perf_counter()
-    runs = run_part(args.part, args.work)
+    runs = run_part(args.part, args.work, train=not args.stored)
     body = render(args.part, runs, time.perf_counter() - start)
     print(body)
     if args.write and args.part != "quick":

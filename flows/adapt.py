@@ -25,6 +25,7 @@ import contextlib
 import errno
 import hashlib
 import json
+import threading
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -60,6 +61,10 @@ SCALE_STAGE = "scale"  # between infer and pseudo_labels, reported only when som
 ROOM_STAGES = ("ingest", "infer", SCALE_STAGE, "pseudo_labels", "score")
 PICTURED_ROOMS = 3  # rooms drawn per run: the first names in sorted order
 FINE_TUNE_LIMIT = "mlc-fine-tune"  # Prefect global concurrency limits
+# Dropout draws from torch's one process-wide random generator, so two fine-tunes on threads of
+# one process would interleave their random streams and neither would be reproducible (two
+# identical runs gave different models): in one process, fine-tunes take turns.
+IN_PROCESS_FINE_TUNE = threading.Lock()
 REGISTRY_LIMIT = "mlc-registry"
 
 
@@ -263,7 +268,7 @@ def fine_tune(
     try:
         model = load_horizonnet(Path(checkpoint)).to(best_device())
         # One fine-tune at a time per Prefect server when the limit exists (infra/stack.sh creates it); none otherwise.
-        with concurrency(FINE_TUNE_LIMIT, occupy=1, strict=False):
+        with IN_PROCESS_FINE_TUNE, concurrency(FINE_TUNE_LIMIT, occupy=1, strict=False):
             record = self_train(model, loaded, pseudo, Path(out_dir), config, metadata={"parent": checkpoint}, on_epoch=log_epoch)
         for entry in record.epochs:  # epochs an interrupted run completed but could not log
             log_epoch(entry)

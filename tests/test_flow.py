@@ -225,13 +225,17 @@ def test_a_table_replaced_or_removed_behind_the_cache_is_written_again(harness, 
     assert second["h_mlc"] == first["h_mlc"]
 
 
-def epoch_scores(tables: Path, run_id: str) -> "pd.DataFrame":
-    """Per epoch of one run, the mean over rooms of the official H_MLC and the selection score (``scores`` table)."""
+def epoch_scores(tables: Path, run_id: str | None) -> "pd.DataFrame":
+    """Per epoch of one run (of every run, by learning rate and epoch, for None), the mean over rooms
+    of the official H_MLC and the selection score (``scores`` table)."""
     import pandas as pd
 
     scores = pd.read_parquet(tables / "scores")
-    rows = scores[(scores["run_id"] == run_id) & (scores["kind"] == "checkpoint")]
-    return rows.groupby("epoch")[["h_mlc", "selection_score"]].mean()
+    rows = scores[scores["kind"] == "checkpoint"]
+    if run_id is not None:
+        return rows[rows["run_id"] == run_id].groupby("epoch")[["h_mlc", "selection_score"]].mean()
+    rows = rows.assign(lr=[checkpoint.split("/runs/")[1].split("/")[0] for checkpoint in rows["checkpoint"]])
+    return rows.groupby(["lr", "epoch"])[["h_mlc", "selection_score"]].mean()
 
 
 def test_the_configured_selection_score_picks_the_epoch_the_version_and_the_champion(harness, tmp_path):
@@ -279,8 +283,8 @@ def test_pseudo_label_metrics_are_scored_only_where_labels_exist_and_never_selec
     generate_dataset(labelled, SynthConfig(rooms=2, seed=5, **TINY))
     shutil.copytree(labelled, unlabelled)
     shutil.rmtree(unlabelled / "labels")
-    with_labels = run(labelled, tmp_path / "work-labelled", epochs=2)
-    without = run(unlabelled, tmp_path / "work-unlabelled", epochs=2)
+    with_labels = run(labelled, tmp_path / "work-labelled")
+    without = run(unlabelled, tmp_path / "work-unlabelled")
 
     scores = pd.read_parquet(tmp_path / "work-labelled" / "tables" / "scores")
     pseudo_rows = scores[scores["kind"] == "pseudo_labels:median"]
@@ -336,3 +340,12 @@ def test_two_rounds_relabel_with_the_selected_checkpoint_and_are_cached_on_rerun
     cached = {stage: c["cached"] for stage, c in again["stages"].items()}
     assert cached == {"ingest": 2, "infer": 4, "pseudo_labels": 4, "fine_tune": 2, "score": 2, "register": 0}
     assert again["rounds"] == first["rounds"] and again["registered_version"] == first["registered_version"]
+
+
+def test_fine_tunes_run_side_by_side_are_reproducible(harness, tmp_path):
+    data = tmp_path / "data"
+    generate_dataset(data, SynthConfig(rooms=2, seed=6, **TINY))
+    runs = [run(data, tmp_path / f"work{k}", learning_rates=[5e-5, 3e-4]) for k in (1, 2)]
+    scores = [epoch_scores(tmp_path / f"work{k}" / "tables", None) for k in (1, 2)]
+    assert scores[0].equals(scores[1]) and len(scores[0]) == 4  # 2 learning rates x epochs 0-1
+    assert runs[0]["selection_score"] == runs[1]["selection_score"] and runs[0]["lr"] == runs[1]["lr"]

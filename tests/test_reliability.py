@@ -177,7 +177,7 @@ def test_the_tracking_server_going_away_before_registration_loses_no_training(tm
 
 
 @pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="the shipped checkpoint is missing")
-def test_two_runs_at_once_on_one_registry_leave_the_lowest_h_mlc_champion(tmp_path):
+def test_two_runs_at_once_on_one_registry_leave_the_lowest_selection_score_champion(tmp_path):
     from mlflow import MlflowClient
 
     data, work = tmp_path / "data", tmp_path / "work"
