@@ -61,11 +61,31 @@ SCALE_STAGE = "scale"  # between infer and pseudo_labels, reported only when som
 ROOM_STAGES = ("ingest", "infer", SCALE_STAGE, "pseudo_labels", "score")
 PICTURED_ROOMS = 3  # rooms drawn per run: the first names in sorted order
 FINE_TUNE_LIMIT = "mlc-fine-tune"  # Prefect global concurrency limits
+REGISTRY_LIMIT = "mlc-registry"
+
+
+class ProcessTurns:
+    """A lock for the threads of one process that pickles as a new lock, so that the task runners
+    (Dask) can ship this module's functions to other processes, which then keep their own turns."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+
+    def __enter__(self) -> "ProcessTurns":
+        self._lock.acquire()
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self._lock.release()
+
+    def __reduce__(self) -> tuple:
+        return (ProcessTurns, ())
+
+
 # Dropout draws from torch's one process-wide random generator, so two fine-tunes on threads of
 # one process would interleave their random streams and neither would be reproducible (two
 # identical runs gave different models): in one process, fine-tunes take turns.
-IN_PROCESS_FINE_TUNE = threading.Lock()
-REGISTRY_LIMIT = "mlc-registry"
+IN_PROCESS_FINE_TUNE = ProcessTurns()
 
 
 def _content_key(context: TaskRunContext, inputs: dict[str, Any]) -> str:
