@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup lock demo test bench clean
+.PHONY: setup lock demo test test-fast bench clean
 
 # Re-installs only when pyproject.toml or the lock changes. constraints.txt pins every package to
 # the version CI tested, so a fresh machine gets the same environment.
@@ -31,9 +31,14 @@ demo: setup
 	$(BIN)/mlc adapt $(DEMO)/data --epochs 4 --lr 5e-5 --lr 1e-4 --lr 3e-4 --workdir $(DEMO)/work
 	$(BIN)/mlc evaluate $(DEMO)/data --split testing --checkpoint models:/room-layout@champion --workdir $(DEMO)/work
 
-## The test suite.
+## The test suite (the ten slowest tests are listed at the end).
 test: setup
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest --durations=10
+
+## The fast lane for iteration: every test not marked slow (flows, servers, training runs, benchmarks).
+## CI runs everything (make test).
+test-fast: setup
+	$(BIN)/python -m pytest -m "not slow"
 
 ## Speed benchmarks; they write their tables into BENCHMARKS.md.
 bench: setup

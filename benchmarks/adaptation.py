@@ -30,6 +30,7 @@ from common import peak_memory_added, spearman, write_section  # noqa: E402
 
 from mlc.entropy import h_mlc_scale_free  # noqa: E402
 from mlc.evaluation import evaluate_rooms  # noqa: E402
+from mlc.metrics import GT_METRICS  # noqa: E402
 from mlc.inference import room_predictions  # noqa: E402
 from mlc.inference import best_device  # noqa: E402
 from mlc.models.checkpoints import SHIPPED_CHECKPOINT, load_horizonnet  # noqa: E402
@@ -87,7 +88,7 @@ def score_run(record, train_rooms, test_rooms) -> list[dict]:
         predictions = room_predictions(model, train_rooms)
         scale_free = float(np.mean([h_mlc_scale_free(predictions[n], room.poses, room.cam_h) for n, room in train_rooms.items()]))
         metrics = evaluate_rooms(model, test_rooms).summary()
-        rows.append({"epoch": entry.epoch, "checkpoint": str(entry.checkpoint), "h_mlc_train": entry.h_mlc, "h_mlc_scale_free_train": scale_free, **{k: metrics[k] for k in ("iou_2d", "iou_3d", "rmse", "delta_1", "h_mlc")}})
+        rows.append({"epoch": entry.epoch, "checkpoint": str(entry.checkpoint), "h_mlc_train": entry.h_mlc, "h_mlc_scale_free_train": scale_free, **{k: metrics[k] for k in (*GT_METRICS, "h_mlc")}})
     return rows
 
 
@@ -185,7 +186,7 @@ def summarise(results: dict[str, dict[int, list[dict]]]) -> dict:
             scale_free_correlations.append(spearman([r["h_mlc_scale_free_train"] for r in rows], [r["iou_2d"] for r in rows]))
 
         def stats(rows: list[dict]) -> dict:
-            return {k: (float(np.mean([r[k] for r in rows])), float(np.std([r[k] for r in rows]))) for k in ("iou_2d", "iou_3d", "rmse", "delta_1", "h_mlc")}
+            return {k: (float(np.mean([r[k] for r in rows])), float(np.std([r[k] for r in rows]))) for k in (*GT_METRICS, "h_mlc")}
 
         summary[method] = {
             "selected": stats(selected),

@@ -20,10 +20,8 @@ sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from common import write_section  # noqa: E402
 
 from mlc.geometry import pose_matrix, yaw_rotation  # noqa: E402
-from mlc.synth.generate import SynthConfig, generate_dataset  # noqa: E402
-from mlc.synth.layout import sample_camera_positions  # noqa: E402
+from mlc.synth.generate import SynthConfig, generate_dataset, room_with_cameras  # noqa: E402
 from mlc.synth.render import render_panorama  # noqa: E402
-from mlc.synth.rooms import random_room  # noqa: E402
 
 TARGETS_FPS = {256: 4.0, 512: 1.0}
 
@@ -33,8 +31,7 @@ def render_fps(domain: str, height: int, frames: int) -> float:
     rng = np.random.default_rng(0)
     times = []
     for i in range(frames):
-        spec = random_room(domain, rng)
-        (x, z), = sample_camera_positions(spec.footprint_xz, 1, rng, obstacles=tuple(b.footprint_xz for b in spec.furniture))
+        spec, ((x, z),) = room_with_cameras(domain, 1, rng)
         pose = pose_matrix(yaw_rotation(rng.uniform(-np.pi, np.pi)), (x, -1.5, z))
         start = time.perf_counter()
         render_panorama(spec, pose, 1.5, height, noise_seed=i)

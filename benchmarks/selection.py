@@ -6,7 +6,7 @@ density score at other cell sizes) on the adapted rooms, from its own prediction
 2D IoU on the adapted rooms themselves (labels read only to score) and on held-out rooms of
 other seeds. Per run: the Spearman rank correlation of each score with held-out 2D IoU across
 the checkpoints, and the 2D IoU of each score's pick against the oracle epoch's. The
-pseudo-labels' own GT 2D IoU (median, mean, mode of the pre-trained predictions) is reported
+pseudo-labels' own GT 2D IoU (median, mean, mode, ray casting of the pre-trained predictions) is reported
 beside the predictions they come from.
 
 Named parts, each within an hour on 2 cores:
@@ -14,12 +14,16 @@ Named parts, each within an hour on 2 cores:
     .venv/bin/python benchmarks/selection.py --part views --write      # 2-32 views per room, 10 rooms
     .venv/bin/python benchmarks/selection.py --part regimes --write    # sparse (40 x 6) and dense (16 x 24) captures, 3 learning rates
     .venv/bin/python benchmarks/selection.py --part rounds --write     # 1-3 self-training rounds, 10 x 6
+    .venv/bin/python benchmarks/selection.py --part rooms --write      # 10, 20, 40 rooms of 6 views
     .venv/bin/python benchmarks/selection.py --part ablations --write  # median / mode / mean / L1 on the sparse capture
+    .venv/bin/python benchmarks/selection.py --part methods --write    # 360-MLC against SSLayout360-ST and the supervised bound, same budget
     .venv/bin/python benchmarks/selection.py --part quick              # a minute, nothing written
 
-Every run's rows are kept in ``<work>/<part>/runs/*.json`` as it finishes, so an interrupted part
-resumes where it stopped; its checkpoints stay under ``<work>/<part>/checkpoints`` (about 6 MB
-each), so deleting the rows scores them again without training.
+Every run's rows are kept in ``<work>/runs/*.json`` as it finishes, named by what it computes, so
+an interrupted part resumes where it stopped and parts that share a run (the 40-room sparse
+capture at lr 1e-4 is in ``regimes``, ``rooms`` and ``ablations``) train it once; checkpoints stay
+under ``<work>/checkpoints`` (about 6 MB each), so deleting the rows scores them again without
+training.
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 from pathlib import Path
 
@@ -42,6 +46,8 @@ from mlc.inference import best_device, room_predictions  # noqa: E402
 from mlc.models.checkpoints import SHIPPED_CHECKPOINT, load_horizonnet  # noqa: E402
 from mlc.pseudo_labels import AGGREGATES, multiview_pseudo_labels  # noqa: E402
 from mlc.scenes import load_split  # noqa: E402
+from mlc.scenes.mvl import read_room_labels  # noqa: E402
+from mlc.training.mean_teacher import MeanTeacherConfig, mean_teacher_train  # noqa: E402
 from mlc.selection import SELECTION_SCORES  # noqa: E402
 from mlc.synth.generate import SynthConfig, generate_dataset  # noqa: E402
 from mlc.training.self_training import RoomPseudoLabels, SelfTrainingConfig, self_train, self_training_rounds  # noqa: E402
@@ -50,6 +56,9 @@ HEIGHT = 256
 TEST_ROOMS, TEST_VIEWS = 10, 4
 # The measured candidates: the library's scores and the density score at other cell sizes.
 CANDIDATES = {**SELECTION_SCORES, **{f"density_{m}": partial(h_mlc_density, points_per_cell=m) for m in (8, 128)}}
+
+
+METHODS = ("360-MLC", "SSLayout360-ST", "supervised")
 
 
 @dataclass(frozen=True)
@@ -64,15 +73,18 @@ class Capture:
     rounds: int = 1  # self-training rounds (mlc.training.self_training.self_training_rounds), each of ``epochs``
     aggregate: str = "median"
     loss: str = "wbc"
+    method: str = "360-MLC"  # or "SSLayout360-ST" (mean teacher, no source data) or "supervised" (the labels, L1: the upper bound)
 
 
 PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
     "views": (tuple(Capture(f"{v} views", rooms=10, views=v, epochs=10) for v in (2, 4, 6, 8, 16, 32)), (0, 1, 2)),
     "regimes": ((Capture("sparse", rooms=40, views=6, epochs=6, learning_rates=(5e-5, 1e-4, 3e-4)), Capture("dense", rooms=16, views=24, epochs=6, learning_rates=(5e-5, 1e-4, 3e-4))), (0, 1, 2)),
     "rounds": ((Capture("3 rounds", rooms=10, views=6, epochs=4, learning_rates=(1e-4,), rounds=3),), (0, 1, 2)),
-    "ablations": (tuple(Capture(f"sparse, {name}", rooms=40, views=6, epochs=8, learning_rates=(1e-4,), **change) for name, change in (
+    "rooms": (tuple(Capture(f"{n} rooms", rooms=n, views=6, epochs=6, learning_rates=(1e-4,)) for n in (10, 20, 40)), (0, 1, 2)),
+    "ablations": (tuple(Capture(f"sparse, {name}", rooms=40, views=6, epochs=6, learning_rates=(1e-4,), **change) for name, change in (
         ("median", {}), ("mode", {"aggregate": "mode"}), ("mean", {"aggregate": "mean"}), ("L1", {"loss": "l1"}),
     )), (0, 1, 2)),
+    "methods": (tuple(Capture(f"sparse, {method}", rooms=40, views=6, epochs=6, learning_rates=(1e-4,), method=method) for method in METHODS), (0, 1, 2)),
     "quick": ((Capture("quick", rooms=2, views=3, epochs=1),), (0,)),
 }
 
@@ -98,6 +110,23 @@ def pseudo_label_quality(rooms: dict, predictions: dict) -> dict[str, float]:
     return quality
 
 
+def fine_tune(capture: Capture, model, train: dict, predictions: dict, out: Path, lr: float, seed: int) -> list:
+    """The training records of one run of ``capture.method`` (one per self-training round)."""
+    if capture.method == "SSLayout360-ST":
+        return [mean_teacher_train(model, train, out, MeanTeacherConfig(epochs=capture.epochs, lr=lr, seed=seed))]
+    config = SelfTrainingConfig(epochs=capture.epochs, lr=lr, seed=seed, aggregate=capture.aggregate, loss=capture.loss)
+    if capture.method == "supervised":
+        labels = {name: RoomPseudoLabels(room=room, phi=(phi := read_room_labels(room)), std=np.zeros_like(phi)) for name, room in train.items()}
+        return [self_train(model, train, labels, out, replace(config, loss="l1"))]
+    if capture.rounds > 1:
+        return self_training_rounds(model, train, out, config, capture.rounds)
+    pseudo = {}
+    for name, room in train.items():
+        labels = multiview_pseudo_labels(predictions[name], room.poses, room.cam_h, capture.aggregate)
+        pseudo[name] = RoomPseudoLabels(room=room, phi=labels.phi, std=labels.std)
+    return [self_train(model, train, pseudo, out, config)]
+
+
 def adapt_and_score(capture: Capture, lr: float, seed: int, root: Path) -> dict:
     """One 360-MLC run; per checkpoint every candidate score and GT 2D IoU on adapted and held-out rooms."""
     train = rooms_of(root / "data", 1000 + seed, capture.rooms, capture.views, "train")
@@ -105,19 +134,13 @@ def adapt_and_score(capture: Capture, lr: float, seed: int, root: Path) -> dict:
     model = load_horizonnet(SHIPPED_CHECKPOINT).to(best_device())
     predictions = room_predictions(model, train)
     quality = pseudo_label_quality(train, predictions)
-    pseudo = {}
-    for name, room in train.items():
-        labels = multiview_pseudo_labels(predictions[name], room.poses, room.cam_h, capture.aggregate)
-        pseudo[name] = RoomPseudoLabels(room=room, phi=labels.phi, std=labels.std)
     start = time.perf_counter()
-    out = root / "checkpoints" / f"{capture.name.replace(' ', '_')}-lr{lr:g}-seed{seed}"
-    config = SelfTrainingConfig(epochs=capture.epochs, lr=lr, seed=seed, aggregate=capture.aggregate, loss=capture.loss)
-    records = [self_train(model, train, pseudo, out, config)] if capture.rounds == 1 else self_training_rounds(model, train, out, config, capture.rounds)
+    records = fine_tune(capture, model, train, predictions, root / "checkpoints" / run_name(capture, lr, seed), lr, seed)
     training_s = time.perf_counter() - start
     rows = []
     for number, entry in ((k, e) for k, record in enumerate(records, 1) for e in record.epochs):
         checkpoint = load_horizonnet(entry.checkpoint).to(best_device())
-        predicted = room_predictions(checkpoint, train)
+        predicted = entry.predictions or room_predictions(checkpoint, train)  # the fine-tune's own scoring predicted them
         rows.append({
             "round": number,
             "epoch": entry.epoch,
@@ -125,7 +148,13 @@ def adapt_and_score(capture: Capture, lr: float, seed: int, root: Path) -> dict:
             "held_out_iou_2d": evaluate_rooms(checkpoint, test).iou_2d,
             "scores": {name: mean_score(score, train, predicted) for name, score in CANDIDATES.items()},
         })
-    return {"capture": capture.name, "rooms": capture.rooms, "views": capture.views, "lr": lr, "seed": seed, "aggregate": capture.aggregate, "loss": capture.loss, "training_s": training_s, "pseudo_label_quality": quality, "epochs": rows}
+    return {"capture": capture.name, "method": capture.method, "rooms": capture.rooms, "views": capture.views, "lr": lr, "seed": seed, "aggregate": capture.aggregate, "loss": capture.loss, "training_s": training_s, "pseudo_label_quality": quality, "epochs": rows}
+
+
+def run_name(capture: Capture, lr: float, seed: int) -> str:
+    """A run's name from what it computes (not its part's label), so parts that share a run train it once."""
+    method = "" if capture.method == "360-MLC" else f"-{capture.method}"
+    return f"{capture.rooms}x{capture.views}-e{capture.epochs}-r{capture.rounds}-{capture.aggregate}-{capture.loss}{method}-lr{lr:g}-seed{seed}"
 
 
 def pick(rows: list[dict], candidate: str) -> dict:
@@ -148,21 +177,20 @@ def run_summary(rows: list[dict], candidate: str) -> dict:
 def run_part(part: str, work: Path, train: bool = True) -> list[dict]:
     """Every run of ``part`` (trained and scored when missing; with ``train=False`` only the stored ones)."""
     captures, seeds = PARTS[part]
-    root = work / part
-    (root / "runs").mkdir(parents=True, exist_ok=True)
+    (work / "runs").mkdir(parents=True, exist_ok=True)
     runs = []
     start = time.perf_counter()
     for seed in seeds:
         for capture in captures:
             for lr in capture.learning_rates:
-                path = root / "runs" / f"{capture.name.replace(' ', '_')}-lr{lr:g}-seed{seed}.json"
+                path = work / "runs" / f"{run_name(capture, lr, seed)}.json"
                 if not path.exists() and not train:
                     continue
                 if not path.exists():
-                    result = adapt_and_score(capture, lr, seed, root)
+                    result = adapt_and_score(capture, lr, seed, work)
                     path.with_suffix(".tmp").write_text(json.dumps(result))
                     path.with_suffix(".tmp").replace(path)
-                runs.append(json.loads(path.read_text()))
+                runs.append({**json.loads(path.read_text()), "capture": capture.name, "method": capture.method})
                 print(f"[{time.perf_counter() - start:6.0f} s] {part}: {capture.name} lr {lr:g} seed {seed} done", file=sys.stderr, flush=True)
     return runs
 
@@ -214,7 +242,7 @@ def candidate_summary(runs: list[dict]) -> list[str]:
 def gain_table(runs: list[dict], candidate: str) -> list[str]:
     """Per capture and seed: pre-trained, pseudo-labels, the pick of ``candidate`` (over epochs and learning rates) and the oracle."""
     lines = [
-        f"| capture | seed | predictions, adapted rooms (%) | median / mean / mode pseudo-labels (%) | adapted rooms: pre-trained -> `{candidate}` pick (gain) | share of the pseudo-labels' gain kept | held-out rooms: pre-trained -> pick (gain) | oracle held-out (%) | picked lr, epoch |",
+        f"| capture | seed | predictions, adapted rooms (%) | median / mean / mode / ray-cast pseudo-labels (%) | adapted rooms: pre-trained -> `{candidate}` pick (gain) | share of the pseudo-labels' gain kept | held-out rooms: pre-trained -> pick (gain) | oracle held-out (%) | picked lr, epoch |",
         "|---|---:|---:|---|---|---:|---|---:|---|",
     ]
     for capture in dict.fromkeys(r["capture"] for r in runs):
@@ -226,7 +254,7 @@ def gain_table(runs: list[dict], candidate: str) -> list[str]:
             q = group[0]["pseudo_label_quality"]
             oracle = max(row["held_out_iou_2d"] for _, row in checkpoints)
             lines.append(
-                f"| {capture} | {seed} | {percent(q['predictions'])} | {percent(q['median'])} / {percent(q['mean'])} / {percent(q['mode'])} "
+                f"| {capture} | {seed} | {percent(q['predictions'])} | {' / '.join(percent(q[a]) if a in q else '-' for a in AGGREGATES)} "
                 f"| {percent(first['adapted_iou_2d'])} -> {percent(chosen['adapted_iou_2d'])} ({100 * (chosen['adapted_iou_2d'] - first['adapted_iou_2d']):+.1f}) "
                 f"| {(chosen['adapted_iou_2d'] - first['adapted_iou_2d']) / (q[group[0].get('aggregate', 'median')] - first['adapted_iou_2d']):.0%} "
                 f"| {percent(first['held_out_iou_2d'])} -> {percent(chosen['held_out_iou_2d'])} ({100 * (chosen['held_out_iou_2d'] - first['held_out_iou_2d']):+.1f}) "
@@ -245,6 +273,27 @@ def rounds_table(runs: list[dict], candidate: str) -> list[str]:
         lines.append(
             f"| {run['capture']} | {run['seed']} | {len(numbers)} | {percent(first['held_out_iou_2d'])} -> {' -> '.join(percent(p['held_out_iou_2d']) for p in picks)} "
             f"| {percent(first['adapted_iou_2d'])} -> {' -> '.join(percent(p['adapted_iou_2d']) for p in picks)} | {', '.join(str(p['epoch']) for p in picks)} |"
+        )
+    return lines
+
+
+def methods_table(runs: list[dict], candidate: str) -> list[str]:
+    """Per seed: each method's held-out gain at the pick of ``candidate``, 360-MLC's lead over SSLayout360-ST,
+    and the share of the supervised bound's gain (at its oracle epoch) that 360-MLC recovers."""
+    lines = [
+        f"| seed | pre-trained, held-out (%) | {' | '.join(f'{m}: `{candidate}` pick (gain)' for m in METHODS)} | 360-MLC minus SSLayout360-ST (points) | share of the supervised oracle's gain recovered by 360-MLC |",
+        "|---:|---:|" + "---|" * len(METHODS) + "---:|---:|",
+    ]
+    for seed in sorted({r["seed"] for r in runs}):
+        by_method = {r["method"]: r["epochs"] for r in runs if r["seed"] == seed}
+        if set(by_method) != set(METHODS):
+            continue
+        before = by_method["360-MLC"][0]["held_out_iou_2d"]
+        picked = {m: pick(rows, candidate)["held_out_iou_2d"] for m, rows in by_method.items()}
+        bound = max(row["held_out_iou_2d"] for row in by_method["supervised"])
+        lines.append(
+            f"| {seed} | {percent(before)} | {' | '.join(f'{percent(picked[m])} ({100 * (picked[m] - before):+.1f})' for m in METHODS)} "
+            f"| {100 * (picked['360-MLC'] - picked['SSLayout360-ST']):+.1f} | {(picked['360-MLC'] - before) / (bound - before):.0%} |"
         )
     return lines
 
@@ -281,6 +330,8 @@ def render(part: str, runs: list[dict], seconds: float) -> str:
         *gain_table(runs, DEFAULT_SELECTION),
         *(["", f"Self-training rounds (each round re-labels with the last round's pick by `{DEFAULT_SELECTION}` and stops when it stops improving; first value: the pre-trained model):", "",
             *rounds_table(runs, DEFAULT_SELECTION)] if any(c.rounds > 1 for c in captures) else []),
+        *(["", f"Methods at the same budget (held-out rooms; each method's checkpoint picked by `{DEFAULT_SELECTION}`, the supervised bound also at its oracle epoch):", "",
+            *methods_table(runs, DEFAULT_SELECTION)] if len({c.method for c in captures}) > 1 else []),
     ])
 
 

@@ -23,12 +23,10 @@ from __future__ import annotations
 
 import contextlib
 import errno
-import hashlib
-import json
 import threading
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import pandas as pd
@@ -43,22 +41,21 @@ from prefect.states import State
 from prefect.task_runners import ThreadPoolTaskRunner
 from prefect.tasks import exponential_backoff
 
-from flows import tracking
+from flows import keys, tracking
+from flows.keys import digest
 from mlc.atomic import write_bytes_atomic
 from mlc.evaluation import evaluate_rooms, score_predictions
 from mlc.inference import best_device, predict_boundaries, room_predictions
 from mlc.models.checkpoints import file_sha256, load_horizonnet, resolve_checkpoint
 from mlc.pictures import room_pictures
-from mlc.pseudo_labels import multiview_pseudo_labels
+from mlc.pseudo_labels import AGGREGATES, multiview_pseudo_labels
 from mlc.scale import recover_scale
-from mlc.scenes.mvl import POSE_KINDS, InvalidInput, Room, first_listing, load_room, read_scene_list, read_scene_metadata, room_fingerprint
+from mlc.scenes.mvl import POSE_KINDS, InvalidInput, Room, first_listing, listed_elsewhere, load_room, read_scene_list, read_scene_metadata, room_fingerprint
 from mlc.tables import CHECKPOINT_ROWS, SCORE_METRICS, boundaries_table, boundary_columns, frames_table, frames_with_scale, pseudo_labels_table, partition_provenance, pseudo_label_kind, read_partition, scores_table, write_partition
-from mlc.selection import DEFAULT_SELECTION, check_selection
+from mlc.selection import DEFAULT_SELECTION, champion_score, check_selection
 from mlc.training.self_training import EpochScore, RoomPseudoLabels, SelfTrainingConfig, another_round, dataset_score, self_train
 
-STAGES = ("ingest", "infer", "pseudo_labels", "fine_tune", "score", "register")
-SCALE_STAGE = "scale"  # between infer and pseudo_labels, reported only when some room's poses are up to scale
-ROOM_STAGES = ("ingest", "infer", SCALE_STAGE, "pseudo_labels", "score")
+SCALE_STAGE = "scale"
 PICTURED_ROOMS = 3  # rooms drawn per run: the first names in sorted order
 FINE_TUNE_LIMIT = "mlc-fine-tune"  # Prefect global concurrency limits
 REGISTRY_LIMIT = "mlc-registry"
@@ -113,17 +110,33 @@ def is_transient(task, task_run, state: State) -> bool:
 RETRIES = dict(retries=3, retry_delay_seconds=exponential_backoff(backoff_factor=2), retry_jitter_factor=0.5, retry_condition_fn=is_transient)
 
 
-def digest(*parts: object) -> str:
-    """SHA-256 of JSON-encodable parts, for cache keys."""
-    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
-
-
 class RoomRejected(InvalidInput):
     """A room with fewer than two valid frames."""
 
 
 class RoomUnscalable(InvalidInput):
     """A room with up-to-scale poses whose scale could not be recovered."""
+
+
+TASK_RUNNERS = ("thread", "dask")
+
+
+def check_choice(name: str, value: str | None, allowed: tuple[str | None, ...]) -> None:
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {', '.join(a for a in allowed if a is not None)}, got {value!r}")
+
+
+def check_arguments(data_dir: str, split: str, *, task_runner: str = "thread", poses: str | None = None, aggregate: str = SelfTrainingConfig.aggregate, selection: str = DEFAULT_SELECTION, rounds: int = 1) -> None:
+    """Every check on the flow's arguments, cheap enough to run before a server starts (the CLI does).
+
+    Raises ValueError, or DataDirError when ``data_dir`` has no readable scene list for ``split``."""
+    check_choice("task runner", task_runner, TASK_RUNNERS)
+    check_choice("poses", poses, (None, *POSE_KINDS))
+    check_choice("aggregate", aggregate, AGGREGATES)
+    check_selection(selection)
+    if rounds < 1:
+        raise ValueError(f"rounds must be at least 1, got {rounds}")
+    read_scene_list(Path(data_dir), split)
 
 
 class UnusableWorkdir(Exception):
@@ -171,18 +184,18 @@ def ingest_room(data_dir: str, split: str, room: str, names: list, owner: dict[s
     frames = list(loaded.frames) if loaded else []
     up_to_scale = loaded is not None and loaded.needs_scale(declared_up_to_scale)
     image_sha = {f.name: file_sha256(f.image_path) for f in frames}
-    rows = frames_table(room, frames, [r for r in rejected if r.frame != room], image_sha, scale=None if up_to_scale else 1.0)
+    rows = frames_table(room, frames, [r for r in rejected if r.kind == "frame"], image_sha, scale=None if up_to_scale else 1.0)
     write_partition(Path(tables), "frames", room, rows, provenance=[content_key])
     for rejection in rejected:
-        get_run_logger().warning("rejected %s (%s): %s", rejection.frame, rejection.path, rejection.reason)
+        get_run_logger().warning("rejected %s %s (%s): %s", rejection.kind, rejection.name, rejection.path, rejection.reason)
     if loaded is None:
         raise RoomRejected(rejected[-1].reason)
     return IngestedRoom(
         room=room,
         frames=tuple(f.name for f in frames),
         files_key=content_key,
-        images_key=digest([(f.name, image_sha[f.name]) for f in frames]),
-        poses_key=digest([(f.name, f.geometry.to_json()) for f in frames]),
+        images_key=keys.images_key((f.name, image_sha[f.name]) for f in frames),
+        poses_key=keys.poses_key((f.name, f.geometry.to_json()) for f in frames),
         has_gt=any(f.label_path is not None for f in frames),
         up_to_scale=up_to_scale,
     )
@@ -377,16 +390,14 @@ def register(
     # runs sharing a Prefect server.
     with concurrency(REGISTRY_LIMIT, occupy=1, strict=False), tracking.registry_lock(Path(workdir)):
         current = tracking.champion_version(uri, model_name)
-        champion_score = None
-        if current is not None:
-            version = tracking.client(uri).get_model_version(model_name, current)
-            if version.tags.get("rooms_key") == rooms_key and version.tags.get("selection") == winner.selection:
-                champion_score = float(version.tags["selection_score"])
-            else:  # scored on other rooms or by another score: score the champion on these rooms by this one
-                path = tracking.download_model(uri, f"models:/{model_name}/{current}", Path(workdir) / "models" / model_name / current)
-                loaded = {name: reload_room(data_dir, split, name, frames, scales[name]) for name, frames in rooms.items()}
-                champion_score = dataset_score(winner.selection, loaded, room_predictions(load_horizonnet(path).to(best_device()), loaded))
-        result = tracking.register_winner(uri, winner.run_id, Path(best["checkpoint"]), tags, winner.selection, best["selection_score"], champion_score, model_name)
+
+        def rescore() -> float:
+            path = tracking.download_model(uri, f"models:/{model_name}/{current}", Path(workdir) / "models" / model_name / current)
+            loaded = {name: reload_room(data_dir, split, name, frames, scales[name]) for name, frames in rooms.items()}
+            return dataset_score(winner.selection, loaded, room_predictions(load_horizonnet(path).to(best_device()), loaded))
+
+        champion = None if current is None else champion_score(tracking.client(uri).get_model_version(model_name, current).tags, rooms_key, winner.selection, rescore)
+        result = tracking.register_winner(uri, winner.run_id, Path(best["checkpoint"]), tags, winner.selection, best["selection_score"], champion, model_name)
     return asdict(result)
 
 
@@ -439,20 +450,26 @@ class StageCounts:
 class Progress:
     """Task counts per stage and the failures (per room for the room stages, per task otherwise)."""
 
-    stages: dict[str, StageCounts] = field(default_factory=lambda: {stage: StageCounts() for stage in STAGES})
+    stages: dict[str, StageCounts] = field(default_factory=lambda: {s.name: StageCounts() for s in STAGES if s.summary == "always"})
     failures: list[dict] = field(default_factory=list)
 
     @property
     def failed_rooms(self) -> dict[str, str]:
-        return {f["name"]: f"{f['stage']}: {f['reason']}" for f in self.failures if f["stage"] in ROOM_STAGES}
+        return {f["name"]: f"{f['stage']}: {f['reason']}" for f in self.failures if STAGE[f["stage"]].per_room}
+
+    @property
+    def failed_tasks(self) -> list[dict]:
+        return [f for f in self.failures if not STAGE[f["stage"]].per_room]
 
     def settle(self, stage: str, futures: dict[str, PrefectFuture]) -> dict[str, Any]:
         """Wait for one stage; count its states; return the results of the rooms that succeeded."""
         wait(list(futures.values()))
+        if futures and STAGE[stage].summary == "when run":
+            self.stages.setdefault(stage, StageCounts())
         results = {}
         for name, future in futures.items():
             state = future.state
-            if stage in self.stages:  # the pictures are not a stage of the summary
+            if stage in self.stages:
                 self.stages[stage].add(state)
             if state.is_completed():
                 results[name] = future.result()
@@ -461,15 +478,41 @@ class Progress:
         return results
 
 
-# The room table each per-room stage writes: a cached stage whose file was since replaced (by a
-# run with another checkpoint, say) or removed is run again, so the tables always hold what the
-# cached results describe.
-STAGE_TABLES = {"ingest": "frames", "infer": "boundaries", SCALE_STAGE: "frames", "pseudo_labels": "pseudo_labels", "score": "scores"}
+@dataclass(frozen=True)
+class Stage:
+    """One stage of the flow (DESIGN section 7), in order.
+
+    ``per_room``: one task per room (a failure sets that room aside) or one per run. ``table``: the
+    room table a per-room stage writes; a cached stage whose rows were since replaced (by a run
+    with another checkpoint, say) or removed runs again, so the tables always hold what the cached
+    results describe. ``summary``: whether the JSON summary counts its tasks always, only when it
+    ran (the scale stage: some room's poses are up to scale), or never (the pictures).
+    ``cached``: its results and cache records live in the work directory."""
+
+    name: str
+    task: Any
+    per_room: bool
+    table: str | None = None
+    summary: Literal["always", "when run", "never"] = "always"
+    cached: bool = True
+
+
+STAGES = (
+    Stage("ingest", ingest_room, per_room=True, table="frames"),
+    Stage("infer", infer_room, per_room=True, table="boundaries"),
+    Stage(SCALE_STAGE, scale_room, per_room=True, table="frames", summary="when run"),
+    Stage("pseudo_labels", pseudo_label_room, per_room=True, table="pseudo_labels"),
+    Stage("fine_tune", fine_tune, per_room=False),
+    Stage("score", score_room, per_room=True, table="scores"),
+    Stage("register", register, per_room=False, cached=False),  # compares with the registry as it is now
+    Stage("pictures", picture_rooms, per_room=False, summary="never"),
+)
+STAGE = {stage.name: stage for stage in STAGES}
 
 
 def submit_room_stage(stage_task, stage: str, tables: str, room: str, *args: Any, content_key: str) -> PrefectFuture:
     """Submit a per-room stage; refresh its cache when its table no longer carries its key."""
-    current = content_key in partition_provenance(Path(tables), STAGE_TABLES[stage], room)
+    current = content_key in partition_provenance(Path(tables), STAGE[stage].table, room)
     return (stage_task if current else stage_task.with_options(refresh_cache=True)).submit(*args, content_key=content_key)
 
 
@@ -483,11 +526,11 @@ def adapt(
     data_dir: str,
     checkpoint: str | None = None,
     split: str = "training",
-    epochs: int = 10,
+    epochs: int = SelfTrainingConfig.epochs,
     learning_rates: list[float] | None = None,
-    batch_size: int = 5,
-    aggregate: str = "median",
-    std_floor: float = 0.03,
+    batch_size: int = SelfTrainingConfig.batch_size,
+    aggregate: str = SelfTrainingConfig.aggregate,
+    std_floor: float = SelfTrainingConfig.std_floor,
     workdir: str = ".mlc",
     model_name: str = tracking.MODEL_NAME,
     poses: str | None = None,
@@ -507,11 +550,7 @@ def adapt(
     up-to-scale room (and of one whose frames give no ``cam_h``) is recovered from the
     boundaries before its pseudo-labels. Returns the JSON summary of ``mlc adapt``.
     """
-    if poses not in (None, *POSE_KINDS):
-        raise ValueError(f"poses must be one of {', '.join(POSE_KINDS)}, got {poses!r}")
-    check_selection(selection)
-    if rounds < 1:
-        raise ValueError(f"rounds must be at least 1, got {rounds}")
+    check_arguments(data_dir, split, poses=poses, aggregate=aggregate, selection=selection, rounds=rounds)
     learning_rates = learning_rates or [SelfTrainingConfig.lr]
     logger = get_run_logger()
     work = writable_workdir(workdir)
@@ -521,8 +560,7 @@ def adapt(
     experiment = tracking.experiment_id(uri, work)  # created here, once, before any task writes
     parent = local_checkpoint(checkpoint, uri, work)
     parent_sha = file_sha256(parent)
-    stage_tasks = (("ingest", ingest_room), ("infer", infer_room), (SCALE_STAGE, scale_room), ("pseudo_labels", pseudo_label_room), ("fine_tune", fine_tune), ("score", score_room), ("pictures", picture_rooms))
-    tasks = {name: configured(t, work) for name, t in stage_tasks}
+    tasks = {stage.name: configured(stage.task, work) if stage.cached else stage.task for stage in STAGES}
     progress = Progress()
 
     scenes = read_scene_list(Path(data), split)
@@ -530,12 +568,12 @@ def adapt(
     owner = first_listing(scenes)
     logger.info("%d rooms in %s (split %s, %s poses); checkpoint %s", len(scenes), data, split, "up-to-scale" if up_to_scale else "metric", parent)
     ingested = progress.settle("ingest", {
-        room: submit_room_stage(tasks["ingest"], "ingest", tables, room, data, split, room, names, owner, up_to_scale, tables, content_key=digest("ingest", split, room, up_to_scale, listed_elsewhere(names, owner, room), room_fingerprint(Path(data), names)))
+        room: submit_room_stage(tasks["ingest"], "ingest", tables, room, data, split, room, names, owner, up_to_scale, tables, content_key=keys.ingest_key(split, room, up_to_scale, listed_elsewhere(names, owner, room), room_fingerprint(Path(data), names)))
         for room, names in scenes.items()
     })
     def infer(checkpoint: Path, checkpoint_sha: str, round_tables: str, names: list[str]) -> dict[str, str]:
         return progress.settle("infer", {
-            room: submit_room_stage(tasks["infer"], "infer", round_tables, room, data, split, room, ingested[room].frames, str(checkpoint), checkpoint_sha, round_tables, content_key=digest("infer", ingested[room].images_key, checkpoint_sha))
+            room: submit_room_stage(tasks["infer"], "infer", round_tables, room, data, split, room, ingested[room].frames, str(checkpoint), checkpoint_sha, round_tables, content_key=keys.infer_key(ingested[room].images_key, checkpoint_sha))
             for room in names
         })
 
@@ -543,17 +581,15 @@ def adapt(
         return progress.settle("pseudo_labels", {
             room: submit_room_stage(
                 tasks["pseudo_labels"], "pseudo_labels", round_tables, room, data, split, room, ingested[room].frames, scale, aggregate, round_tables,
-                content_key=digest("pseudo_labels", ingested[room].images_key, ingested[room].poses_key, scale, checkpoint_sha, aggregate),
+                content_key=keys.pseudo_labels_key(ingested[room].images_key, ingested[room].poses_key, scale, checkpoint_sha, aggregate),
             )
             for room, scale in scales.items()
         })
 
     inferred = infer(parent, parent_sha, tables, list(ingested))
     to_scale = [room for room in inferred if ingested[room].up_to_scale]
-    if to_scale:
-        progress.stages[SCALE_STAGE] = StageCounts()
     scales = {room: 1.0 for room in inferred if not ingested[room].up_to_scale} | progress.settle(SCALE_STAGE, {
-        room: submit_room_stage(tasks[SCALE_STAGE], SCALE_STAGE, tables, room, data, split, room, ingested[room].frames, tables, content_key=digest(SCALE_STAGE, ingested[room].images_key, ingested[room].poses_key, parent_sha))
+        room: submit_room_stage(tasks[SCALE_STAGE], SCALE_STAGE, tables, room, data, split, room, ingested[room].frames, tables, content_key=keys.scale_key(SCALE_STAGE, ingested[room].images_key, ingested[room].poses_key, parent_sha))
         for room in to_scale
     })
     labelled = pseudo_label(parent_sha, tables, scales)
@@ -570,7 +606,7 @@ def adapt(
         return finish(summary, progress, ingested, tables, uri, work)
 
     settings = {"epochs": epochs, "batch_size": batch_size, "aggregate": aggregate, "std_floor": std_floor, "selection": selection}
-    data_key = digest([(room, ingested[room].images_key, ingested[room].poses_key, scales[room]) for room in rooms], parent_sha, aggregate)
+    data_key = keys.data_key(((room, ingested[room].images_key, ingested[room].poses_key, scales[room]) for room in rooms), parent_sha, aggregate)
     fine_tunes: list[FineTune] = []
     pseudo_label_sources = [(str(parent), tables)]
     round_parent, round_key, round_tables, best_score = parent, data_key, tables, None
@@ -583,12 +619,12 @@ def adapt(
             if set(relabelled) != set(rooms):
                 logger.error("round %d: some rooms could not be re-labelled; the rounds stop at round %d", number, number - 1)
                 break
-            round_key = digest(data_key, number, round_parent_sha)
+            round_key = keys.round_key(data_key, number, round_parent_sha)
             pseudo_label_sources.append((str(round_parent), round_tables))
         runs = progress.settle("fine_tune", {
             f"round={number} lr={lr:g}": tasks["fine_tune"].submit(
-                data, split, rooms, scales, str(round_parent), settings, lr, number, round_tables, str(work / "runs" / digest(round_key, settings, lr)[:16]), uri, experiment,
-                content_key=digest("fine_tune", round_key, settings, lr),
+                data, split, rooms, scales, str(round_parent), settings, lr, number, round_tables, str(work / "runs" / keys.run_folder(round_key, settings, lr)), uri, experiment,
+                content_key=keys.fine_tune_key(round_key, settings, lr),
             )
             for lr in learning_rates
         })
@@ -604,11 +640,11 @@ def adapt(
     if not fine_tunes:
         logger.error("every fine-tune failed")
         return finish(summary, progress, ingested, tables, uri, work)
-    checkpoints_key = digest([run.key for run in fine_tunes])
+    checkpoints_key = keys.checkpoints_key(run.key for run in fine_tunes)
     progress.settle("score", {
         room: submit_room_stage(
             tasks["score"], "score", tables, room, data, split, room, frames, ingested[room].has_gt, fine_tunes, pseudo_label_sources, aggregate, tables,
-            content_key=digest("score", ingested[room].files_key, checkpoints_key),
+            content_key=keys.score_key(ingested[room].files_key, checkpoints_key),
         )
         for room, frames in rooms.items()
     })
@@ -618,12 +654,12 @@ def adapt(
     ]
     winner = min(fine_tunes, key=lambda run: run.selected["selection_score"])
     summary.update(run_id=winner.run_id, selected_epoch=winner.selected_epoch, h_mlc=winner.selected["h_mlc"], selection_score=winner.selected["selection_score"], lr=winner.lr, round=winner.round_number)
-    registered = progress.settle("register", {"register": register.submit(data, split, rooms, scales, winner, str(parent), parent_sha, data_key, tables, uri, str(work), model_name)})
+    registered = progress.settle("register", {"register": tasks["register"].submit(data, split, rooms, scales, winner, str(parent), parent_sha, data_key, tables, uri, str(work), model_name)})
     if "register" not in registered:  # the tracking server is what failed, most likely: the next run draws the pictures
         return finish(summary, progress, ingested, tables, uri, work)
     summary.update({k: registered["register"][k] for k in ("registered_version", "champion_version", "champion_moved")})
     pictured = progress.settle("pictures", {"pictures": tasks["pictures"].submit(
-        data, split, rooms, scales, winner, aggregate, tables, str(work / "pictures" / winner.key[:16]), uri, content_key=digest("pictures", data_key, checkpoints_key, winner.run_id),
+        data, split, rooms, scales, winner, aggregate, tables, str(work / "pictures" / winner.key[:16]), uri, content_key=keys.pictures_key(data_key, checkpoints_key, winner.run_id),
     )})
     summary["pictures"] = pictured.get("pictures", [])
     return finish(summary, progress, ingested, tables, uri, work)
@@ -636,11 +672,6 @@ def best_of_each_round(fine_tunes: list[FineTune]) -> dict[int, FineTune]:
         if run.round_number not in best or run.selected["selection_score"] < best[run.round_number].selected["selection_score"]:
             best[run.round_number] = run
     return dict(sorted(best.items()))
-
-
-def listed_elsewhere(names: object, owner: dict[str, str], room: str) -> list[str]:
-    """This room's frame names that another room lists first (its duplicates, part of what ingest decides on)."""
-    return sorted(name for name in names if isinstance(name, str) and owner.get(name) != room) if isinstance(names, list) else []
 
 
 def local_checkpoint(checkpoint: str | None, uri: str, work: Path) -> Path:
@@ -656,10 +687,9 @@ def run_adapt(task_runner: str = "thread", dask_address: str | None = None, **pa
         from prefect_dask import DaskTaskRunner
 
         runner = DaskTaskRunner(address=dask_address) if dask_address else DaskTaskRunner()
-    elif task_runner == "thread":
-        runner = ThreadPoolTaskRunner(max_workers=4)
     else:
-        raise ValueError(f"task runner must be 'thread' or 'dask', got {task_runner!r}")
+        check_choice("task runner", task_runner, TASK_RUNNERS)
+        runner = ThreadPoolTaskRunner(max_workers=4)
     return adapt.with_options(task_runner=runner)(**parameters)
 
 
@@ -688,7 +718,7 @@ def finish(summary: dict, progress: Progress, ingested: dict[str, IngestedRoom],
     summary.update(
         stages={stage: asdict(counts) for stage, counts in progress.stages.items()},
         failed_rooms=[{"room": room, "reason": reason} for room, reason in progress.failed_rooms.items()],
-        failed_tasks=[f for f in progress.failures if f["stage"] not in ROOM_STAGES],
+        failed_tasks=progress.failed_tasks,
         rejected=[entry for entries in rejected.values() for entry in entries],
         tracking_uri=uri,
         workdir=str(work),

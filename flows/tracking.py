@@ -20,6 +20,7 @@ from mlflow.entities.model_registry import ModelVersion
 from mlflow.exceptions import MlflowException
 
 from mlc.models.checkpoints import file_sha256
+from mlc.selection import champion_moves
 
 EXPERIMENT = "adapt"
 MODEL_NAME = "room-layout"
@@ -142,7 +143,7 @@ def register_winner(
         version = mlflow.create_model_version(name, source, run_id=run_id, tags={**tags, "checkpoint_sha256": sha, "selection": selection, "selection_score": repr(float(selection_score))}).version
         version = str(version)
         mlflow.set_registered_model_alias(name, CANDIDATE, version)
-    moved = champion_score is None or selection_score < champion_score
+    moved = champion_moves(selection_score, champion_score)
     if moved:
         mlflow.set_registered_model_alias(name, CHAMPION, version)
     champion = str(mlflow.get_model_version_by_alias(name, CHAMPION).version)

@@ -60,7 +60,7 @@ def h_mlc(phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.ndarray, grid_siz
     ``phi_coords``: (N, 2, W) radians; ``poses``: (N, 4, 4) camera-to-world; ``cam_h``: (N,).
     A dataset's H_MLC is the mean of this over its rooms.
     """
-    return _top_view_entropy(floor_points_world(phi_coords, poses, cam_h), grid_size)
+    return points_h_mlc(floor_points_world(phi_coords, poses, cam_h), grid_size)
 
 
 def h_mlc_scale_free(phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.ndarray, relative_grid: float = DEFAULT_RELATIVE_GRID) -> float:
@@ -72,7 +72,7 @@ def h_mlc_scale_free(phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.ndarra
     leaves the score as it was.
     """
     points = floor_points_world(phi_coords, poses, cam_h)
-    return _top_view_entropy(points, relative_grid * room_scale(points, poses))
+    return points_h_mlc(points, relative_grid * room_scale(points, poses))
 
 
 def h_mlc_density(phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.ndarray, points_per_cell: float = DEFAULT_POINTS_PER_CELL) -> float:
@@ -86,7 +86,7 @@ def h_mlc_density(phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.ndarray, 
     score neither saturates with few points nor prefers rooms predicted smaller.
     """
     points = floor_points_world(phi_coords, poses, cam_h)
-    return _top_view_entropy(points, points_per_cell * 2 * np.pi * room_scale(points, poses) / len(points))
+    return points_h_mlc(points, points_per_cell * 2 * np.pi * room_scale(points, poses) / len(points))
 
 
 def room_scale(points_world: np.ndarray, poses: np.ndarray) -> float:
@@ -99,6 +99,8 @@ def room_scale(points_world: np.ndarray, poses: np.ndarray) -> float:
     return scale
 
 
-def _top_view_entropy(points_world: np.ndarray, grid_size: float) -> float:
-    _, counts = np.unique(top_view_cells(points_world, grid_size), axis=0, return_counts=True)
+def points_h_mlc(points_world: np.ndarray, grid_size: float = DEFAULT_GRID_SIZE) -> float:
+    """H_MLC in bits of floor points already lifted and filtered by :func:`floor_points_world`:
+    the entropy of their top-view histogram on cells of ``grid_size``."""
+    _, counts = np.unique(top_view_cells(np.asarray(points_world, dtype=np.float64), grid_size), axis=0, return_counts=True)
     return histogram_entropy(counts)

@@ -8,7 +8,7 @@ import numpy as np
 
 from mlc.entropy import h_mlc
 from mlc.inference import room_predictions
-from mlc.metrics import layout_scores
+from mlc.metrics import GT_METRICS, layout_scores
 from mlc.models.horizonnet import HorizonNet
 from mlc.scenes.mvl import Room, read_label
 
@@ -28,7 +28,7 @@ class Evaluation:
     per_room: dict[str, dict] = field(default_factory=dict)
 
     def summary(self) -> dict:
-        keys = ("iou_2d", "iou_3d", "rmse", "delta_1", "h_mlc", "frames", "rooms", "invalid_predictions")
+        keys = (*GT_METRICS, "h_mlc", "frames", "rooms", "invalid_predictions")
         return {key: getattr(self, key) for key in keys}
 
 
@@ -59,8 +59,7 @@ def score_predictions(rooms: dict[str, Room], predictions: dict[str, np.ndarray]
 
 
 def _mean(metrics: list[dict]) -> dict[str, float]:
-    keys = ("iou_2d", "iou_3d", "rmse", "delta_1")
-    return {key: float(np.mean([m[key] for m in metrics])) if metrics else float("nan") for key in keys}
+    return {key: float(np.mean([m[key] for m in metrics])) if metrics else float("nan") for key in GT_METRICS}
 
 
 def evaluate_rooms(model: HorizonNet, rooms: dict[str, Room], batch_size: int = 8, progress: Callable[[int], None] | None = None) -> Evaluation:

@@ -29,6 +29,17 @@ def column_longitudes(width: int) -> np.ndarray:
     return ((np.arange(width, dtype=np.float64) + 0.5) / width - 0.5) * 2.0 * np.pi
 
 
+def resample_columns(values: np.ndarray, width: int) -> np.ndarray:
+    """Resample per-column values ``(..., W0)`` to ``width`` columns (float32), periodic in longitude."""
+    values = np.asarray(values, dtype=np.float64)
+    if values.shape[-1] == width:
+        return values.astype(np.float32)
+    source, target = column_longitudes(values.shape[-1]), column_longitudes(width)
+    flat = values.reshape(-1, values.shape[-1])
+    out = np.stack([np.interp(target, source, row, period=2 * np.pi) for row in flat])
+    return out.reshape(values.shape[:-1] + (width,)).astype(np.float32)
+
+
 def row_latitudes(height: int) -> np.ndarray:
     """Latitude ``phi`` (radians, positive below the horizon) of each row's centre, ``(H,)``."""
     return ((np.arange(height, dtype=np.float64) + 0.5) / height - 0.5) * np.pi

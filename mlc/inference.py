@@ -9,7 +9,8 @@ import torch
 from torch.utils.data import DataLoader
 
 from mlc.models.horizonnet import HorizonNet
-from mlc.scenes.dataset import LayoutDataset, LayoutSample, resample_columns
+from mlc.geometry import resample_columns
+from mlc.scenes.dataset import LayoutDataset, LayoutSample
 from mlc.scenes.mvl import Frame, Room
 
 

@@ -98,6 +98,10 @@ def layout_scores(pred: np.ndarray, gt: np.ndarray, cam_h: float = 1.6) -> Layou
     return LayoutScores(iou_2d=float(iou_2d), iou_3d=float(iou_3d), rmse=rmse, delta_1=delta_1, invalid=pred_polygon is None)
 
 
+# The ground-truth metrics of a layout, in this order everywhere (tables, summaries, reports).
+GT_METRICS: tuple[str, ...] = ("iou_2d", "iou_3d", "rmse", "delta_1")
+
+
 def layout_metrics(pred: np.ndarray, gt: np.ndarray, cam_h: float = 1.6) -> dict[str, float]:
     """``{"iou_2d", "iou_3d", "rmse", "delta_1"}`` of a prediction ``(2, W)`` against ground truth ``(2, W)``.
 

@@ -35,8 +35,8 @@ from matplotlib.colors import ListedColormap, LogNorm
 from matplotlib.figure import Figure
 
 from mlc.atomic import write_bytes_atomic
-from mlc.entropy import DEFAULT_GRID_SIZE, GRID_PADDING_CELLS, floor_points_world, histogram_entropy, top_view_cells
-from mlc.geometry import CEILING, FLOOR, boundaries_to_world, column_longitudes, reproject
+from mlc.entropy import DEFAULT_GRID_SIZE, GRID_PADDING_CELLS, floor_points_world, points_h_mlc, top_view_cells
+from mlc.geometry import CEILING, FLOOR, boundaries_to_world, reproject, resample_columns
 from mlc.pseudo_labels import PseudoLabels, multiview_pseudo_labels
 
 DPI = 100
@@ -108,15 +108,6 @@ def density_map(points_world: np.ndarray, grid_size: float, extent: Extent) -> n
     counts = np.bincount(iz[inside] * n_x + ix[inside], minlength=n_z * n_x).astype(np.float64)
     total = counts.sum()
     return (counts / total if total > 0 else counts).reshape(n_z, n_x)
-
-
-def points_h_mlc(points_world: np.ndarray, grid_size: float = DEFAULT_GRID_SIZE) -> float:
-    """H_MLC in bits of floor points already lifted and filtered by :func:`mlc.entropy.floor_points_world`.
-
-    The same number as :func:`mlc.entropy.h_mlc` on the boundaries the points come from.
-    """
-    _, counts = np.unique(top_view_cells(np.asarray(points_world, dtype=np.float64), grid_size), axis=0, return_counts=True)
-    return histogram_entropy(counts)
 
 
 def density_map_png(
@@ -368,16 +359,8 @@ def picture_paths(room_name: str, out_dir: Path) -> dict[str, Path]:
 
 
 def _stack(boundaries: np.ndarray | Sequence[np.ndarray], width: int) -> np.ndarray:
-    """Boundaries (N, 2, W_i) as one float64 array at ``width`` columns (periodic resampling)."""
-    out = []
-    target = column_longitudes(width)
-    for phi in boundaries:
-        phi = np.asarray(phi, dtype=np.float64)
-        if phi.shape[-1] != width:
-            source = column_longitudes(phi.shape[-1])
-            phi = np.stack([np.interp(target, source, row, period=2 * np.pi) for row in phi])
-        out.append(phi)
-    return np.stack(out)
+    """Boundaries (N, 2, W_i) as one float64 array at ``width`` columns."""
+    return np.stack([resample_columns(phi, width) for phi in boundaries]).astype(np.float64)
 
 
 def room_pictures(

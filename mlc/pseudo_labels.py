@@ -27,9 +27,10 @@ import numba
 import numpy as np
 
 from mlc.geometry import boundaries_to_world, check_boundaries, check_poses, invert_pose
+from mlc.ray_casting import RayCastingConfig, ray_cast_boundaries
 
-Aggregate = Literal["median", "mean", "mode"]
-AGGREGATES: tuple[str, ...] = ("median", "mean", "mode")
+Aggregate = Literal["median", "mean", "mode", "ray_casting"]
+AGGREGATES: tuple[str, ...] = ("median", "mean", "mode", "ray_casting")
 # Working memory per vote and target while projecting (camera coordinates, angles, columns).
 _BYTES_PER_VOTE = 40
 DEFAULT_MEMORY_BUDGET = 32 * 2**20  # small enough to stay in the allocator's reused heap
@@ -55,16 +56,22 @@ def multiview_pseudo_labels(
     cam_h: np.ndarray,
     aggregate: Aggregate = "median",
     memory_budget_bytes: int = DEFAULT_MEMORY_BUDGET,
+    ray_casting: RayCastingConfig = RayCastingConfig(),
 ) -> PseudoLabels:
     """Pseudo-labels for every frame of one room.
 
     ``phi_coords``: (N, 2, W) boundaries in radians (ceiling row 0, floor row 1), NaN allowed;
     ``poses``: (N, 4, 4) camera-to-world; ``cam_h``: (N,) camera heights in pose units.
+    ``aggregate="ray_casting"``: the closest-surface consensus of :mod:`mlc.ray_casting`
+    (with ``ray_casting``) instead of a per-column statistic of the votes.
     Raises ``ValueError`` for fewer than 2 frames, mismatched shapes, non-rigid poses or
     non-positive camera heights.
     """
     if aggregate not in AGGREGATES:
         raise ValueError(f"aggregate must be one of {AGGREGATES}, got {aggregate!r}")
+    if aggregate == "ray_casting":
+        start = phi_coords if ray_casting.start == "predictions" else multiview_pseudo_labels(phi_coords, poses, cam_h, "median", memory_budget_bytes).phi
+        return PseudoLabels(*ray_cast_boundaries(start, poses, cam_h, ray_casting, spread_from=phi_coords))
     phi_coords, cam_h = check_boundaries(phi_coords, cam_h)
     n_frames, _, width = phi_coords.shape
     if n_frames < 2:

@@ -74,3 +74,20 @@ def room_scores(selection: str, rooms: Mapping[str, Room], predictions: Mapping[
     """Each room's ``selection`` score from ``predictions`` ((N, 2, W) per room); a dataset's is their mean."""
     score = SELECTION_SCORES[check_selection(selection)]
     return {name: score(predictions[name], room.poses, room.cam_h) for name, room in rooms.items()}
+
+
+def champion_score(champion_tags: Mapping[str, str], rooms_key: str, selection: str, rescore: Callable[[], float]) -> float:
+    """The current champion's score by ``selection`` on the rooms of ``rooms_key``.
+
+    Its registered score when it was scored that way on those rooms (tags ``rooms_key``,
+    ``selection``, ``selection_score``); otherwise ``rescore()``: scores of other rooms or of
+    another score are not comparable."""
+    if champion_tags.get("rooms_key") == rooms_key and champion_tags.get("selection") == selection:
+        return float(champion_tags["selection_score"])
+    return float(rescore())
+
+
+def champion_moves(selection_score: float, champion: float | None) -> bool:
+    """Whether a new model with ``selection_score`` replaces a champion scoring ``champion`` (None: no
+    champion yet): only a strictly lower score moves it, so ties keep the first."""
+    return champion is None or selection_score < champion

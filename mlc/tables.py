@@ -25,6 +25,7 @@ import pyarrow.parquet as pq
 
 from mlc.atomic import write_bytes_atomic
 from mlc.geometry import CEILING, FLOOR
+from mlc.metrics import GT_METRICS
 from mlc.scenes.mvl import Frame, Rejection
 
 PART_NAME = "part-0.parquet"
@@ -55,7 +56,7 @@ def frames_table(room: str, frames: list[Frame], rejected: list[Rejection], imag
     ``scale`` multiplies the written translations into ``cam_h`` units: 1.0 for metric poses,
     None (null) for up-to-scale poses until it is recovered (:func:`frames_with_scale`).
     """
-    names = [f.name for f in frames] + [r.frame for r in rejected]
+    names = [f.name for f in frames] + [r.name for r in rejected]
     count = len(names)
     translations = np.array([f.geometry.translation for f in frames] + [[np.nan] * 3] * len(rejected), dtype=np.float64).reshape(count, 3)
     quaternions = np.array([f.geometry.quaternion for f in frames] + [[np.nan] * 4] * len(rejected), dtype=np.float64).reshape(count, 4)
@@ -114,7 +115,7 @@ def pseudo_labels_table(room: str, frames: list[str], phi: np.ndarray, std: np.n
     )
 
 
-SCORE_METRICS = ("iou_2d", "iou_3d", "rmse", "delta_1")
+SCORE_METRICS = GT_METRICS
 
 
 CHECKPOINT_ROWS = "checkpoint"  # the ``kind`` of the rows that score a checkpoint; others score pseudo-labels

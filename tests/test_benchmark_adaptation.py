@@ -8,12 +8,11 @@ from pathlib import Path
 
 import pytest
 
-from mlc.models.checkpoints import SHIPPED_CHECKPOINT
+pytestmark = pytest.mark.slow
 
 SCRIPT = Path(__file__).resolve().parent.parent / "benchmarks" / "adaptation.py"
 
 
-@pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="the shipped checkpoint is missing")
 def test_quick_adaptation_benchmark(tmp_path):
     run = subprocess.run([sys.executable, str(SCRIPT), "--quick", "--work", str(tmp_path)], capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-2000:]
@@ -21,14 +20,14 @@ def test_quick_adaptation_benchmark(tmp_path):
     methods = set(report["summary"])
     assert {"360-MLC (Setting 2)", "360-MLC (Setting 1)", "SSLayout360-ST", "SSLayout360", "Supervised upper bound", "mean", "L1 instead of WBC"} <= methods
     for method, stats in report["summary"].items():
-        for which in ("selected", "oracle", "pretrained"):
-            iou, _ = stats[which]["iou_2d"]
-            assert 0 <= iou <= 1, (method, which)
-        assert stats["oracle"]["iou_2d"][0] >= stats["selected"]["iou_2d"][0]
+        (rows,) = report["raw"][method].values()  # one seed in --quick
+        # Each summary row is the epoch its rule names: lowest official H_MLC, lowest scale-free H_MLC, best GT, epoch 0.
+        assert stats["selected"]["iou_2d"][0] == min(rows, key=lambda r: r["h_mlc_train"])["iou_2d"], method
+        assert stats["selected_scale_free"]["iou_2d"][0] == min(rows, key=lambda r: r["h_mlc_scale_free_train"])["iou_2d"], method
+        assert stats["oracle"]["iou_2d"][0] == max(r["iou_2d"] for r in rows) and stats["pretrained"]["iou_2d"][0] == rows[0]["iou_2d"], method
+        assert [r["epoch"] for r in rows] == [0, 1] and all(0 < r["iou_2d"] < 1 for r in rows), method
     assert report["memory_mib"]["360-MLC"] >= 0 and report["tuning"]["picked_by_h_mlc"]
     assert report["std_floor"]["picked_by_h_mlc"][0].startswith("std_floor")
-    for stats in report["summary"].values():
-        assert stats["selected_scale_free"]["iou_2d"][0] <= stats["oracle"]["iou_2d"][0]
 
     spec = importlib.util.spec_from_file_location("adaptation_benchmark", SCRIPT)
     benchmark = importlib.util.module_from_spec(spec)

@@ -7,22 +7,22 @@ from pathlib import Path
 
 import pytest
 
-from mlc.models.checkpoints import SHIPPED_CHECKPOINT
 from mlc.selection import SELECTION_SCORES
+
+pytestmark = pytest.mark.slow
 
 SCRIPT = Path(__file__).resolve().parent.parent / "benchmarks" / "selection.py"
 
 
-@pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="the shipped checkpoint is missing")
 def test_quick_selection_benchmark(tmp_path):
     run = subprocess.run([sys.executable, str(SCRIPT), "--part", "quick", "--work", str(tmp_path)], capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-2000:]
-    (result,) = [json.loads(path.read_text()) for path in (tmp_path / "quick" / "runs").glob("*.json")]
+    (result,) = [json.loads(path.read_text()) for path in (tmp_path / "runs").glob("*.json")]
     assert [row["epoch"] for row in result["epochs"]] == [0, 1]
     for row in result["epochs"]:
         assert set(SELECTION_SCORES) <= set(row["scores"]) and 0 <= row["held_out_iou_2d"] <= 1 and 0 <= row["adapted_iou_2d"] <= 1
     quality = result["pseudo_label_quality"]
-    assert set(quality) == {"predictions", "median", "mean", "mode"} and all(0 <= v <= 1 for v in quality.values())
+    assert set(quality) == {"predictions", "median", "mean", "mode", "ray_casting"} and all(0 <= v <= 1 for v in quality.values())
     # The pre-trained model's predictions, scored the same way twice, agree.
     assert quality["predictions"] == pytest.approx(result["epochs"][0]["adapted_iou_2d"])
     for name in SELECTION_SCORES:

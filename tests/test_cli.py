@@ -60,6 +60,54 @@ def test_long_steps_show_progress_on_a_terminal_and_stay_silent_under_json(tmp_p
 
 
 def test_json_output_is_strict_json_without_nan():
-    from mlc.cli import finite_or_null
+    from flows.cli import finite_or_null
 
     assert finite_or_null({"iou_2d": float("nan"), "nested": [1.5, float("inf")], "n": 3}) == {"iou_2d": None, "nested": [1.5, None], "n": 3}
+
+
+def test_adapt_checks_its_arguments_before_anything_starts(tmp_path, monkeypatch):
+    """A mistake in ``mlc adapt``'s arguments is one line and exit 2, before a Prefect server or the flow starts."""
+    import pytest
+    from typer.testing import CliRunner
+
+    import flows.adapt
+    from flows.cli import app
+
+    subprocess.run([MLC, "synth", str(tmp_path / "data"), "--rooms", "1", "--views", "2", "--height", "16"], capture_output=True, check=True)
+    monkeypatch.setattr(flows.adapt, "run_adapt", lambda *args, **kwargs: pytest.fail("the flow started"))
+    (tmp_path / "a-file").write_text("")
+    data = str(tmp_path / "data")
+    cases = {
+        ("/nonexistent",): "not a directory",
+        (data, "--split", "nosuchsplit"): "scene_list__nosuchsplit.json",
+        (data, "--poses", "exact"): "poses must be one of metric, up-to-scale, got 'exact'",
+        (data, "--aggregate", "max"): "aggregate must be one of median, mean, mode, ray_casting, got 'max'",
+        (data, "--selection", "best"): "selection score must be one of",
+        (data, "--task-runner", "ray"): "task runner must be one of thread, dask, got 'ray'",
+        (data, "--workdir", str(tmp_path / "a-file")): "is not usable",
+    }
+    for arguments, reason in cases.items():
+        result = CliRunner().invoke(app, ["adapt", *arguments])
+        assert result.exit_code == 2 and result.stdout == "", (arguments, result.output)
+        (line,) = result.stderr.strip().splitlines()
+        assert line.startswith("error: ") and reason in line, (arguments, line)
+
+
+def test_adapt_defaults_are_the_library_defaults():
+    """The command line writes its defaults out (importing the training code would cost every ``mlc`` call
+    seconds of start-up), so this test holds them to the flow's, which read SelfTrainingConfig's."""
+    import inspect
+
+    import typer
+
+    from flows.adapt import adapt
+    from flows.cli import app
+    from mlc.selection import DEFAULT_SELECTION
+    from mlc.training.self_training import SelfTrainingConfig
+
+    options = {p.name: p.default for p in typer.main.get_command(app).commands["adapt"].params}
+    flow = inspect.signature(adapt.fn).parameters
+    for name in ("epochs", "batch_size", "aggregate", "split", "rounds"):
+        assert options[name] == flow[name].default, name
+    assert (flow["epochs"].default, flow["batch_size"].default, flow["aggregate"].default) == (SelfTrainingConfig.epochs, SelfTrainingConfig.batch_size, SelfTrainingConfig.aggregate)
+    assert options["selection"] is None and flow["selection"].default == DEFAULT_SELECTION  # None: the flow's default

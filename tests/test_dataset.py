@@ -4,7 +4,8 @@ import torch
 
 from mlc.geometry import row_latitudes
 from mlc.scenes import load_split
-from mlc.scenes.dataset import Augmentation, LayoutDataset, LayoutSample, augment, flip_columns, resample_columns, roll_columns
+from mlc.geometry import resample_columns
+from mlc.scenes.dataset import Augmentation, LayoutDataset, LayoutSample, augment, flip_columns, roll_columns
 from mlc.synth.generate import SynthConfig, generate_dataset
 
 W = 64

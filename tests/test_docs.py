@@ -10,7 +10,7 @@ that X runs, in one of these normalised forms:
   documented words are its first words, where X's interpolations (``f"data_dir={data}"``,
   ``"$MLC_WORK_POOL"`` without a default) stand for anything;
 - ``mlc adapt ...``: a ``run_adapt(...)`` call of X that gets every option the command gives, the
-  options mapped to ``run_adapt``'s arguments as ``mlc/cli.py`` passes them;
+  options mapped to ``run_adapt``'s arguments as ``flows/cli.py`` passes them;
 - ``export NAME=...``: X or its files read NAME; ``eval "$(CMD)"``: CMD; ``A && B``: A and B.
 
 Other markers: ``<!-- save-as: FILE -->`` (the block is a file that a later block runs) and
@@ -43,11 +43,11 @@ import torch
 from mlc.atomic import write_bytes_atomic
 from mlc.geometry import pose_matrix, rotation_to_quaternion, yaw_rotation
 from mlc.models import HorizonNet, HorizonNetConfig
-from mlc.models.checkpoints import SHIPPED_CHECKPOINT
 from mlc.scenes.images import encode_image
-from mlc.synth.layout import sample_camera_positions
+from mlc.synth.generate import room_with_cameras
 from mlc.synth.render import render_panorama
-from mlc.synth.rooms import random_room
+
+pytestmark = pytest.mark.slow
 
 REPO = Path(__file__).resolve().parent.parent
 DOCS = REPO / "docs"
@@ -70,7 +70,6 @@ CAMERA = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 TRIPOD_H_M = 1.5
 SLAM_UNIT = 0.37  # metres per unit of the monocular trajectory
 
-pytestmark = pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="the shipped checkpoint is missing")
 
 
 # --- the guides' blocks ---------------------------------------------------------------------
@@ -228,8 +227,7 @@ def make_capture(root: Path) -> dict[str, dict]:
         (root / "capture" / capture / "panoramas").mkdir(parents=True)
     for k in (1, 2):
         rng = np.random.default_rng([3, k])
-        spec = random_room("source", rng)
-        positions = sample_camera_positions(spec.footprint_xz, 6, rng, obstacles=tuple(b.footprint_xz for b in spec.furniture))
+        spec, positions = room_with_cameras("source", 6, rng)
         rooms[f"room{k}"] = [f"room{k}_{i}" for i in range(len(positions))]
         for name, (x, z) in zip(rooms[f"room{k}"], positions):
             rotation = yaw_rotation(rng.uniform(-np.pi, np.pi))
@@ -349,8 +347,8 @@ def shell_forms(text: str) -> list[list[str]]:
 
 
 def adapt_arguments() -> dict[str, int | str]:
-    """``mlc adapt``'s parameters -> the ``run_adapt`` argument (position or keyword) that mlc/cli.py passes them as."""
-    tree = ast.parse((REPO / "mlc" / "cli.py").read_text())
+    """``mlc adapt``'s parameters -> the ``run_adapt`` argument (position or keyword) that flows/cli.py passes them as."""
+    tree = ast.parse((REPO / "flows" / "cli.py").read_text())
     function = next(n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef) and n.name == "adapt")
     (call,) = [n for n in ast.walk(function) if isinstance(n, ast.Call) and getattr(n.func, "id", None) == "run_adapt"]
     parameters = {a.arg for a in function.args.args}
@@ -365,7 +363,7 @@ def adapt_is_exercised(words: list[str], test_source: str) -> bool:
     """``mlc adapt ...`` in the normal form of a ``run_adapt`` call of the test: every option given reaches it."""
     import typer
 
-    from mlc.cli import app
+    from flows.cli import app
 
     params = typer.main.get_command(app).commands["adapt"].params
     by_option = {opt: p for p in params for opt in p.opts}

@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mlc.models.checkpoints import SHIPPED_CHECKPOINT
 from mlc.synth.generate import SynthConfig, generate_dataset
 
-pytestmark = pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="the shipped checkpoint is missing")
+pytestmark = pytest.mark.slow
+
 
 TINY = dict(domain="target", views=3, height=64, split="training")
 
@@ -175,7 +175,7 @@ def test_up_to_scale_poses_get_their_scale_recovered_cached_and_recorded(harness
 def test_mlc_adapt_prints_the_summary_and_loads_the_champion_back(tmp_path):
     data, work = tmp_path / "data", tmp_path / "work"
     generate_dataset(data, SynthConfig(rooms=2, seed=3, **TINY))
-    command = [sys.executable, "-m", "mlc.cli", "adapt", str(data), "--epochs", "1", "--workdir", str(work), "--json"]
+    command = [sys.executable, "-m", "flows.cli", "adapt", str(data), "--epochs", "1", "--workdir", str(work), "--json"]
     first = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert first.returncode == 0, first.stderr[-3000:]
     summary = json.loads(first.stdout)
@@ -276,6 +276,7 @@ def test_pseudo_label_metrics_are_scored_only_where_labels_exist_and_never_selec
     import pandas as pd
 
     from mlc.evaluation import score_predictions
+    from mlc.pseudo_labels import multiview_pseudo_labels
     from mlc.scenes import load_split
     from mlc.tables import boundary_columns, read_partition
 
@@ -283,16 +284,22 @@ def test_pseudo_label_metrics_are_scored_only_where_labels_exist_and_never_selec
     generate_dataset(labelled, SynthConfig(rooms=2, seed=5, **TINY))
     shutil.copytree(labelled, unlabelled)
     shutil.rmtree(unlabelled / "labels")
-    with_labels = run(labelled, tmp_path / "work-labelled")
-    without = run(unlabelled, tmp_path / "work-unlabelled")
+    # Ray-cast pseudo-labels, so that this run also carries the other consensus through the flow.
+    with_labels = run(labelled, tmp_path / "work-labelled", aggregate="ray_casting")
+    without = run(unlabelled, tmp_path / "work-unlabelled", aggregate="ray_casting")
 
     scores = pd.read_parquet(tmp_path / "work-labelled" / "tables" / "scores")
-    pseudo_rows = scores[scores["kind"] == "pseudo_labels:median"]
+    assert set(scores["kind"]) == {"checkpoint", "pseudo_labels:ray_casting"}
+    pseudo_rows = scores[scores["kind"] == "pseudo_labels:ray_casting"]
     assert sorted(pseudo_rows["room"]) == sorted(rooms_of(labelled)) and pseudo_rows["run_id"].isna().all()
     rooms = load_split(labelled, "training").rooms
     for row in pseudo_rows.itertuples():
-        phi = boundary_columns(read_partition(tmp_path / "work-labelled" / "tables", "pseudo_labels", row.room), "phi")
+        tables = tmp_path / "work-labelled" / "tables"
+        phi = boundary_columns(read_partition(tables, "pseudo_labels", row.room), "phi")
         assert row.iou_2d == pytest.approx(score_predictions({row.room: rooms[row.room]}, {row.room: phi}).iou_2d)
+        predicted = boundary_columns(read_partition(tables, "boundaries", row.room), "phi")
+        room = rooms[row.room]
+        np.testing.assert_allclose(phi, multiview_pseudo_labels(predicted, room.poses, room.cam_h, "ray_casting").phi, atol=1e-6)
     unlabelled_scores = pd.read_parquet(tmp_path / "work-unlabelled" / "tables" / "scores")
     assert (unlabelled_scores["kind"] == "checkpoint").all() and unlabelled_scores["iou_2d"].isna().all()
 

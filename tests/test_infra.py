@@ -4,7 +4,10 @@ import importlib
 import re
 from pathlib import Path
 
+import pytest
 import yaml
+
+pytestmark = pytest.mark.slow
 
 INFRA = Path(__file__).resolve().parent.parent / "infra"
 

@@ -119,3 +119,12 @@ def test_forward_shapes_and_input_checks():
 def test_the_cpu_configuration_is_small():
     parameters = sum(p.numel() for p in HorizonNet(CPU_CONFIG).parameters())
     assert parameters < 2_000_000  # about 3 MB in float16: it ships inside the package
+
+
+def test_the_shipped_checkpoint_ships_and_loads():
+    """A tracked file: when it is missing (a packaging error) the tests that need it fail, never skip."""
+    from mlc.models.checkpoints import SHIPPED_CHECKPOINT, read_checkpoint
+
+    assert SHIPPED_CHECKPOINT.is_file(), f"{SHIPPED_CHECKPOINT} is missing: the package was built or checked out without it"
+    model = load_horizonnet(SHIPPED_CHECKPOINT)
+    assert model.config == CPU_CONFIG and read_checkpoint(SHIPPED_CHECKPOINT)["mlc"]

@@ -12,7 +12,7 @@ from matplotlib.image import imread
 from typer.testing import CliRunner
 
 from mlc import pictures
-from mlc.entropy import DEFAULT_GRID_SIZE, floor_points_world, h_mlc, histogram_entropy
+from mlc.entropy import DEFAULT_GRID_SIZE, floor_points_world, h_mlc, histogram_entropy, points_h_mlc
 from mlc.models.checkpoints import SHIPPED_CHECKPOINT
 from mlc.pseudo_labels import multiview_pseudo_labels
 from mlc.scenes import load_split, read_label
@@ -79,7 +79,7 @@ def test_density_map_is_normalised_on_the_h_mlc_grid(room, gt):
     assert not histogram[:20].any() and not histogram[-20:].any() and not histogram[:, :20].any() and not histogram[:, -20:].any()
     # On its own extent the map has the cells of H_MLC, hence its entropy.
     assert histogram_entropy(histogram) == pytest.approx(h_mlc(gt, room.poses, room.cam_h), abs=1e-2)
-    assert pictures.points_h_mlc(points) == pytest.approx(h_mlc(gt, room.poses, room.cam_h), abs=1e-12)
+    assert points_h_mlc(points) == pytest.approx(h_mlc(gt, room.poses, room.cam_h), abs=1e-12)
     # Points outside an extent are left out; none inside gives zeros.
     far = (extent[1] + 10, extent[1] + 20, extent[3] + 10, extent[3] + 20)
     assert not pictures.density_map(points, DEFAULT_GRID_SIZE, far).any()
@@ -174,13 +174,11 @@ def test_safe_names_stay_inside_the_folder():
     assert pictures.picture_paths("a b/c", Path("x"))["density"] == Path("x") / "a_b_c_density.png"
 
 
-needs_model = pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="the shipped checkpoint is missing")
 
 
-@needs_model
 @pytest.mark.parametrize("checkpoint", [None, str(SHIPPED_CHECKPOINT)], ids=["shipped", "explicit"])
 def test_mlc_show_writes_the_pictures(data_dir, room, tmp_path, checkpoint):
-    from mlc.cli import app
+    from flows.cli import app
 
     out = tmp_path / "pictures"
     arguments = ["show", str(data_dir), "--room", room.name, "--out", str(out), "--workdir", str(tmp_path / "work"), "--json"]
@@ -195,7 +193,7 @@ def test_mlc_show_writes_the_pictures(data_dir, room, tmp_path, checkpoint):
 
 
 def test_mlc_show_an_unknown_room_exits_2_naming_the_rooms(data_dir, room, tmp_path):
-    from mlc.cli import app
+    from flows.cli import app
 
     result = CliRunner().invoke(app, ["show", str(data_dir), "--room", "no-such-room", "--out", str(tmp_path / "out"), "--json"])
     assert result.exit_code == 2

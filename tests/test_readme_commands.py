@@ -6,6 +6,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pandas as pd
+import pytest
+
+from mlc.evaluation import evaluate_rooms
+from mlc.models.checkpoints import load_horizonnet
+from mlc.scenes import load_split
+
+pytestmark = pytest.mark.slow
+
 README = Path(__file__).resolve().parent.parent / "README.md"
 BIN = Path(sys.executable).parent
 SMALLER = {"--height 256": "--height 32", "--rooms 20": "--rooms 3", "--epochs 30": "--epochs 1", "--epochs 2": "--epochs 1"}
@@ -25,12 +34,20 @@ def test_readme_commands(tmp_path):
     assert len(validated["rooms"]) == 4 and validated["rejected"] == []
     assert (tmp_path / "models" / "source.pth").is_file()
     evaluated = json.loads(outputs[4])
-    assert evaluated["frames"] == 24 and 0 <= evaluated["iou_2d"] <= 1
+    assert evaluated["frames"] == 24 and evaluated["iou_2d"] == pytest.approx(library_iou_2d(tmp_path / "models" / "source.pth", tmp_path / "data" / "target", "training"))
     adapted = json.loads(outputs[6])
     assert adapted["registered_version"] == "1" and adapted["stages"]["fine_tune"]["computed"] == 2
+    # The champion is the checkpoint the flow selected: the scores table names its file.
+    scores = pd.read_parquet(tmp_path / "data" / "work" / "tables" / "scores")
+    (selected,) = set(scores[(scores["run_id"] == adapted["run_id"]) & (scores["epoch"] == adapted["selected_epoch"])]["checkpoint"])
     champion = json.loads(outputs[7])
-    assert champion["frames"] == 24 and 0 <= champion["iou_2d"] <= 1
+    assert champion["frames"] == 24 and champion["iou_2d"] == pytest.approx(library_iou_2d(Path(selected), tmp_path / "data" / "target", "testing"))
     shown = json.loads(outputs[8])
     assert set(shown["pictures"]) == {"density", "overlay", "floor_plan"} and all(Path(p).is_file() for p in shown["pictures"].values())
     scaled = json.loads(outputs[10])["rooms"]
     assert len(scaled) == 2 and all(r["status"] in ("ok", "unscalable") for r in scaled.values())
+
+
+def library_iou_2d(checkpoint: Path, data: Path, split: str) -> float:
+    """What the library computes for ``mlc evaluate``: the command must report exactly that."""
+    return evaluate_rooms(load_horizonnet(checkpoint), load_split(data, split).rooms).iou_2d

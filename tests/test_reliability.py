@@ -15,14 +15,16 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
-from mlc.models.checkpoints import SHIPPED_CHECKPOINT, read_checkpoint
+from mlc.models.checkpoints import read_checkpoint
 from mlc.synth.generate import SynthConfig, generate_dataset
+
+pytestmark = pytest.mark.slow
 
 TINY = dict(domain="target", views=3, height=64, split="training")
 
 
 def adapt_command(data: Path, work: Path, epochs: int) -> list[str]:
-    return [sys.executable, "-m", "mlc.cli", "adapt", str(data), "--epochs", str(epochs), "--workdir", str(work), "--json"]
+    return [sys.executable, "-m", "flows.cli", "adapt", str(data), "--epochs", str(epochs), "--workdir", str(work), "--json"]
 
 
 def wait_for(pattern: str, root: Path, process: subprocess.Popen, timeout: float = 300) -> Path:
@@ -37,7 +39,6 @@ def wait_for(pattern: str, root: Path, process: subprocess.Popen, timeout: float
     raise AssertionError(f"{pattern} did not appear within {timeout} s")
 
 
-@pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="the shipped checkpoint is missing")
 def test_a_run_killed_during_fine_tuning_resumes_after_its_last_epoch(tmp_path):
     from mlflow import MlflowClient
 
@@ -140,7 +141,6 @@ def start_mlflow_server(root: Path, port: int) -> subprocess.Popen:
     raise AssertionError("the MLflow server did not start")
 
 
-@pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="the shipped checkpoint is missing")
 def test_the_tracking_server_going_away_before_registration_loses_no_training(tmp_path):
     from test_stack import free_port
 
@@ -176,7 +176,6 @@ def test_the_tracking_server_going_away_before_registration_loses_no_training(tm
             os.killpg(server.pid, signal.SIGKILL)
 
 
-@pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="the shipped checkpoint is missing")
 def test_two_runs_at_once_on_one_registry_leave_the_lowest_selection_score_champion(tmp_path):
     from mlflow import MlflowClient
 
@@ -252,7 +251,6 @@ def hostile_dataset(root: Path, outside: Path) -> dict[str, str]:
     return expected
 
 
-@pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="the shipped checkpoint is missing")
 def test_hostile_input_through_validate_and_adapt(tmp_path):
     data = tmp_path / "data"
     expected = hostile_dataset(data, tmp_path / "secret.png")
@@ -260,10 +258,10 @@ def test_hostile_input_through_validate_and_adapt(tmp_path):
     validated = subprocess.run([str(Path(sys.executable).parent / "mlc"), "validate", str(data), "--json"], capture_output=True, text=True, timeout=120)
     assert validated.returncode == 0, validated.stderr
     report = json.loads(validated.stdout)
-    reasons = {r["frame"]: r["reason"] for r in report["rejected"]}
+    reasons = {r["frame"]: r["reason"] for r in report["rejected"] if "frame" in r}
     for frame, reason in expected.items():
         assert reason in reasons.get(frame, ""), (frame, reasons.get(frame))
-    assert "at least 2" in reasons["single"] and set(report["rooms"]) == {"good1", "good2", "hostile"}
+    assert "at least 2" in {r["room"]: r["reason"] for r in report["rejected"] if "room" in r}["single"] and set(report["rooms"]) == {"good1", "good2", "hostile"}
 
     adapted = subprocess.run(adapt_command(data, tmp_path / "work", 1), capture_output=True, text=True, timeout=600)
     assert adapted.returncode == 0, adapted.stderr[-3000:]
@@ -314,7 +312,6 @@ def test_a_read_only_work_directory_is_a_clear_error(tmp_path):
         assert (work / "kept.txt").read_text() == "an earlier run's file"
 
 
-@pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="the shipped checkpoint is missing")
 def test_no_room_to_write_is_a_clear_failure_that_loses_nothing(tmp_path):
     """A real full file system: the work directory on a 5 MiB tmpfs (where the tests may mount one),
     so the tables fit and the first checkpoint (about 6 MB) does not; elsewhere a 4 MiB file-size

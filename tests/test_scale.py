@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from mlc.cli import app
-from mlc.models.checkpoints import SHIPPED_CHECKPOINT
+from flows.cli import app
 from mlc.scale import camera_spread, recover_scale, scaled_poses
 from mlc.scenes import load_split
 from mlc.scenes.mvl import InvalidInput, parse_geometry, read_room_labels, read_scene_metadata
@@ -76,7 +75,6 @@ def test_scaled_poses_multiply_the_translations_only():
     assert camera_spread(scaled) == pytest.approx(2.5 * camera_spread(poses))
 
 
-@pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="the shipped checkpoint is missing")
 def test_mlc_scale_recovers_the_pose_scale_from_the_model_within_5_percent(up_to_scale_data):
     result = CliRunner().invoke(app, ["scale", str(up_to_scale_data), "--json"])
     assert result.exit_code == 0, result.output
@@ -116,7 +114,7 @@ def test_a_room_mixing_frames_with_and_without_cam_h_rejects_those_without(tmp_p
     scenes = load_split(data)
     (room,) = scenes.rooms.values()
     assert len(room.frames) == 2 and room.cam_h_given
-    assert [(r.frame, r.reason) for r in scenes.rejected] == [(first.stem, "no cam_h, while other frames of the room give it")]
+    assert [(r.name, r.reason) for r in scenes.rejected] == [(first.stem, "no cam_h, while other frames of the room give it")]
 
 
 def test_bad_scene_list_metadata_is_an_error_of_the_data_directory(tmp_path):

@@ -67,7 +67,7 @@ BROKEN = "scene_0_roomA_1"
 def assert_rejected(data_dir: Path, reason: str, frame: str = BROKEN) -> None:
     """The frame is rejected with ``reason``; every other frame and room still loads."""
     scenes = load_split(data_dir)
-    rejections = {r.frame: r for r in scenes.rejected}
+    rejections = {r.name: r for r in scenes.rejected}
     assert frame in rejections, scenes.rejected
     assert reason in rejections[frame].reason
     assert rejections[frame].path.startswith(f"{data_dir}/img/")
@@ -246,7 +246,7 @@ def test_duplicate_frames(dataset):
     rewrite_scene_list(dataset, lambda s: s["roomB"].append("scene_0_roomA_0"))
     scenes = load_split(dataset)
     [rejection] = scenes.rejected
-    assert rejection.frame == "scene_0_roomA_0" and "duplicate frame (already listed in room roomA)" in rejection.reason
+    assert rejection.kind == "frame" and rejection.name == "scene_0_roomA_0" and "duplicate frame (already listed in room roomA)" in rejection.reason
     assert len(scenes.rooms["roomA"].frames) == 3 and len(scenes.rooms["roomB"].frames) == 3
 
 
@@ -254,12 +254,13 @@ def test_room_left_with_one_valid_frame(dataset):
     for frame in ("scene_0_roomA_1", "scene_0_roomA_2"):
         image_path(dataset, frame).write_bytes(b"")
     scenes = load_split(dataset)
-    reasons = {r.frame: r.reason for r in scenes.rejected}
-    assert "room has 1 valid frame(s)" in reasons["roomA"] and "scene_list__training.json" in [r.path.split("/")[-1] for r in scenes.rejected if r.frame == "roomA"][0]
+    reasons = {(r.kind, r.name): r.reason for r in scenes.rejected}
+    assert "room has 1 valid frame(s)" in reasons["room", "roomA"] and "scene_list__training.json" in [r.path.split("/")[-1] for r in scenes.rejected if r.name == "roomA"][0]
+    assert ("frame", "roomA") not in reasons and {"room": "roomA"}.items() <= next(r.to_json() for r in scenes.rejected if r.kind == "room").items()
     assert list(scenes.rooms) == ["roomB"]
 
 
 def test_room_entry_that_is_not_a_list(dataset):
     rewrite_scene_list(dataset, lambda s: s.__setitem__("roomC", "scene_0_roomA_0"))
     scenes = load_split(dataset)
-    assert [r.frame for r in scenes.rejected] == ["roomC"] and set(scenes.rooms) == {"roomA", "roomB"}
+    assert [(r.kind, r.name) for r in scenes.rejected] == [("room", "roomC")] and set(scenes.rooms) == {"roomA", "roomB"}

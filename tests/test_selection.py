@@ -61,3 +61,21 @@ def test_room_scores_are_per_room_and_names_are_checked(box_room):
     with pytest.raises(ValueError, match="selection score must be one of"):
         SelfTrainingConfig(selection="lowest")
     assert Room  # the type the flow passes
+
+
+def test_the_champion_is_compared_by_its_own_score_only_on_the_same_rooms_and_score():
+    from mlc.selection import champion_moves, champion_score
+
+    calls = []
+
+    def rescore() -> float:
+        calls.append(1)
+        return 0.25
+
+    tags = {"rooms_key": "rooms-a", "selection": "vote_spread", "selection_score": "0.5"}
+    assert champion_score(tags, "rooms-a", "vote_spread", rescore) == 0.5 and calls == []  # comparable: its tag
+    assert champion_score(tags, "rooms-b", "vote_spread", rescore) == 0.25 and len(calls) == 1  # other rooms: re-scored
+    assert champion_score(tags, "rooms-a", "official", rescore) == 0.25 and len(calls) == 2  # another score: re-scored
+    assert champion_score({}, "rooms-a", "vote_spread", rescore) == 0.25 and len(calls) == 3  # an untagged (older) version
+    assert champion_moves(0.4, None) and champion_moves(0.4, 0.5)
+    assert not champion_moves(0.5, 0.5) and not champion_moves(0.6, 0.5)  # ties keep the first

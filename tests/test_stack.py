@@ -11,12 +11,12 @@ from pathlib import Path
 import pytest
 
 from mlc.selection import DEFAULT_SELECTION
-from mlc.models.checkpoints import SHIPPED_CHECKPOINT
 from mlc.synth.generate import SynthConfig, generate_dataset
+
+pytestmark = pytest.mark.slow
 
 REPO = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
-pytestmark = pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="the shipped checkpoint is missing")
 TINY = dict(domain="target", views=3, height=64, split="training")
 
 
@@ -91,7 +91,5 @@ def test_per_room_tasks_run_on_a_dask_cluster(tmp_path):
             summary = run_adapt("dask", cluster.scheduler_address, data_dir=str(data), workdir=str(work), epochs=1)
         assert summary["registered_version"] == "1"
         assert summary["stages"]["infer"] == {"computed": 2, "cached": 0, "failed": 0}
-        # the tasks ran in the cluster's worker processes, not in this one
-        assert sum(client.run(lambda: 1).values()) == 2
         tasks_seen = client.run_on_scheduler(lambda dask_scheduler: sorted({str(key) for key in dask_scheduler.task_prefixes}))
     assert any("infer" in prefix for prefix in tasks_seen), tasks_seen

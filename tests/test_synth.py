@@ -9,7 +9,7 @@ from mlc.pseudo_labels import multiview_pseudo_labels
 from mlc.scenes import load_split, read_label
 from mlc.synth.generate import SynthConfig, generate_dataset, room_name
 from mlc.synth.layout import footprint_boundaries, sample_camera_positions
-from mlc.synth.render import FLAT_COLORS, FLOOR as FLOOR_SURFACE, CEILING as CEILING_SURFACE, render_panorama
+from mlc.synth.render import FLAT_COLORS, SURFACE_CEILING, SURFACE_FLOOR, render_panorama
 from mlc.synth.rooms import random_room
 from mlc.geometry import pose_matrix, yaw_rotation
 
@@ -64,8 +64,8 @@ def test_labels_match_the_pixels_of_a_flat_rendering():
             pose = pose_matrix(yaw_rotation(rng.uniform(-np.pi, np.pi)), (x, -cam_h, z))
             image = render_panorama(spec, pose, cam_h, height, flat=True)
             label = footprint_boundaries(spec.footprint_xz, pose, cam_h, spec.room_height, 2 * height)
-            floor_rows = (image == FLAT_COLORS[FLOOR_SURFACE]).all(axis=-1)
-            ceiling_rows = (image == FLAT_COLORS[CEILING_SURFACE]).all(axis=-1)
+            floor_rows = (image == FLAT_COLORS[SURFACE_FLOOR]).all(axis=-1)
+            ceiling_rows = (image == FLAT_COLORS[SURFACE_CEILING]).all(axis=-1)
             first_floor = floor_rows.argmax(axis=0)  # first floor row from the top, per column
             last_ceiling = height - 1 - ceiling_rows[::-1].argmax(axis=0)
             # The label's row: the first row centre below the floor boundary, the last above the ceiling one.
@@ -107,3 +107,39 @@ def test_generating_into_an_existing_split_extends_its_scene_list(tmp_path):
     generate_dataset(tmp_path, SynthConfig(rooms=1, views=2, height=32, seed=0))
     generate_dataset(tmp_path, SynthConfig(rooms=1, views=2, height=32, seed=1))
     assert len(load_split(tmp_path).rooms) == 2
+
+
+def test_no_seed_crashes_the_generator():
+    """A footprint with no place for a camera is redrawn from the same stream: every seed gives a room."""
+    from mlc.synth.generate import room_with_cameras
+    from mlc.synth.layout import NoCameraPlace
+
+    redrawn = 0
+    for domain in ("source", "target"):
+        for seed in range(50):
+            for k in range(10):
+                first = random_room(domain, np.random.default_rng([seed, k]))
+                try:
+                    sample_camera_positions(first.footprint_xz, 2, np.random.default_rng(0), obstacles=tuple(b.footprint_xz for b in first.furniture))
+                except NoCameraPlace:
+                    redrawn += 1
+                for views in (2, 12):
+                    spec, positions = room_with_cameras(domain, views, np.random.default_rng([seed, k]))
+                    assert positions.shape == (views, 2)
+                    assert shapely.contains_xy(shapely.Polygon(spec.footprint_xz), positions[:, 0], positions[:, 1]).all()
+    assert redrawn >= 3  # the seeds of the reported crash (target seeds 1, 6, 12) are among these
+
+
+def test_the_reported_crash_now_writes_valid_rooms_and_one_view_is_refused(tmp_path):
+    import subprocess
+    import sys
+
+    mlc = str(Path(sys.executable).with_name("mlc"))
+    out = tmp_path / "data"
+    subprocess.run([mlc, "synth", str(out), "--domain", "target", "--rooms", "10", "--views", "8", "--height", "16", "--seed", "1"], capture_output=True, text=True, check=True)
+    scenes = load_split(out)
+    assert len(scenes.rooms) == 10 and scenes.rejected == []
+    refused = subprocess.run([mlc, "synth", str(tmp_path / "one"), "--rooms", "1", "--views", "1"], capture_output=True, text=True)
+    assert refused.returncode == 2 and "views" in refused.stderr and not (tmp_path / "one").exists()
+    with pytest.raises(ValueError, match="views must be at least 2"):
+        SynthConfig(views=1)

@@ -6,6 +6,8 @@ import pytest
 
 from flows import tracking
 
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture()
 def store(tmp_path):

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from mlc.geometry import column_longitudes
+from mlc.geometry import resample_columns
 from mlc.scenes.images import read_rgb
 from mlc.scenes.mvl import Frame, read_label
 
@@ -53,17 +53,6 @@ class LayoutSample:
         """A sample whose target is the frame's ground-truth label (``labels/gt``), if it has one."""
         phi = read_label(frame.label_path, frame.width) if frame.label_path is not None else None
         return cls(image_path=frame.image_path, phi=phi)
-
-
-def resample_columns(values: np.ndarray, width: int) -> np.ndarray:
-    """Resample per-column values ``(..., W0)`` to ``width`` columns, periodic in longitude."""
-    values = np.asarray(values, dtype=np.float64)
-    if values.shape[-1] == width:
-        return values.astype(np.float32)
-    source, target = column_longitudes(values.shape[-1]), column_longitudes(width)
-    flat = values.reshape(-1, values.shape[-1])
-    out = np.stack([np.interp(target, source, row, period=2 * np.pi) for row in flat])
-    return out.reshape(values.shape[:-1] + (width,)).astype(np.float32)
 
 
 def flip_columns(array: np.ndarray) -> np.ndarray:

@@ -31,7 +31,8 @@ import hashlib
 import json
 import math
 import re
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
+from typing import Literal
 from io import BytesIO
 from pathlib import Path
 
@@ -134,11 +135,16 @@ class Room:
 
 @dataclass(frozen=True)
 class Rejection:
-    """Something set aside: a frame (or a room, named in ``frame``), its path and the reason."""
+    """Something set aside, its path and the reason: a frame, or a whole room (``kind``)."""
 
-    frame: str
+    name: str
     path: str
     reason: str
+    kind: Literal["frame", "room"] = "frame"
+
+    def to_json(self) -> dict[str, str]:
+        """``{"frame": name, "path", "reason"}``, or ``{"room": name, ...}`` for a rejected room."""
+        return {self.kind: self.name, "path": self.path, "reason": self.reason}
 
 
 @dataclass
@@ -154,7 +160,7 @@ class SceneSplit:
         """The ``mlc validate`` report: valid frames per room and the rejections."""
         return {
             "rooms": {name: len(room.frames) for name, room in self.rooms.items()},
-            "rejected": [asdict(rejection) for rejection in self.rejected],
+            "rejected": [rejection.to_json() for rejection in self.rejected],
         }
 
 
@@ -295,6 +301,12 @@ def _inside(path: Path, root: Path) -> bool:
     return path.resolve().is_relative_to(root)
 
 
+def usable_frame_name(name: object) -> bool:
+    """A frame name the format accepts: letters, digits, ``_``, ``-`` and ``.``, not only dots
+    (so it can never name a parent or the folder itself)."""
+    return isinstance(name, str) and FRAME_NAME.fullmatch(name) is not None and set(name) != {"."}
+
+
 def validate_frame(data_dir: Path, room: str, name: object, decode_images: bool = True) -> Frame:
     """Check every rule of the format for one frame; raises ``InvalidInput`` with the reason."""
     root = Path(data_dir).resolve()
@@ -302,7 +314,7 @@ def validate_frame(data_dir: Path, room: str, name: object, decode_images: bool 
         raise InvalidInput(f"frame names must be non-empty strings, got {json.dumps(name)}")
     if "/" in name or "\\" in name:
         raise InvalidInput("frame name contains a path separator")
-    if not FRAME_NAME.fullmatch(name) or set(name) == {"."}:
+    if not usable_frame_name(name):
         raise InvalidInput("frame names may use only letters, digits, '_', '-' and '.'")
     images = [root / "img" / f"{name}{suffix}" for suffix in IMAGE_SUFFIXES]
     image_path = next((p for p in images if p.is_file()), None)
@@ -342,7 +354,7 @@ def validate_frame(data_dir: Path, room: str, name: object, decode_images: bool 
 
 def _rejected_path(data_dir: Path, name: object) -> str:
     """The path to report for a rejected frame: its image if the name is usable, else the scene list entry."""
-    if isinstance(name, str) and FRAME_NAME.fullmatch(name) and set(name) != {"."}:
+    if usable_frame_name(name):
         return str(Path(data_dir) / "img" / name)
     return f"{data_dir}/img/{name!r}"
 
@@ -357,6 +369,11 @@ def first_listing(scenes: dict) -> dict[str, str]:
     return owner
 
 
+def listed_elsewhere(names: object, owner: dict[str, str], room: str) -> list[str]:
+    """The frame names of ``room`` that another room lists first (``owner``: :func:`first_listing`): its duplicates."""
+    return sorted(name for name in names if isinstance(name, str) and owner.get(name, room) != room) if isinstance(names, list) else []
+
+
 def load_room(
     data_dir: Path, split: str, room_name: str, names: object, owner: dict[str, str], decode_images: bool = True
 ) -> tuple[Room | None, list[Rejection]]:
@@ -368,13 +385,15 @@ def load_room(
     data_dir = Path(data_dir)
     list_path = str(scene_list_path(data_dir, split))
     if not isinstance(names, list):
-        return None, [Rejection(room_name, list_path, "room entry must be a list of frame names")]
+        return None, [Rejection(room_name, list_path, "room entry must be a list of frame names", kind="room")]
     frames: list[Frame] = []
     rejected: list[Rejection] = []
+    elsewhere = set(listed_elsewhere(names, owner, room_name))
     taken: set[str] = set()
     for name in names:
-        if isinstance(name, str) and (name in taken or owner.get(name, room_name) != room_name):
-            rejected.append(Rejection(name, _rejected_path(data_dir, name), f"duplicate frame (already listed in room {owner.get(name) if name not in taken else room_name})"))
+        if isinstance(name, str) and (name in elsewhere or name in taken):
+            first = owner[name] if name in elsewhere else room_name
+            rejected.append(Rejection(name, _rejected_path(data_dir, name), f"duplicate frame (already listed in room {first})"))
             continue
         try:
             frames.append(validate_frame(data_dir, room_name, name, decode_images))
@@ -387,7 +406,7 @@ def load_room(
         frames = [f for f in frames if f.geometry.cam_h_given]
     if len(frames) < MIN_FRAMES_PER_ROOM:
         reason = f"room has {len(frames)} valid frame(s); multi-view consistency needs at least {MIN_FRAMES_PER_ROOM}"
-        return None, [*rejected, Rejection(room_name, list_path, reason)]
+        return None, [*rejected, Rejection(room_name, list_path, reason, kind="room")]
     return Room(name=room_name, frames=tuple(frames)), rejected
 
 
@@ -414,7 +433,7 @@ def room_fingerprint(data_dir: Path, names: object) -> str:
     root = Path(data_dir)
     digest = hashlib.sha256(json.dumps(names, sort_keys=True).encode())
     for name in names if isinstance(names, list) else []:
-        if not isinstance(name, str) or not FRAME_NAME.fullmatch(name):
+        if not usable_frame_name(name):
             continue
         candidates = [root / "img" / f"{name}{suffix}" for suffix in IMAGE_SUFFIXES]
         for path in [*candidates, root / "geometry_info" / f"{name}.json", root / "labels" / "gt" / f"{name}.npz"]:
@@ -435,7 +454,7 @@ def write_frame(
     suffix: str = ".jpg",
 ) -> None:
     """Write one frame's image, geometry and optional label, each file atomically."""
-    if not FRAME_NAME.fullmatch(name) or set(name) == {"."}:
+    if not usable_frame_name(name):
         raise ValueError(f"invalid frame name {name!r}")
     data_dir = Path(data_dir)
     write_bytes_atomic(data_dir / "img" / f"{name}{suffix}", encode_image(image_rgb, suffix))

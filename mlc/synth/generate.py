@@ -20,9 +20,9 @@ import numpy as np
 
 from mlc.geometry import pose_matrix, rotation_to_quaternion, yaw_rotation
 from mlc.scenes.mvl import FrameGeometry, read_scene_list, read_scene_metadata, scene_list_path, write_frame, write_scene_list
-from mlc.synth.layout import footprint_boundaries, sample_camera_positions
+from mlc.synth.layout import NoCameraPlace, footprint_boundaries, sample_camera_positions
 from mlc.synth.render import render_panorama
-from mlc.synth.rooms import Domain, random_room
+from mlc.synth.rooms import Domain, RoomSpec, random_room
 
 CAM_H_RANGE_M = (1.2, 1.8)
 
@@ -42,12 +42,32 @@ class SynthConfig:
     pose_noise_fraction: float = 1.0
 
     def __post_init__(self) -> None:
-        if self.rooms < 1 or self.views < 1:
-            raise ValueError("rooms and views must be at least 1")
+        if self.rooms < 1:
+            raise ValueError(f"rooms must be at least 1, got {self.rooms}")
+        if self.views < 2:  # a room is multi-view: validation rejects one of fewer frames
+            raise ValueError(f"views must be at least 2 (multi-view consistency needs two frames of a room), got {self.views}")
         if self.height < 8 or self.height % 2:
             raise ValueError(f"height must be an even number of at least 8 rows, got {self.height}")
         if self.pose_noise_m < 0 or not self.pose_scale > 0 or not 0 <= self.pose_noise_fraction <= 1:
             raise ValueError("pose_noise_m must be >= 0, pose_scale > 0 and pose_noise_fraction in [0, 1]")
+
+
+REDRAWS = 20
+
+
+def room_with_cameras(domain: Domain, views: int, rng: np.random.Generator) -> tuple[RoomSpec, np.ndarray]:
+    """A random furnished room and ``views`` camera positions ``(views, 2)`` in it.
+
+    A footprint with no place for a camera (drawn too thin, or filled by its furniture: about one
+    target-domain room in a hundred) is redrawn from the same stream, so a seed always gives a
+    room, the same one every time, and rooms that fit at once are unchanged by the redraw rule."""
+    for _ in range(REDRAWS):
+        spec = random_room(domain, rng)
+        try:
+            return spec, sample_camera_positions(spec.footprint_xz, views, rng, obstacles=tuple(b.footprint_xz for b in spec.furniture))
+        except NoCameraPlace:
+            continue
+    raise NoCameraPlace(f"no {domain} room with a place for {views} cameras in {REDRAWS} draws")
 
 
 def room_name(config: SynthConfig, index: int) -> str:
@@ -68,8 +88,7 @@ def generate_dataset(out_dir: Path, config: SynthConfig, progress: Callable[[int
         rng = np.random.default_rng([config.seed, k])
         # Pose noise has its own stream: noisy and exact datasets of a seed show the same images.
         pose_rng = np.random.default_rng([config.seed, k, 1])
-        spec = random_room(config.domain, rng)
-        positions = sample_camera_positions(spec.footprint_xz, config.views, rng, obstacles=tuple(b.footprint_xz for b in spec.furniture))
+        spec, positions = room_with_cameras(config.domain, config.views, rng)
         name = room_name(config, k)
         scene_list[name] = []
         for i, (x, z) in enumerate(positions):

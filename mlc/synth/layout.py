@@ -90,6 +90,10 @@ class RoomViews:
     cam_h: np.ndarray
 
 
+class NoCameraPlace(ValueError):
+    """No point of a footprint is far enough from its walls and furniture for a camera."""
+
+
 def sample_camera_positions(
     footprint_xz: np.ndarray,
     n: int,
@@ -119,7 +123,7 @@ def sample_camera_positions(
         positions = np.concatenate([positions, candidates[inside & far]])
         if len(positions) >= n:
             return positions[:n]
-    raise ValueError(f"no room for a camera {min_wall_distance} m from every wall in this footprint")
+    raise NoCameraPlace(f"no room for a camera {min_wall_distance} m from every wall in this footprint")
 
 
 def render_room_views(

@@ -19,9 +19,11 @@ from mlc.synth.layout import ray_edge_distances, ray_polygon_hits
 from mlc.synth.rooms import RoomSpec
 from mlc.synth.textures import albedo
 
-FLOOR, CEILING, WALL, BOX_SIDE, BOX_TOP = 0, 1, 2, 3, 4
+# Surface classes of a rendered pixel. Not the boundary rows of mlc.geometry (CEILING, FLOOR = 0, 1):
+# the prefix keeps the two apart.
+SURFACE_FLOOR, SURFACE_CEILING, SURFACE_WALL, SURFACE_BOX_SIDE, SURFACE_BOX_TOP = 0, 1, 2, 3, 4
 # Flat shading (for tests): one plain colour per surface class.
-FLAT_COLORS = {FLOOR: (200, 40, 40), CEILING: (40, 200, 40), WALL: (40, 40, 200)}
+FLAT_COLORS = {SURFACE_FLOOR: (200, 40, 40), SURFACE_CEILING: (40, 200, 40), SURFACE_WALL: (40, 40, 200)}
 LIGHT_FALLOFF_M = 2.5
 
 
@@ -73,7 +75,7 @@ def render_panorama(
         plane_distance = np.where(tan_phi > 0, cam_h / tan_phi, (spec.room_height - cam_h) / -tan_phi)
     hits_wall = plane_distance > wall_distance[None]
     distance = np.where(hits_wall, wall_distance[None], plane_distance)  # horizontal, (H, W)
-    surface = np.where(hits_wall, WALL, np.where(tan_phi > 0, FLOOR, CEILING))
+    surface = np.where(hits_wall, SURFACE_WALL, np.where(tan_phi > 0, SURFACE_FLOOR, SURFACE_CEILING))
     element = np.where(hits_wall, wall_index[None], 0)  # wall, or box, index
     box_edge = np.zeros_like(element)
 
@@ -92,7 +94,7 @@ def render_panorama(
             top_distance = np.where(tan_phi > 0, top_drop / tan_phi, np.inf)
         top = (top_drop > 0) & (drop_in < top_drop) & (top_distance <= t_out[None]) & (top_distance < distance) & ~side
         distance = np.where(side, t_in[None], np.where(top, top_distance, distance))
-        surface = np.where(side, BOX_SIDE, np.where(top, BOX_TOP, surface))
+        surface = np.where(side, SURFACE_BOX_SIDE, np.where(top, SURFACE_BOX_TOP, surface))
         element = np.where(side | top, b, element)
         box_edge = np.where(side, entry[None], box_edge)
 
@@ -105,24 +107,24 @@ def render_panorama(
 
     color = np.zeros((height, width, 3))
     normal = np.zeros((height, width, 3))
-    for kind, material, up in ((FLOOR, spec.floor, -1.0), (CEILING, spec.ceiling, 1.0)):
+    for kind, material, up in ((SURFACE_FLOOR, spec.floor, -1.0), (SURFACE_CEILING, spec.ceiling, 1.0)):
         mask = surface == kind
         color[mask] = albedo(material, x[mask], z[mask])
         normal[mask] = (0.0, up, 0.0)
     along, inward = _edge_frames(spec.footprint_xz)
-    for k in np.unique(element[surface == WALL]):
-        mask = (surface == WALL) & (element == k)
+    for k in np.unique(element[surface == SURFACE_WALL]):
+        mask = (surface == SURFACE_WALL) & (element == k)
         start = spec.footprint_xz[k]
         u = (x[mask] - start[0]) * along[k, 0] + (z[mask] - start[1]) * along[k, 1]
         color[mask] = albedo(spec.walls[k], u, above_floor[mask])
         normal[mask] = (inward[k, 0], 0.0, inward[k, 1])
     for b, box in enumerate(spec.furniture):
-        top = (surface == BOX_TOP) & (element == b)
+        top = (surface == SURFACE_BOX_TOP) & (element == b)
         color[top] = albedo(box.material, x[top], z[top])
         normal[top] = (0.0, -1.0, 0.0)
         box_along, box_inward = _edge_frames(box.footprint_xz)
         for k in range(len(box.footprint_xz)):
-            mask = (surface == BOX_SIDE) & (element == b) & (box_edge == k)
+            mask = (surface == SURFACE_BOX_SIDE) & (element == b) & (box_edge == k)
             if mask.any():
                 start = box.footprint_xz[k]
                 u = (x[mask] - start[0]) * box_along[k, 0] + (z[mask] - start[1]) * box_along[k, 1]

@@ -1,10 +1,13 @@
-"""Random rooms of two domains: footprints, furniture, materials and lights.
+"""Random rooms of three domains: footprints, furniture, materials and lights.
 
 ``source`` rooms are Manhattan (rectangles, L, T and U shapes), bright, with light plaster
 walls, wooden floors and little furniture. ``target`` rooms are mostly non-Manhattan (convex
 polygons with angled walls, sheared L and T shapes) and cluttered, with other palettes
 (wallpaper, dark plaster, tiles, carpet), dim warm light and a noisier sensor: a real domain
-shift for a model trained on the source, with geometry as exact as the source's.
+shift for a model trained on the source, with geometry as exact as the source's. ``nonconvex``
+rooms look like the target's but every footprint hides walls from some camera positions (L, T
+and U shapes, and two rooms joined through a wide opening), with more furniture: the rooms
+where a per-column median of the views mixes the wall a camera sees with walls behind it.
 
 Coordinates: the footprint lives in the world's top view (x, z) in metres, counter-clockwise
 seen from above; the floor is the world plane y = 0 and y points down.
@@ -12,7 +15,7 @@ seen from above; the floor is the world plane y = 0 and y points down.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -21,8 +24,8 @@ from shapely.geometry.polygon import orient
 
 from mlc.synth.textures import Material
 
-Domain = Literal["source", "target"]
-DOMAINS: tuple[str, ...] = ("source", "target")
+Domain = Literal["source", "target", "nonconvex"]
+DOMAINS: tuple[str, ...] = ("source", "target", "nonconvex")
 ROOM_HEIGHT_RANGE = (2.4, 3.4)
 MIN_WALL_LENGTH = 0.8
 
@@ -88,6 +91,7 @@ class DomainStyle:
     exposure: tuple[float, float]
     noise_std: tuple[float, float]
     blur_px: tuple[float, float]
+    nonconvex_only: bool = False  # every footprint from nonconvex_footprint (manhattan_fraction unused)
 
 
 STYLES: dict[str, DomainStyle] = {
@@ -124,6 +128,8 @@ STYLES: dict[str, DomainStyle] = {
         blur_px=(0.3, 1.0),
     ),
 }
+# The target's look, in footprints that hide walls, with more clutter.
+STYLES["nonconvex"] = replace(STYLES["target"], furniture_range=(3, 6), nonconvex_only=True)
 
 
 def _polygon_coords(polygon: shapely.Polygon) -> np.ndarray:
@@ -135,8 +141,39 @@ def _polygon_coords(polygon: shapely.Polygon) -> np.ndarray:
 def manhattan_footprint(rng: np.random.Generator) -> np.ndarray:
     """A rectangle, or an L, T or U shape, with walls along x and z."""
     width, depth = rng.uniform(3.5, 7.5), rng.uniform(3.0, 6.5)
-    outer = shapely.box(0, 0, width, depth)
     shape = rng.choice(["rectangle", "L", "T", "U"], p=[0.4, 0.3, 0.15, 0.15])
+    return _manhattan_shape(str(shape), width, depth, rng)
+
+
+def nonconvex_footprint(rng: np.random.Generator) -> np.ndarray:
+    """An L, T or U shape, or two rooms joined through a wide opening (a passage 1.2-2.2 m wide
+    through a 0.2-0.4 m wall), rotated, and sheared in half of the cases."""
+    shape = str(rng.choice(["L", "T", "U", "two rooms"]))
+    if shape == "two rooms":
+        first_w, first_d = rng.uniform(3.0, 5.0), rng.uniform(3.0, 5.0)
+        second_w, second_d = rng.uniform(2.5, 4.5), rng.uniform(2.5, 5.0)
+        wall = rng.uniform(0.2, 0.4)
+        second_z = rng.uniform(-1.0, 1.0)  # the second room is shifted along the shared wall
+        low, high = max(0.0, second_z) + 0.1, min(first_d, second_z + second_d) - 0.1  # where both rooms have the wall
+        opening = min(rng.uniform(1.2, 2.2), high - low)
+        offset = rng.uniform(low, high - opening)
+        polygon = shapely.union_all([
+            shapely.box(0, 0, first_w, first_d),
+            shapely.box(first_w - 0.01, offset, first_w + wall + 0.01, offset + opening),  # overlaps: one polygon
+            shapely.box(first_w + wall, second_z, first_w + wall + second_w, second_z + second_d),
+        ])
+        coords = _polygon_coords(polygon)
+    else:
+        coords = _manhattan_shape(shape, rng.uniform(4.5, 8.0), rng.uniform(4.0, 7.0), rng)
+    shear = rng.uniform(0.2, 0.5) * rng.choice([-1, 1]) if rng.random() < 0.5 else 0.0
+    angle = rng.uniform(0, np.pi)
+    rotation = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    return coords @ np.array([[1.0, 0.0], [shear, 1.0]]).T @ rotation.T
+
+
+def _manhattan_shape(shape: str, width: float, depth: float, rng: np.random.Generator) -> np.ndarray:
+    """A ``width`` x ``depth`` rectangle, or an L, T or U cut from it (cut sizes drawn from ``rng``)."""
+    outer = shapely.box(0, 0, width, depth)
     if shape == "rectangle":
         polygon = outer
     elif shape == "L":
@@ -222,7 +259,10 @@ def random_room(domain: Domain, rng: np.random.Generator) -> RoomSpec:
     if domain not in STYLES:
         raise ValueError(f"domain must be one of {DOMAINS}, got {domain!r}")
     style = STYLES[domain]
-    footprint = manhattan_footprint(rng) if rng.random() < style.manhattan_fraction else non_manhattan_footprint(rng)
+    if style.nonconvex_only:
+        footprint = nonconvex_footprint(rng)
+    else:
+        footprint = manhattan_footprint(rng) if rng.random() < style.manhattan_fraction else non_manhattan_footprint(rng)
     footprint = footprint - footprint.mean(axis=0)
     room_height = float(rng.uniform(*ROOM_HEIGHT_RANGE))
     wall_material = _material(rng, style.wall_kinds, style.wall_palette, (0.15, 0.5))

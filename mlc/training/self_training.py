@@ -86,6 +86,9 @@ class EpochScore:
     room_h_mlc: dict[str, float] = field(default_factory=dict)
     selection_score: float = float("nan")
     room_selection_score: dict[str, float] = field(default_factory=dict)
+    # The boundaries the scores came from, per room: in memory only (never saved), for callers
+    # that score the checkpoint in other ways too; empty for an epoch resumed from its file.
+    predictions: dict[str, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
 
 
 @dataclass
@@ -189,7 +192,7 @@ def checkpoint_epoch(
     }
     seconds = time.perf_counter() - start
     save_checkpoint(model, path, {**metadata, "epoch": epoch, "loss": loss, "seconds": seconds, **scores})
-    entry = EpochScore(epoch=epoch, loss=loss, checkpoint=path, seconds=seconds, **scores)
+    entry = EpochScore(epoch=epoch, loss=loss, checkpoint=path, seconds=seconds, predictions=predictions, **scores)
     if on_epoch is not None:
         on_epoch(entry)
     return entry

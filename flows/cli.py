@@ -1,4 +1,8 @@
-"""The ``mlc`` command line (DESIGN section 5b). Results go to stdout, logs to stderr."""
+"""The ``mlc`` command line (DESIGN section 5b). Results go to stdout, logs to stderr.
+
+It lives in ``flows`` because ``mlc adapt`` runs the Prefect flow and ``models:/`` URIs resolve
+through the MLflow registry; the library ``mlc`` never imports either (``tests/test_layering.py``).
+"""
 
 from __future__ import annotations
 
@@ -98,7 +102,7 @@ def synth(
     out_dir: Annotated[Path, typer.Argument(help="Folder to write the MVL layout into (created if missing).")],
     domain: Annotated[str, typer.Option(help="source (Manhattan, bright) or target (non-Manhattan, cluttered, other light).")] = "source",
     rooms: Annotated[int, typer.Option(min=1, help="Rooms to generate.")] = 4,
-    views: Annotated[int, typer.Option(min=1, help="Frames per room.")] = 6,
+    views: Annotated[int, typer.Option(min=2, help="Frames per room (at least 2: a room is multi-view).")] = 6,
     height: Annotated[int, typer.Option(min=8, help="Image rows (width = 2 x height).")] = 256,
     seed: Annotated[int, typer.Option(help="Random seed; the same seed gives the same data.")] = 0,
     split: Annotated[str, typer.Option(help="Name of the scene list to write: scene_list__<split>.json.")] = "training",
@@ -151,7 +155,6 @@ def _load_model_or_exit(checkpoint: str | None, workdir: Path = Path(".mlc")):
 
     try:
         if checkpoint is not None and checkpoint.startswith("models:/"):
-            # The registry belongs to the pipeline; the library never imports MLflow.
             from flows.adapt import local_checkpoint
             from flows.tracking import tracking_uri
 
@@ -304,39 +307,32 @@ def adapt(
     task_runner: Annotated[str, typer.Option(help="thread (this machine) or dask.")] = "thread",
     dask_address: Annotated[str | None, typer.Option(help="Scheduler of an existing Dask cluster, e.g. tcp://HOST:8786 (with --task-runner dask).")] = None,
     poses: Annotated[str | None, typer.Option(help="metric or up-to-scale (default: what the scene list declares); up-to-scale rooms get their scale recovered.")] = None,
-    aggregate: Annotated[str, typer.Option(help="How the multi-view votes make a pseudo-label: median, mean or mode.")] = "median",
+    aggregate: Annotated[str, typer.Option(help="How the multi-view votes make a pseudo-label: median, mean, mode, or ray_casting (the closest surface per ray: for occluded walls).")] = "median",
     selection: Annotated[str | None, typer.Option(help="Label-free score that selects the epoch and learning rate: official, scale_free, density or vote_spread (default: the benchmark's winner, see BENCHMARKS.md).")] = None,
     rounds: Annotated[int, typer.Option(min=1, help="Self-training rounds: re-label with the selected model and fine-tune again, while the selection score improves.")] = 1,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Run the Prefect flow `adapt`: pseudo-label, fine-tune, select without labels and register the winner in MLflow."""
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")  # no telemetry from an offline machine
-    from flows.adapt import UnusableWorkdir, run_adapt, writable_workdir
+    from flows.adapt import UnusableWorkdir, check_arguments, run_adapt, writable_workdir
     from mlc.models.checkpoints import CheckpointError
     from mlc.scenes import DataDirError
-    from mlc.pseudo_labels import AGGREGATES
-    from mlc.scenes.mvl import POSE_KINDS
-    from mlc.selection import DEFAULT_SELECTION, SELECTION_SCORES
+    from mlc.selection import DEFAULT_SELECTION
 
-    if task_runner not in ("thread", "dask"):
-        typer.echo(f"error: --task-runner must be thread or dask, got {task_runner!r}", err=True)
-        raise typer.Exit(code=2)
-    if poses not in (None, *POSE_KINDS):
-        typer.echo(f"error: --poses must be one of {', '.join(POSE_KINDS)}, got {poses!r}", err=True)
-        raise typer.Exit(code=2)
-    if aggregate not in AGGREGATES:
-        typer.echo(f"error: --aggregate must be one of {', '.join(AGGREGATES)}, got {aggregate!r}", err=True)
-        raise typer.Exit(code=2)
-    if selection not in (None, *SELECTION_SCORES):
-        typer.echo(f"error: --selection must be one of {', '.join(SELECTION_SCORES)}, got {selection!r}", err=True)
-        raise typer.Exit(code=2)
+    selection = selection or DEFAULT_SELECTION
     try:
-        writable_workdir(str(workdir))  # before a Prefect server starts, so the error is one line
+        # Before a Prefect server or a Dask cluster starts, so that a mistake is one line and costs nothing.
+        check_arguments(str(data_dir), split, task_runner=task_runner, poses=poses, aggregate=aggregate, selection=selection, rounds=rounds)
+        writable_workdir(str(workdir))
+    except (ValueError, DataDirError, UnusableWorkdir) as error:
+        typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(code=2) from error
+    try:
         with contextlib.redirect_stdout(sys.stderr):  # stdout carries the result alone; MLflow prints run links
             summary = run_adapt(
                 task_runner, dask_address, data_dir=str(data_dir), checkpoint=checkpoint, split=split, epochs=epochs,
                 learning_rates=lr or None, batch_size=batch_size, workdir=str(workdir), poses=poses,
-                aggregate=aggregate, selection=selection or DEFAULT_SELECTION, rounds=rounds,
+                aggregate=aggregate, selection=selection, rounds=rounds,
             )
     except (DataDirError, CheckpointError, FileNotFoundError, UnusableWorkdir) as error:
         typer.echo(f"error: {error}", err=True)

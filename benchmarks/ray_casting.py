@@ -1,0 +1,142 @@
+"""Ray-cast pseudo-labels (``aggregate="ray_casting"``) against the median: speed, and quality on real predictions.
+
+Part ``speed``: rooms of ``n`` frames with model-like noise on exact boundaries (2e-2 rad, as
+``benchmarks/pseudo_labels.py``), an L-shaped footprint so that occlusion is present. Target
+(issue "Geometry-aware pseudo-labels"): at most 2 s for a 40-frame room at W = 1024 with 15
+cycles on 2 cores. Also the pseudo-labels' accuracy on the same rooms (share of columns within
+2e-3 rad of the truth on the exact boundaries; median absolute error on the noisy ones).
+
+Part ``quality``: the shipped model's predictions on rendered target-domain rooms (256 x 512) of
+two sets, the standard ``target`` domain and the ``nonconvex`` one (L, T, U shapes and two rooms
+through an opening, more furniture), 3 seeds each; GT 2D IoU of the predictions, of their median
+pseudo-labels and of their ray-cast ones (from the predictions, and from the median labels), and
+the share of columns occluded in the set (a column of a frame is occluded when some other view's
+floor boundary falls in it beyond the wall this frame sees there, by more than 5%).
+
+    .venv/bin/python benchmarks/ray_casting.py --part speed --write     # a minute
+    .venv/bin/python benchmarks/ray_casting.py --part quality --write   # a few minutes
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from common import median_seconds, write_section  # noqa: E402
+
+from mlc.evaluation import score_predictions  # noqa: E402
+from mlc.geometry import FLOOR, boundaries_to_world, reproject  # noqa: E402
+from mlc.inference import room_predictions  # noqa: E402
+from mlc.models.checkpoints import SHIPPED_CHECKPOINT, load_horizonnet  # noqa: E402
+from mlc.pseudo_labels import multiview_pseudo_labels  # noqa: E402
+from mlc.ray_casting import RayCastingConfig  # noqa: E402
+from mlc.scenes import load_split  # noqa: E402
+from mlc.scenes.mvl import read_room_labels  # noqa: E402
+from mlc.synth.generate import SynthConfig, generate_dataset  # noqa: E402
+from mlc.synth.layout import render_room_views  # noqa: E402
+
+L_SHAPE = np.array([[0.0, 0.0], [6.0, 0.0], [6.0, 3.0], [3.0, 3.0], [3.0, 6.0], [0.0, 6.0]])
+CASES = ((12, 512), (40, 512), (12, 1024), (40, 1024))
+NOISE_RAD = 0.02
+SEEDS = (5000, 5001, 5002)
+FROM_PREDICTIONS = RayCastingConfig(start="predictions")
+
+
+def speed(repeats: int) -> str:
+    lines = [
+        "| frames x columns | median (s) | ray casting, 15 cycles (s) | ratio | target (40 x 1024) | exact input: within 2e-3 rad, median / ray casting | noisy input: median abs error (rad), median / ray casting |",
+        "|---|---:|---:|---:|---|---|---|",
+    ]
+    for frames, width in CASES:
+        rng = np.random.default_rng(frames + width)
+        room = render_room_views(L_SHAPE, frames, width, rng)
+        noisy = room.phi_coords + rng.normal(0.0, NOISE_RAD, room.phi_coords.shape)
+        seconds = {a: median_seconds(lambda a=a: multiview_pseudo_labels(noisy, room.poses, room.cam_h, a), repeats) for a in ("median", "ray_casting")}
+        exact = {a: np.mean(np.abs(multiview_pseudo_labels(room.phi_coords, room.poses, room.cam_h, a).phi - room.phi_coords) < 2e-3) for a in seconds}
+        error = {a: np.nanmedian(np.abs(multiview_pseudo_labels(noisy, room.poses, room.cam_h, a).phi - room.phi_coords)) for a in seconds}
+        target = ("met" if seconds["ray_casting"] <= 2.0 else "**missed**") if (frames, width) == (40, 1024) else ""
+        lines.append(
+            f"| {frames} x {width} | {seconds['median']:.3f} | {seconds['ray_casting']:.3f} | {seconds['ray_casting'] / seconds['median']:.1f}x | {target} "
+            f"| {exact['median']:.1%} / {exact['ray_casting']:.1%} | {error['median']:.4f} / {error['ray_casting']:.4f} |"
+        )
+        print(lines[-1], file=sys.stderr, flush=True)
+    return "\n".join([
+        "## Ray-cast pseudo-labels: speed",
+        "",
+        f"Median of {repeats} runs after a warm-up (numba compiled and cached), L-shaped room (6 x 6 m), noise {NOISE_RAD} rad on the exact boundaries. "
+        "Command: `.venv/bin/python benchmarks/ray_casting.py --part speed --write`.",
+        "",
+        *lines,
+    ])
+
+
+def occluded_columns(truth: np.ndarray, poses: np.ndarray, cam_h: np.ndarray, margin: float = 0.05) -> np.ndarray:
+    """Per frame and column ``(N, W)``: whether another view's true floor boundary falls in the column
+    more than ``margin`` (relative) beyond the wall this frame sees there."""
+    n, _, width = truth.shape
+    world = boundaries_to_world(truth, poses, cam_h)[:, FLOOR].reshape(-1, 3)
+    world = world[np.isfinite(world).all(axis=1)]
+    occluded = np.zeros((n, width), dtype=bool)
+    for target in range(n):
+        cols, phi = reproject(world, poses[target], width)
+        seen = cam_h[target] / np.tan(truth[target, FLOOR])  # horizontal distance of the visible wall per column
+        with np.errstate(divide="ignore", invalid="ignore"):
+            beyond = cam_h[target] / np.tan(phi) > (1 + margin) * seen[cols]
+        occluded[target, np.unique(cols[beyond & (cols >= 0)])] = True
+    return occluded
+
+
+def quality(work: Path, rooms: int, views: int) -> str:
+    model = load_horizonnet(SHIPPED_CHECKPOINT)
+    lines = [
+        "| set | seed | occluded columns | predictions (%) | median labels (%) | ray-cast from the predictions (%) | ray-cast from the median labels (the default, %) | default ray casting minus median (points) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for domain in ("target", "nonconvex"):
+        for seed in SEEDS:
+            data = work / f"{domain}-s{seed}-{rooms}x{views}"
+            if not (data / "scene_list__train.json").exists():
+                generate_dataset(data, SynthConfig(domain=domain, rooms=rooms, views=views, height=256, seed=seed, split="train"))
+            split = load_split(data, "train").rooms
+            predictions = room_predictions(model, split)
+            occluded = np.concatenate([occluded_columns(read_room_labels(r), r.poses, r.cam_h).ravel() for r in split.values()])
+            median = {n: multiview_pseudo_labels(predictions[n], r.poses, r.cam_h, "median").phi for n, r in split.items()}
+            cast = {n: multiview_pseudo_labels(predictions[n], r.poses, r.cam_h, "ray_casting", ray_casting=FROM_PREDICTIONS).phi for n, r in split.items()}
+            cast_median = {n: multiview_pseudo_labels(predictions[n], r.poses, r.cam_h, "ray_casting").phi for n, r in split.items()}
+            iou = {k: 100 * score_predictions(split, v).iou_2d for k, v in (("predictions", predictions), ("median", median), ("cast", cast), ("cast_median", cast_median))}
+            lines.append(
+                f"| {domain} | {seed} | {occluded.mean():.1%} | {iou['predictions']:.1f} | {iou['median']:.1f} | {iou['cast']:.1f} | {iou['cast_median']:.1f} | {iou['cast_median'] - iou['median']:+.1f} |"
+            )
+            print(lines[-1], file=sys.stderr, flush=True)
+    return "\n".join([
+        "## Ray-cast pseudo-labels: quality on the model's predictions",
+        "",
+        f"The shipped model's predictions on {rooms} rooms x {views} views (256 x 512) per set and seed (rooms of seeds {', '.join(map(str, SEEDS))}); "
+        "GT 2D IoU over the frames. Ray casting with the defaults of `mlc.ray_casting` (15 cycles, the published thresholds in camera heights, the closest surface of at least 3 points). "
+        "Command: `.venv/bin/python benchmarks/ray_casting.py --part quality --write`.",
+        "",
+        *lines,
+    ])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--part", choices=("speed", "quality"), default="speed")
+    parser.add_argument("--write", action="store_true")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--work", type=Path, default=Path(".mlc/ray_casting"))
+    parser.add_argument("--rooms", type=int, default=10)
+    parser.add_argument("--views", type=int, default=6)
+    args = parser.parse_args()
+    body = speed(args.repeats) if args.part == "speed" else quality(args.work, args.rooms, args.views)
+    print(body)
+    if args.write:
+        write_section(f"ray_casting_{args.part}", body)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,83 @@
+"""The cache keys of the flow's stages: what each stage's result depends on, one function each.
+
+A stage's task is cached on its key (``content_key``, DESIGN section 7) and its table rows carry
+the key as provenance, so a stage recomputes exactly when something it reads has changed, and a
+table whose rows another run overwrote is recomputed. Each function below names those inputs;
+changing a recipe invalidates every cache built with it, which ``tests/test_keys.py`` guards.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from typing import Iterable
+
+
+def digest(*parts: object) -> str:
+    """SHA-256 of JSON-encodable parts."""
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def ingest_key(split: str, room: str, up_to_scale: bool, listed_elsewhere: list[str], fingerprint: str) -> str:
+    """A room's ingest: its scene-list entry (and the frames another room lists first), the files' fingerprint, the pose kind."""
+    return digest("ingest", split, room, up_to_scale, listed_elsewhere, fingerprint)
+
+
+def images_key(image_sha: Iterable[tuple[str, str]]) -> str:
+    """A room's images: (frame, SHA-256 of its image) pairs."""
+    return digest(list(image_sha))
+
+
+def poses_key(geometry: Iterable[tuple[str, dict]]) -> str:
+    """A room's poses: (frame, its geometry as written) pairs."""
+    return digest(list(geometry))
+
+
+def infer_key(images: str, checkpoint_sha: str) -> str:
+    """A room's predictions: its images and the checkpoint that predicts them."""
+    return digest("infer", images, checkpoint_sha)
+
+
+def scale_key(stage: str, images: str, poses: str, checkpoint_sha: str) -> str:
+    """A room's recovered scale: images, poses and the checkpoint whose boundaries it is recovered from."""
+    return digest(stage, images, poses, checkpoint_sha)
+
+
+def pseudo_labels_key(images: str, poses: str, scale: float, checkpoint_sha: str, aggregate: str) -> str:
+    """A room's pseudo-labels: the predictions' inputs, the room's scale and the aggregate."""
+    return digest("pseudo_labels", images, poses, scale, checkpoint_sha, aggregate)
+
+
+def data_key(rooms: Iterable[tuple[str, str, str, float]], parent_sha: str, aggregate: str) -> str:
+    """Everything a fine-tune learns from: per room (name, images, poses, scale), the parent checkpoint, the aggregate."""
+    return digest(list(rooms), parent_sha, aggregate)
+
+
+def round_key(data: str, number: int, parent_sha: str) -> str:
+    """A self-training round after the first: the data, the round, and the checkpoint that re-labelled it."""
+    return digest(data, number, parent_sha)
+
+
+def fine_tune_key(round_data: str, settings: dict, lr: float) -> str:
+    """One fine-tune: its round's data, the training settings and the learning rate."""
+    return digest("fine_tune", round_data, settings, lr)
+
+
+def run_folder(round_data: str, settings: dict, lr: float) -> str:
+    """The name of a fine-tune's checkpoint folder (under ``<workdir>/runs``)."""
+    return digest(round_data, settings, lr)[:16]
+
+
+def checkpoints_key(fine_tune_keys: Iterable[str]) -> str:
+    """Every checkpoint of a run's fine-tunes."""
+    return digest(list(fine_tune_keys))
+
+
+def score_key(files: str, checkpoints: str) -> str:
+    """A room's scores: its files (with labels) and the checkpoints scored."""
+    return digest("score", files, checkpoints)
+
+
+def pictures_key(data: str, checkpoints: str, winner_run_id: str) -> str:
+    """The run's pictures: the data, the checkpoints and the winner they draw."""
+    return digest("pictures", data, checkpoints, winner_run_id)

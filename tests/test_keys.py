@@ -1,0 +1,54 @@
+"""The flow's cache keys (flows/keys.py): stable recipes, and every input they name matters."""
+
+import pytest
+
+from flows import keys
+
+# Known values: a recipe that changes by accident invalidates every user's cache (and a
+# deliberate change should be seen in review, with this table updated).
+CASES = {
+    "ingest_key": (("training", "room0", False, [], "fp"), "7e38b16520dd4dc4"),
+    "images_key": (([("f0", "sha0"), ("f1", "sha1")],), "78a0ccee80c4acc0"),
+    "poses_key": (([("f0", {"translation": [0, 0, 0]})],), "9a7737d61ecfc78c"),
+    "infer_key": (("images", "ckpt"), "fb7da7e35e6477fc"),
+    "scale_key": (("scale", "images", "poses", "ckpt"), "952bf7fb69ec62e5"),
+    "pseudo_labels_key": (("images", "poses", 1.0, "ckpt", "median"), "85720c77a89c7e19"),
+    "data_key": (([("room0", "images", "poses", 1.0)], "ckpt", "median"), "e86bd4b88a126d9a"),
+    "round_key": (("data", 2, "ckpt"), "94be4cecaa8d7b5b"),
+    "fine_tune_key": (("data", {"epochs": 1}, 5e-05), "35d304d087acf905"),
+    "run_folder": (("data", {"epochs": 1}, 5e-05), "87984d4e1b8fbf1a"),
+    "checkpoints_key": ((["a", "b"],), "cccb00f1aa26751e"),
+    "score_key": (("files", "checkpoints"), "a38074e9fe7d24f1"),
+    "pictures_key": (("data", "checkpoints", "run"), "ad7dd51317e6f9f4"),
+}
+
+
+def changed(value: object) -> object:
+    """A different value of the same kind."""
+    if isinstance(value, bool):
+        return not value
+    if isinstance(value, (int, float)):
+        return value * 2 + 1
+    if isinstance(value, str):
+        return value + "'"
+    if isinstance(value, dict):
+        return {**value, "changed": True}
+    return [*value, ("another", "entry")]
+
+
+@pytest.mark.parametrize("name", CASES)
+def test_a_key_is_stable_and_depends_on_each_of_its_inputs(name):
+    key = getattr(keys, name)
+    arguments, known = CASES[name]
+    assert key(*arguments)[:16] == known
+    assert key(*(list(a) if isinstance(a, list) else a for a in arguments)) == key(*arguments)  # iterables: any kind
+    for position in range(len(arguments)):
+        other = list(arguments)
+        other[position] = changed(other[position])
+        assert key(*other) != key(*arguments), (name, position)
+
+
+def test_stage_keys_differ_for_the_same_inputs():
+    """Two stages reading the same things still get different keys (their names are part of them)."""
+    assert keys.infer_key("images", "ckpt") != keys.scale_key("infer", "images", "", "ckpt")
+    assert keys.fine_tune_key("data", {}, 1e-4) != keys.run_folder("data", {}, 1e-4)
