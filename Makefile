@@ -21,7 +21,7 @@ setup: $(VENV)/.installed
 
 ## The main job on the embedded data: synthetic target-domain rooms (unlabelled in use) and
 ## labelled test rooms; the shipped model evaluated before, adapted by the Prefect flow `adapt`
-## (three learning rates in parallel, the epoch and rate picked by the label-free selection
+## (three learning rates taking turns, the epoch and rate picked by the label-free selection
 ## score, registered in the MLflow store under .mlc/demo/work), and the champion evaluated after.
 DEMO := .mlc/demo
 demo: setup
@@ -38,7 +38,7 @@ test: setup
 ## The fast lane for iteration: every test not marked slow (flows, servers, training runs, benchmarks).
 ## CI runs everything (make test).
 test-fast: setup
-	$(BIN)/python -m pytest -m "not slow"
+	$(BIN)/python -m pytest -m "not slow" --durations=5
 
 ## Speed benchmarks; they write their tables into BENCHMARKS.md.
 bench: setup

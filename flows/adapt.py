@@ -53,7 +53,7 @@ from mlc.scale import recover_scale
 from mlc.scenes.mvl import POSE_KINDS, InvalidInput, Room, first_listing, listed_elsewhere, load_room, read_scene_list, read_scene_metadata, room_fingerprint
 from mlc.tables import CHECKPOINT_ROWS, SCORE_METRICS, boundaries_table, boundary_columns, frames_table, frames_with_scale, pseudo_labels_table, partition_provenance, pseudo_label_kind, read_partition, scores_table, write_partition
 from mlc.selection import DEFAULT_SELECTION, champion_score, check_selection
-from mlc.training.self_training import EpochScore, RoomPseudoLabels, SelfTrainingConfig, another_round, dataset_score, self_train
+from mlc.training.self_training import ADAPT_LEARNING_RATES, EpochScore, RoomPseudoLabels, SelfTrainingConfig, another_round, dataset_score, self_train
 
 SCALE_STAGE = "scale"
 PICTURED_ROOMS = 3  # rooms drawn per run: the first names in sorted order
@@ -540,7 +540,7 @@ def adapt(
     """Adapt a layout model to the rooms of ``data_dir`` without labels; register the checkpoint of lowest selection score.
 
     ``checkpoint``: a ``.pth`` path or ``models:/name@alias`` (default: the shipped checkpoint).
-    ``learning_rates``: one fine-tune per rate, run in parallel (default: the official 5e-5);
+    ``learning_rates``: one fine-tune per rate, taking turns (default ``ADAPT_LEARNING_RATES``: 3e-4, measured);
     the winner is the lowest ``selection`` score (:mod:`mlc.selection`) over all of their
     epochs; the official H_MLC is computed and reported beside it. ``rounds``: self-training
     rounds; each after the first re-labels the rooms with the last round's selected checkpoint
@@ -551,7 +551,7 @@ def adapt(
     boundaries before its pseudo-labels. Returns the JSON summary of ``mlc adapt``.
     """
     check_arguments(data_dir, split, poses=poses, aggregate=aggregate, selection=selection, rounds=rounds)
-    learning_rates = learning_rates or [SelfTrainingConfig.lr]
+    learning_rates = list(learning_rates or ADAPT_LEARNING_RATES)
     logger = get_run_logger()
     work = writable_workdir(workdir)
     tables = str(work / "tables")

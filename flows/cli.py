@@ -301,7 +301,7 @@ def adapt(
     checkpoint: Annotated[str | None, typer.Option(help="Model to adapt: a .pth file or models:/name@alias (default: the shipped model).")] = None,
     split: Annotated[str, typer.Option(help="Which scene_list__<split>.json to adapt on.")] = "training",
     epochs: Annotated[int, typer.Option(min=0, help="Fine-tuning epochs per configuration.")] = 10,
-    lr: Annotated[list[float] | None, typer.Option(help="Learning rate; repeat for several fine-tunes in parallel (default 5e-5).")] = None,
+    lr: Annotated[list[float] | None, typer.Option(help="Learning rate; repeat for several fine-tunes, the label-free score picks among them (default 3e-4, measured: BENCHMARKS.md).")] = None,
     batch_size: Annotated[int, typer.Option(min=1)] = 5,
     workdir: Annotated[Path, typer.Option(help="Where tables, caches, checkpoints and the embedded MLflow store live.")] = Path(".mlc"),
     task_runner: Annotated[str, typer.Option(help="thread (this machine) or dask.")] = "thread",

@@ -103,7 +103,7 @@ def test_adapt_defaults_are_the_library_defaults():
     from flows.adapt import adapt
     from flows.cli import app
     from mlc.selection import DEFAULT_SELECTION
-    from mlc.training.self_training import SelfTrainingConfig
+    from mlc.training.self_training import ADAPT_LEARNING_RATES, SelfTrainingConfig
 
     options = {p.name: p.default for p in typer.main.get_command(app).commands["adapt"].params}
     flow = inspect.signature(adapt.fn).parameters
@@ -111,3 +111,5 @@ def test_adapt_defaults_are_the_library_defaults():
         assert options[name] == flow[name].default, name
     assert (flow["epochs"].default, flow["batch_size"].default, flow["aggregate"].default) == (SelfTrainingConfig.epochs, SelfTrainingConfig.batch_size, SelfTrainingConfig.aggregate)
     assert options["selection"] is None and flow["selection"].default == DEFAULT_SELECTION  # None: the flow's default
+    lr = next(p for p in typer.main.get_command(app).commands["adapt"].params if p.name == "lr")
+    assert options["lr"] is None and ADAPT_LEARNING_RATES == (3e-4,) and "default 3e-4" in lr.help

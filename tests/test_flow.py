@@ -30,7 +30,9 @@ def harness():
 def run(data: Path, work: Path, **parameters) -> dict:
     from flows.adapt import run_adapt
 
-    return run_adapt(data_dir=str(data), workdir=str(work), **{"epochs": 1, **parameters})
+    # The rate these tests' rooms were chosen at (some need two scores to disagree on them); the
+    # default rate runs in test_mlc_adapt_prints_the_summary_and_loads_the_champion_back.
+    return run_adapt(data_dir=str(data), workdir=str(work), **{"epochs": 1, "learning_rates": [5e-5], **parameters})
 
 
 def computed(summary: dict) -> dict[str, int]:
@@ -181,6 +183,7 @@ def test_mlc_adapt_prints_the_summary_and_loads_the_champion_back(tmp_path):
     summary = json.loads(first.stdout)
     assert set(summary) >= {"run_id", "selected_epoch", "h_mlc", "registered_version", "champion_version", "stages"}
     assert set(summary["stages"]) == {"ingest", "infer", "pseudo_labels", "fine_tune", "score", "register"}
+    assert summary["lr"] == 3e-4 and summary["stages"]["fine_tune"]["computed"] == 1  # the measured default rate
 
     again = subprocess.run(command + ["--checkpoint", "models:/room-layout@champion"], capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr[-3000:]

@@ -14,6 +14,8 @@ from mlc.scenes.dataset import Augmentation
 from mlc.synth.generate import SynthConfig, generate_dataset
 from mlc.training.supervised import PretrainConfig, epoch_checkpoint, pretrain, split_rooms
 
+pytestmark = pytest.mark.slow  # training runs
+
 MLC = str(Path(sys.executable).with_name("mlc"))
 TINY = HorizonNetConfig(backbone="resnet18", base_channels=8, rnn_hidden=16, input_height=64)
 

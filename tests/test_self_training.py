@@ -13,6 +13,8 @@ from mlc.inference import room_predictions
 from mlc.training.self_training import SelfTrainingConfig, pseudo_label_rooms, self_train, subsample_frames
 from mlc.training.tuning import Candidate, subsample_rooms, tune_without_labels
 
+pytestmark = pytest.mark.slow  # training runs
+
 TINY = HorizonNetConfig(backbone="resnet18", base_channels=8, rnn_hidden=16, input_height=64)
 
 

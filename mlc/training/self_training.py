@@ -64,6 +64,14 @@ class SelfTrainingConfig:
         check_selection(self.selection)
 
 
+# The learning rates the flow fine-tunes when none are given. Measured (BENCHMARKS.md, "Adaptation
+# that pays off", part regimes: 40 rooms x 6 views and 16 x 24, 3 seeds): the label-free pick over
+# 5e-5, 1e-4 and 3e-4 was a 3e-4 checkpoint in all six, and 3e-4 alone gained as much held-out
+# 2D IoU on average as any rate (sparse +13.8, tied with 1e-4; dense +18.0; the official 5e-5:
+# +12.7 and +15.9).
+ADAPT_LEARNING_RATES: tuple[float, ...] = (3e-4,)
+
+
 @dataclass
 class RoomPseudoLabels:
     """One room's frames with their pseudo-labels and std, (N, 2, W) radians."""
