@@ -126,17 +126,18 @@ def check_choice(name: str, value: str | None, allowed: tuple[str | None, ...]) 
         raise ValueError(f"{name} must be one of {', '.join(a for a in allowed if a is not None)}, got {value!r}")
 
 
-def check_arguments(data_dir: str, split: str, *, task_runner: str = "thread", poses: str | None = None, aggregate: str = SelfTrainingConfig.aggregate, selection: str = DEFAULT_SELECTION, rounds: int = 1) -> None:
+def check_arguments(data_dir: str, split: str, *, task_runner: str = "thread", poses: str | None = None, aggregate: str = SelfTrainingConfig.aggregate, selection: str = DEFAULT_SELECTION, rounds: int = 1) -> dict:
     """Every check on the flow's arguments, cheap enough to run before a server starts (the CLI does).
 
-    Raises ValueError, or DataDirError when ``data_dir`` has no readable scene list for ``split``."""
+    Returns the split's scene list; raises ValueError, or DataDirError when ``data_dir`` has no
+    readable scene list for ``split``."""
     check_choice("task runner", task_runner, TASK_RUNNERS)
     check_choice("poses", poses, (None, *POSE_KINDS))
     check_choice("aggregate", aggregate, AGGREGATES)
     check_selection(selection)
     if rounds < 1:
         raise ValueError(f"rounds must be at least 1, got {rounds}")
-    read_scene_list(Path(data_dir), split)
+    return read_scene_list(Path(data_dir), split)
 
 
 class UnusableWorkdir(Exception):
@@ -550,7 +551,7 @@ def adapt(
     up-to-scale room (and of one whose frames give no ``cam_h``) is recovered from the
     boundaries before its pseudo-labels. Returns the JSON summary of ``mlc adapt``.
     """
-    check_arguments(data_dir, split, poses=poses, aggregate=aggregate, selection=selection, rounds=rounds)
+    scenes = check_arguments(data_dir, split, poses=poses, aggregate=aggregate, selection=selection, rounds=rounds)
     learning_rates = list(learning_rates or ADAPT_LEARNING_RATES)
     logger = get_run_logger()
     work = writable_workdir(workdir)
@@ -563,7 +564,6 @@ def adapt(
     tasks = {stage.name: configured(stage.task, work) if stage.cached else stage.task for stage in STAGES}
     progress = Progress()
 
-    scenes = read_scene_list(Path(data), split)
     up_to_scale = (poses or read_scene_metadata(Path(data), split)["poses"]) == "up-to-scale"
     owner = first_listing(scenes)
     logger.info("%d rooms in %s (split %s, %s poses); checkpoint %s", len(scenes), data, split, "up-to-scale" if up_to_scale else "metric", parent)

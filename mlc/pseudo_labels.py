@@ -26,7 +26,7 @@ from typing import Literal
 import numba
 import numpy as np
 
-from mlc.geometry import boundaries_to_world, check_boundaries, check_poses, invert_pose
+from mlc.geometry import boundaries_to_world, centred_world_to_camera, check_boundaries, check_poses
 from mlc.ray_casting import RayCastingConfig, ray_cast_boundaries
 
 Aggregate = Literal["median", "mean", "mode", "ray_casting"]
@@ -81,10 +81,7 @@ def multiview_pseudo_labels(
     world = boundaries_to_world(phi_coords, poses, cam_h)  # (N, 2, W, 3)
     # Votes are projected in float32 (SIMD trigonometry, about 1e-7 rad) relative to the
     # cameras' centroid, so that large world coordinates cost no precision.
-    centre = poses[:, :3, 3].mean(axis=0)
-    world_to_cam = invert_pose(poses)
-    rotations = world_to_cam[:, :3, :3].astype(np.float32)
-    translations = (world_to_cam[:, :3, :3] @ centre + world_to_cam[:, :3, 3]).astype(np.float32)
+    centre, rotations, translations = centred_world_to_camera(poses)
     code = AGGREGATES.index(aggregate)
 
     phi_out = phi_coords.astype(np.float32)

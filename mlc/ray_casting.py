@@ -41,7 +41,7 @@ from typing import Literal
 import numba
 import numpy as np
 
-from mlc.geometry import CEILING, FLOOR, boundaries_to_world, check_boundaries, check_poses, invert_pose
+from mlc.geometry import CEILING, FLOOR, boundaries_to_world, centred_world_to_camera, check_boundaries, check_poses
 
 _MEDIAN, _CLOSEST = 0, 1
 # Working memory per point and target while projecting (float32 camera coordinates and angles).
@@ -157,10 +157,7 @@ class _RayCaster:
     """Casts every camera's column rays into a top-view point set (distances scaled by ``unit``)."""
 
     def __init__(self, poses: np.ndarray, width: int, config: RayCastingConfig, unit: float) -> None:
-        self.centre = poses[:, :3, 3].mean(axis=0)
-        world_to_cam = invert_pose(poses)
-        self.rotations = world_to_cam[:, :3, :3].astype(np.float32)
-        self.translations = (world_to_cam[:, :3, :3] @ self.centre + world_to_cam[:, :3, 3]).astype(np.float32)
+        self.centre, self.rotations, self.translations = centred_world_to_camera(poses)
         self.width = width
         self.thresholds = (config.ray_half_width * unit, config.min_depth * unit, config.max_depth * unit, config.surface_gap * unit, config.surface_members)
 
