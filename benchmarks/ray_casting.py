@@ -13,8 +13,14 @@ pseudo-labels and of their ray-cast ones (from the predictions, and from the med
 the share of columns occluded in the set (a column of a frame is occluded when some other view's
 floor boundary falls in it beyond the wall this frame sees there, by more than 5%).
 
+Part ``cycles``: how many consensus cycles (0, 1, 3, 15: the published default): the share of
+columns within 2e-3 rad of the truth in the analytic L-shaped room of the tests (exact
+boundaries, 16 views at W = 1024; all columns, and those where the median is dragged by more
+than 0.01 rad), beside ray casting minus median on the model's predictions of part ``quality``.
+
     .venv/bin/python benchmarks/ray_casting.py --part speed --write     # a minute
     .venv/bin/python benchmarks/ray_casting.py --part quality --write   # a few minutes
+    .venv/bin/python benchmarks/ray_casting.py --part cycles --write    # a few minutes
 """
 
 from __future__ import annotations
@@ -90,28 +96,39 @@ def occluded_columns(truth: np.ndarray, poses: np.ndarray, cam_h: np.ndarray, ma
     return occluded
 
 
-def quality(work: Path, rooms: int, views: int) -> str:
+def prediction_sets(work: Path, rooms: int, views: int):
+    """Per set (``target``, ``nonconvex``) and seed: the rooms and the shipped model's predictions of them."""
     model = load_horizonnet(SHIPPED_CHECKPOINT)
-    lines = [
-        "| set | seed | occluded columns | predictions (%) | median labels (%) | ray-cast from the predictions (%) | ray-cast from the median labels (the default, %) | default ray casting minus median (points) |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
-    ]
     for domain in ("target", "nonconvex"):
         for seed in SEEDS:
             data = work / f"{domain}-s{seed}-{rooms}x{views}"
             if not (data / "scene_list__train.json").exists():
                 generate_dataset(data, SynthConfig(domain=domain, rooms=rooms, views=views, height=256, seed=seed, split="train"))
             split = load_split(data, "train").rooms
-            predictions = room_predictions(model, split)
-            occluded = np.concatenate([occluded_columns(read_room_labels(r), r.poses, r.cam_h).ravel() for r in split.values()])
-            median = {n: multiview_pseudo_labels(predictions[n], r.poses, r.cam_h, "median").phi for n, r in split.items()}
-            cast = {n: multiview_pseudo_labels(predictions[n], r.poses, r.cam_h, "ray_casting", ray_casting=FROM_PREDICTIONS).phi for n, r in split.items()}
-            cast_median = {n: multiview_pseudo_labels(predictions[n], r.poses, r.cam_h, "ray_casting").phi for n, r in split.items()}
-            iou = {k: 100 * score_predictions(split, v).iou_2d for k, v in (("predictions", predictions), ("median", median), ("cast", cast), ("cast_median", cast_median))}
-            lines.append(
-                f"| {domain} | {seed} | {occluded.mean():.1%} | {iou['predictions']:.1f} | {iou['median']:.1f} | {iou['cast']:.1f} | {iou['cast_median']:.1f} | {iou['cast_median'] - iou['median']:+.1f} |"
-            )
-            print(lines[-1], file=sys.stderr, flush=True)
+            yield domain, seed, split, room_predictions(model, split)
+
+
+def labels_iou(split: dict, predictions: dict, aggregate: str, config: RayCastingConfig = RayCastingConfig()) -> float:
+    """GT 2D IoU (%) of the pseudo-labels of ``predictions`` by ``aggregate``."""
+    labels = {n: multiview_pseudo_labels(predictions[n], r.poses, r.cam_h, aggregate, ray_casting=config).phi for n, r in split.items()}
+    return 100 * score_predictions(split, labels).iou_2d
+
+
+def quality(work: Path, rooms: int, views: int) -> str:
+    lines = [
+        "| set | seed | occluded columns | predictions (%) | median labels (%) | ray-cast from the predictions (%) | ray-cast from the median labels (the default, %) | default ray casting minus median (points) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for domain, seed, split, predictions in prediction_sets(work, rooms, views):
+        occluded = np.concatenate([occluded_columns(read_room_labels(r), r.poses, r.cam_h).ravel() for r in split.values()])
+        iou = {
+            "predictions": 100 * score_predictions(split, predictions).iou_2d, "median": labels_iou(split, predictions, "median"),
+            "cast": labels_iou(split, predictions, "ray_casting", FROM_PREDICTIONS), "cast_median": labels_iou(split, predictions, "ray_casting"),
+        }
+        lines.append(
+            f"| {domain} | {seed} | {occluded.mean():.1%} | {iou['predictions']:.1f} | {iou['median']:.1f} | {iou['cast']:.1f} | {iou['cast_median']:.1f} | {iou['cast_median'] - iou['median']:+.1f} |"
+        )
+        print(lines[-1], file=sys.stderr, flush=True)
     return "\n".join([
         "## Ray-cast pseudo-labels: quality on the model's predictions",
         "",
@@ -123,16 +140,50 @@ def quality(work: Path, rooms: int, views: int) -> str:
     ])
 
 
+CYCLES = (0, 1, 3, 15)
+
+
+def cycles(work: Path, rooms: int, views: int) -> str:
+    room = render_room_views(L_SHAPE, 16, 1024, np.random.default_rng(0))  # the analytic L room of tests/test_ray_casting.py
+    truth = room.phi_coords
+    dragged = np.abs(multiview_pseudo_labels(truth, room.poses, room.cam_h, "median").phi - truth)[:, FLOOR] > 0.01
+    exact = {}
+    for count in CYCLES:
+        error = np.abs(multiview_pseudo_labels(truth, room.poses, room.cam_h, "ray_casting", ray_casting=RayCastingConfig(cycles=count)).phi - truth)
+        exact[count] = (np.mean(error < 2e-3), np.mean(error[:, FLOOR][dragged] < 2e-3))
+    gains: dict[int, list[float]] = {count: [] for count in CYCLES}
+    for domain, seed, split, predictions in prediction_sets(work, rooms, views):
+        median = labels_iou(split, predictions, "median")
+        for count in CYCLES:
+            gains[count].append(labels_iou(split, predictions, "ray_casting", RayCastingConfig(cycles=count)) - median)
+        print(domain, seed, {count: round(g[-1], 2) for count, g in gains.items()}, file=sys.stderr, flush=True)
+    sets = [f"{domain} {seed}" for domain in ("target", "nonconvex") for seed in SEEDS]
+    lines = [
+        f"| cycles | L room, exact input: columns within 2e-3 rad | ... where the median is dragged | ray casting minus median on the predictions (points): {', '.join(sets)} | mean |",
+        "|---:|---:|---:|---|---:|",
+        *(f"| {count} | {exact[count][0]:.1%} | {exact[count][1]:.1%} | {', '.join(f'{g:+.1f}' for g in gains[count])} | {np.mean(gains[count]):+.2f} |" for count in CYCLES),
+    ]
+    return "\n".join([
+        "## Ray-cast pseudo-labels: consensus cycles",
+        "",
+        f"Ray casting from the median labels (the default start) with 0-15 cycles. Left: the analytic L-shaped room of the tests (16 views at W = 1024, exact boundaries; {dragged.mean():.1%} of its floor columns have the median dragged by more than 0.01 rad). "
+        f"Right: the shipped model's predictions on the {rooms} x {views} rooms of part `quality`, 2D IoU of the ray-cast labels minus the median's. "
+        "Command: `.venv/bin/python benchmarks/ray_casting.py --part cycles --write`.",
+        "",
+        *lines,
+    ])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--part", choices=("speed", "quality"), default="speed")
+    parser.add_argument("--part", choices=("speed", "quality", "cycles"), default="speed")
     parser.add_argument("--write", action="store_true")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--work", type=Path, default=Path(".mlc/ray_casting"))
     parser.add_argument("--rooms", type=int, default=10)
     parser.add_argument("--views", type=int, default=6)
     args = parser.parse_args()
-    body = speed(args.repeats) if args.part == "speed" else quality(args.work, args.rooms, args.views)
+    body = speed(args.repeats) if args.part == "speed" else {"quality": quality, "cycles": cycles}[args.part](args.work, args.rooms, args.views)
     print(body)
     if args.write:
         write_section(f"ray_casting_{args.part}", body)

@@ -314,7 +314,7 @@ def adapt(
 ) -> None:
     """Run the Prefect flow `adapt`: pseudo-label, fine-tune, select without labels and register the winner in MLflow."""
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")  # no telemetry from an offline machine
-    from flows.adapt import UnusableWorkdir, check_arguments, run_adapt, writable_workdir
+    from flows.arguments import UnusableWorkdir, check_arguments, writable_workdir
     from mlc.models.checkpoints import CheckpointError
     from mlc.scenes import DataDirError
     from mlc.selection import DEFAULT_SELECTION
@@ -327,6 +327,8 @@ def adapt(
     except (ValueError, DataDirError, UnusableWorkdir) as error:
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(code=2) from error
+    from flows.adapt import run_adapt
+
     try:
         with contextlib.redirect_stdout(sys.stderr):  # stdout carries the result alone; MLflow prints run links
             summary = run_adapt(

@@ -58,14 +58,14 @@ def round_key(data: str, number: int, parent_sha: str) -> str:
     return digest(data, number, parent_sha)
 
 
-def fine_tune_key(round_data: str, settings: dict, lr: float) -> str:
-    """One fine-tune: its round's data, the training settings and the learning rate."""
-    return digest("fine_tune", round_data, settings, lr)
+def fine_tune_key(round_data: str, settings: dict) -> str:
+    """One fine-tune: its round's data and every training setting (the fields of its ``SelfTrainingConfig``, learning rate included)."""
+    return digest("fine_tune", round_data, settings)
 
 
-def run_folder(round_data: str, settings: dict, lr: float) -> str:
+def run_folder(round_data: str, settings: dict) -> str:
     """The name of a fine-tune's checkpoint folder (under ``<workdir>/runs``)."""
-    return digest(round_data, settings, lr)[:16]
+    return digest(round_data, settings)[:16]
 
 
 def checkpoints_key(fine_tune_keys: Iterable[str]) -> str:

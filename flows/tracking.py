@@ -6,21 +6,25 @@ or Dask worker log to the run whose id they are given.
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
+import math
 import os
 import tempfile
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 from mlflow import MlflowClient
 from mlflow.artifacts import download_artifacts
+from mlflow.entities import Param
 from mlflow.entities.model_registry import ModelVersion
 from mlflow.exceptions import MlflowException
 
 from mlc.models.checkpoints import file_sha256
 from mlc.selection import champion_moves
+from mlc.training.self_training import EpochScore
 
 EXPERIMENT = "adapt"
 MODEL_NAME = "room-layout"
@@ -95,6 +99,47 @@ def open_run(uri: str, experiment: str, key: str, name: str, tags: dict[str, str
         mlflow.update_run(run_id, status="RUNNING")
         return run_id
     return mlflow.create_run(experiment, tags={**tags, "fine_tune_key": key, "mlflow.runName": name}).info.run_id
+
+
+def log_params(uri: str, run_id: str, params: Mapping[str, object]) -> None:
+    """A run's parameters in one request (a resumed run logs the same values again, which MLflow accepts)."""
+    client(uri).log_batch(run_id, params=[Param(name, str(value)) for name, value in params.items()])
+
+
+class EpochLog:
+    """The ``on_epoch`` callback of a fine-tune logged to the MLflow run ``run_id``: each epoch's
+    loss, checkpoint, selection score and H_MLC once (an epoch already in the run's history,
+    logged before an interruption, is skipped), then ``report(entry)``."""
+
+    def __init__(self, uri: str, run_id: str, report: Callable[[EpochScore], None]) -> None:
+        self.mlflow = client(uri)
+        self.run_id = run_id
+        self.report = report
+        self.logged = {metric.step for metric in self.mlflow.get_metric_history(run_id, "h_mlc")}
+
+    def __call__(self, entry: EpochScore) -> None:
+        if entry.epoch in self.logged:
+            return
+        if math.isfinite(entry.loss):
+            self.mlflow.log_metric(self.run_id, "loss", entry.loss, step=entry.epoch)
+        self.mlflow.log_artifact(self.run_id, str(entry.checkpoint), "checkpoints")
+        self.mlflow.log_metric(self.run_id, "selection_score", entry.selection_score, step=entry.epoch)
+        self.mlflow.log_metric(self.run_id, "h_mlc", entry.h_mlc, step=entry.epoch)  # last: it marks the epoch as logged
+        self.logged.add(entry.epoch)
+        self.report(entry)
+
+
+@contextmanager
+def finished_run(uri: str, run_id: str) -> Iterator[None]:
+    """The run ends FINISHED when the block completes and FAILED when it raises; the block's error
+    is the one raised, even when the tracking server is what failed."""
+    try:
+        yield
+    except BaseException:
+        with contextlib.suppress(Exception):
+            client(uri).set_terminated(run_id, "FAILED")
+        raise
+    client(uri).set_terminated(run_id)
 
 
 def log_ground_truth(uri: str, run_id: str, by_epoch: dict[int, dict[str, float]]) -> None:

@@ -20,6 +20,8 @@ DEFAULT_POINTS_PER_CELL = 32
 GRID_PADDING_CELLS = 20
 OUTLIER_QUANTILE = 0.99
 
+Extent = tuple[float, float, float, float]  # (x_min, x_max, z_min, z_max), world units
+
 
 def floor_points_world(phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.ndarray) -> np.ndarray:
     """Finite world points ``(P, 3)`` of all frames' floor boundaries, inliers only.
@@ -104,3 +106,46 @@ def points_h_mlc(points_world: np.ndarray, grid_size: float = DEFAULT_GRID_SIZE)
     the entropy of their top-view histogram on cells of ``grid_size``."""
     _, counts = np.unique(top_view_cells(np.asarray(points_world, dtype=np.float64), grid_size), axis=0, return_counts=True)
     return histogram_entropy(counts)
+
+
+# The grid drawn as a picture (mlc.pictures): one extent for several point sets, and its histogram.
+
+
+def top_view_extent(*point_sets: np.ndarray, grid_size: float = DEFAULT_GRID_SIZE) -> Extent:
+    """One top-view extent covering all ``point_sets`` (each ``(P, 3)`` world points).
+
+    Follows the H_MLC grid (DESIGN section 3): edges start ``GRID_PADDING_CELLS`` cells below
+    the minimum ``x`` and ``z`` of all the points and run that many cells past the maximum, so
+    a map of a single set with this extent has the cells (and the entropy) of its H_MLC.
+    """
+    points = np.concatenate([np.asarray(p, dtype=np.float64).reshape(-1, 3) for p in point_sets])
+    points = points[np.isfinite(points).all(axis=1)]
+    if len(points) == 0:
+        raise ValueError("no finite point to place in the top view")
+    cells = top_view_cells(points, grid_size)
+    n_x, n_z = cells.max(axis=0) + 1 + GRID_PADDING_CELLS
+    x0, z0 = points[:, [0, 2]].min(axis=0) - GRID_PADDING_CELLS * grid_size
+    return (float(x0), float(x0 + n_x * grid_size), float(z0), float(z0 + n_z * grid_size))
+
+
+def density_map(points_world: np.ndarray, grid_size: float, extent: Extent) -> np.ndarray:
+    """Top-view 2D histogram of world points ``(P, 3)``, normalised to sum to 1.
+
+    Cells are squares of ``grid_size`` whose edges start at ``(x_min, z_min)`` of ``extent``;
+    the result has shape ``(n_z, n_x)`` (row ``i`` is world ``z``, column ``j`` world ``x``,
+    ready for ``imshow(origin="lower")``). Points outside the extent or not finite are left
+    out; with no point inside, the map is all zeros.
+    """
+    if not grid_size > 0:
+        raise ValueError(f"grid_size must be positive, got {grid_size}")
+    x_min, x_max, z_min, z_max = extent
+    n_x = max(1, int(round((x_max - x_min) / grid_size)))
+    n_z = max(1, int(round((z_max - z_min) / grid_size)))
+    xz = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)[:, [0, 2]]
+    xz = xz[np.isfinite(xz).all(axis=1)]
+    ix = np.floor((xz[:, 0] - x_min) / grid_size).astype(np.int64)
+    iz = np.floor((xz[:, 1] - z_min) / grid_size).astype(np.int64)
+    inside = (ix >= 0) & (ix < n_x) & (iz >= 0) & (iz < n_z)
+    counts = np.bincount(iz[inside] * n_x + ix[inside], minlength=n_z * n_x).astype(np.float64)
+    total = counts.sum()
+    return (counts / total if total > 0 else counts).reshape(n_z, n_x)

@@ -10,7 +10,8 @@ from mlc.entropy import h_mlc
 from mlc.inference import room_predictions
 from mlc.metrics import GT_METRICS, layout_scores
 from mlc.models.horizonnet import HorizonNet
-from mlc.scenes.mvl import Room, read_label
+from mlc.scenes.files import read_label
+from mlc.scenes.mvl import Room
 
 
 @dataclass
@@ -30,6 +31,10 @@ class Evaluation:
     def summary(self) -> dict:
         keys = (*GT_METRICS, "h_mlc", "frames", "rooms", "invalid_predictions")
         return {key: getattr(self, key) for key in keys}
+
+    def labelled_metrics(self) -> dict[str, float]:
+        """The GT metrics; none when no frame had a label."""
+        return {key: getattr(self, key) for key in GT_METRICS} if self.frames else {}
 
 
 def score_predictions(rooms: dict[str, Room], predictions: dict[str, np.ndarray]) -> Evaluation:

@@ -15,8 +15,6 @@ world ``z`` up (the view from above, y being down); rows of a panorama of ``H`` 
 constants, width x height) and is drawn on its own :class:`matplotlib.figure.Figure` with the
 Agg canvas, never through ``pyplot``, so pictures can be drawn from several threads. Each PNG
 is rendered in memory and written atomically: a reader never sees half a picture.
-
-This is a library module: it imports neither Prefect nor MLflow.
 """
 
 from __future__ import annotations
@@ -35,7 +33,7 @@ from matplotlib.colors import ListedColormap, LogNorm
 from matplotlib.figure import Figure
 
 from mlc.atomic import write_bytes_atomic
-from mlc.entropy import DEFAULT_GRID_SIZE, GRID_PADDING_CELLS, floor_points_world, points_h_mlc, top_view_cells
+from mlc.entropy import DEFAULT_GRID_SIZE, density_map, floor_points_world, points_h_mlc, top_view_extent
 from mlc.geometry import CEILING, FLOOR, boundaries_to_world, reproject, resample_columns
 from mlc.pseudo_labels import PseudoLabels, multiview_pseudo_labels
 
@@ -45,8 +43,6 @@ DENSITY_SIZE = (1000, 500)
 OVERLAY_SIZE = (1000, 560)
 FLOOR_PLAN_SIZE = (600, 600)
 H_MLC_CURVE_SIZE = (700, 400)
-
-Extent = tuple[float, float, float, float]  # (x_min, x_max, z_min, z_max), world units
 
 _PRED_COLOUR, _GT_COLOUR = "tab:orange", "tab:blue"
 
@@ -70,46 +66,6 @@ def _save(figure: Figure, path: Path) -> Path:
 # --- density maps ---------------------------------------------------------------------------
 
 
-def top_view_extent(*point_sets: np.ndarray, grid_size: float = DEFAULT_GRID_SIZE) -> Extent:
-    """One top-view extent covering all ``point_sets`` (each ``(P, 3)`` world points).
-
-    Follows the H_MLC grid (DESIGN section 3): edges start ``GRID_PADDING_CELLS`` cells below
-    the minimum ``x`` and ``z`` of all the points and run that many cells past the maximum, so
-    a map of a single set with this extent has the cells (and the entropy) of its H_MLC.
-    """
-    points = np.concatenate([np.asarray(p, dtype=np.float64).reshape(-1, 3) for p in point_sets])
-    points = points[np.isfinite(points).all(axis=1)]
-    if len(points) == 0:
-        raise ValueError("no finite point to place in the top view")
-    cells = top_view_cells(points, grid_size)
-    n_x, n_z = cells.max(axis=0) + 1 + GRID_PADDING_CELLS
-    x0, z0 = points[:, [0, 2]].min(axis=0) - GRID_PADDING_CELLS * grid_size
-    return (float(x0), float(x0 + n_x * grid_size), float(z0), float(z0 + n_z * grid_size))
-
-
-def density_map(points_world: np.ndarray, grid_size: float, extent: Extent) -> np.ndarray:
-    """Top-view 2D histogram of world points ``(P, 3)``, normalised to sum to 1.
-
-    Cells are squares of ``grid_size`` whose edges start at ``(x_min, z_min)`` of ``extent``;
-    the result has shape ``(n_z, n_x)`` (row ``i`` is world ``z``, column ``j`` world ``x``,
-    ready for ``imshow(origin="lower")``). Points outside the extent or not finite are left
-    out; with no point inside, the map is all zeros.
-    """
-    if not grid_size > 0:
-        raise ValueError(f"grid_size must be positive, got {grid_size}")
-    x_min, x_max, z_min, z_max = extent
-    n_x = max(1, int(round((x_max - x_min) / grid_size)))
-    n_z = max(1, int(round((z_max - z_min) / grid_size)))
-    xz = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)[:, [0, 2]]
-    xz = xz[np.isfinite(xz).all(axis=1)]
-    ix = np.floor((xz[:, 0] - x_min) / grid_size).astype(np.int64)
-    iz = np.floor((xz[:, 1] - z_min) / grid_size).astype(np.int64)
-    inside = (ix >= 0) & (ix < n_x) & (iz >= 0) & (iz < n_z)
-    counts = np.bincount(iz[inside] * n_x + ix[inside], minlength=n_z * n_x).astype(np.float64)
-    total = counts.sum()
-    return (counts / total if total > 0 else counts).reshape(n_z, n_x)
-
-
 def density_map_png(
     before: np.ndarray,
     after: np.ndarray,
@@ -121,7 +77,7 @@ def density_map_png(
     """Top-view density maps of a room's floor boundaries, ``before`` and ``after`` side by side.
 
     ``before``, ``after``: world floor points ``(P, 3)``, as :func:`mlc.entropy.floor_points_world`
-    gives them. Both panels share one extent (:func:`top_view_extent`) and one logarithmic
+    gives them. Both panels share one extent (:func:`mlc.entropy.top_view_extent`) and one logarithmic
     colour scale; each is titled with its H_MLC at ``grid_size``. Empty cells are white.
     Writes a PNG of :data:`DENSITY_SIZE` pixels to ``path`` and returns ``path``.
     """
@@ -269,26 +225,26 @@ def h_mlc_curve_png(
     ax.plot([selected_epoch], [y[chosen]], marker="*", ms=14, color="gold", markeredgecolor="black", ls="none", label=f"selected: epoch {selected_epoch}")
     handles, labels = ax.get_legend_handles_labels()
     if separate:
-        official = ax.twinx()
-        official.plot(x, np.asarray(h_mlc, dtype=np.float64)[order], "^-.", color="tab:green", label="official H_MLC")
-        official.set_ylabel("official H_MLC (bits)", color="tab:green")
-        official.tick_params(axis="y", colors="tab:green")
-        more_handles, more_labels = official.get_legend_handles_labels()
-        handles, labels = handles + more_handles, labels + more_labels
-    if iou_2d is not None:
-        twin = ax.twinx()
-        if separate:  # a third axis, moved clear of the official H_MLC's
-            twin.spines["right"].set_position(("axes", 1.15))
-        iou = np.asarray(iou_2d, dtype=np.float64)[order]
-        twin.plot(x, iou, "s--", color="tab:blue", label="GT 2D IoU")
-        twin.set_ylabel("2D IoU", color="tab:blue")
-        twin.tick_params(axis="y", colors="tab:blue")
-        more_handles, more_labels = twin.get_legend_handles_labels()
-        handles, labels = handles + more_handles, labels + more_labels
+        official = _curve_on_twin_axis(ax, x, np.asarray(h_mlc, dtype=np.float64)[order], "^-.", "tab:green", "official H_MLC", "official H_MLC (bits)")
+        handles, labels = handles + official[0], labels + official[1]
+    if iou_2d is not None:  # with the official H_MLC on the right too, on a third axis moved clear of it
+        iou = _curve_on_twin_axis(ax, x, np.asarray(iou_2d, dtype=np.float64)[order], "s--", "tab:blue", "GT 2D IoU", "2D IoU", offset=1.15 if separate else None)
+        handles, labels = handles + iou[0], labels + iou[1]
     ax.legend(handles, labels, loc="best", fontsize=8)
     ax.set_title(textwrap.fill(title or "H_MLC per epoch (lower is more consistent)", 80), fontsize=10)
     figure.tight_layout()
     return _save(figure, path)
+
+
+def _curve_on_twin_axis(ax, x: np.ndarray, y: np.ndarray, style: str, colour: str, label: str, axis_label: str, offset: float | None = None) -> tuple[list, list[str]]:
+    """Draw ``y`` on a new right-hand axis of ``ax`` (its spine at ``offset`` axes widths); its legend handles and labels."""
+    twin = ax.twinx()
+    if offset is not None:
+        twin.spines["right"].set_position(("axes", offset))
+    twin.plot(x, y, style, color=colour, label=label)
+    twin.set_ylabel(axis_label, color=colour)
+    twin.tick_params(axis="y", colors=colour)
+    return twin.get_legend_handles_labels()
 
 
 # --- floor plans ----------------------------------------------------------------------------
@@ -363,6 +319,17 @@ def _stack(boundaries: np.ndarray | Sequence[np.ndarray], width: int) -> np.ndar
     return np.stack([resample_columns(phi, width) for phi in boundaries]).astype(np.float64)
 
 
+def _epochs_png(rows: list[Mapping[str, float]], selected_epoch: int | None, selection: str, path: Path, title: str) -> Path:
+    """:func:`h_mlc_curve_png` of rows of the ``scores`` table (see :func:`room_pictures`)."""
+    numbers = [int(row["epoch"]) for row in rows]
+    scores = [float(row["h_mlc"]) for row in rows]
+    chosen_by = [float(row["selection_score"]) for row in rows] if selection != "official" else scores
+    known = [row.get("iou_2d") for row in rows]
+    iou = [np.nan if value is None else float(value) for value in known] if any(value is not None for value in known) else None
+    chosen = selected_epoch if selected_epoch is not None else numbers[int(np.nanargmin(chosen_by))]
+    return h_mlc_curve_png(numbers, scores, chosen, path, iou_2d=iou, title=title, selection=selection, selection_score=chosen_by)
+
+
 def room_pictures(
     room,
     before_phi: np.ndarray | Sequence[np.ndarray],
@@ -393,7 +360,7 @@ def room_pictures(
     with ``epochs``).
     """
     from mlc.scenes.images import decode_rgb
-    from mlc.scenes.mvl import read_label
+    from mlc.scenes.files import read_label
 
     frames = room.frames
     width = frames[0].width
@@ -428,15 +395,5 @@ def room_pictures(
     )
 
     if epochs:
-        rows = list(epochs)
-        numbers = [int(row["epoch"]) for row in rows]
-        scores = [float(row["h_mlc"]) for row in rows]
-        chosen_by = [float(row["selection_score"]) for row in rows] if selection != "official" else scores
-        known = [row.get("iou_2d") for row in rows]
-        iou = [np.nan if value is None else float(value) for value in known] if any(value is not None for value in known) else None
-        chosen = selected_epoch if selected_epoch is not None else numbers[int(np.nanargmin(chosen_by))]
-        written["h_mlc"] = h_mlc_curve_png(
-            numbers, scores, chosen, paths["h_mlc"], iou_2d=iou, title=f"{room.name}: selection score and H_MLC per epoch{suffix}",
-            selection=selection, selection_score=chosen_by,
-        )
+        written["h_mlc"] = _epochs_png(list(epochs), selected_epoch, selection, paths["h_mlc"], title=f"{room.name}: selection score and H_MLC per epoch{suffix}")
     return written

@@ -20,7 +20,7 @@ reported beside the configured score.
 
 from __future__ import annotations
 
-from typing import Callable, Mapping
+from typing import Callable, Iterable, Mapping, TypeVar
 
 import numpy as np
 
@@ -76,15 +76,26 @@ def room_scores(selection: str, rooms: Mapping[str, Room], predictions: Mapping[
     return {name: score(predictions[name], room.poses, room.cam_h) for name, room in rooms.items()}
 
 
-def champion_score(champion_tags: Mapping[str, str], rooms_key: str, selection: str, rescore: Callable[[], float]) -> float:
-    """The current champion's score by ``selection`` on the rooms of ``rooms_key``.
+def champion_score(champion_tags: Mapping[str, str], data_key: str, selection: str, rescore: Callable[[], float]) -> float:
+    """The current champion's score by ``selection`` on the data of ``data_key`` (the rooms' content).
 
-    Its registered score when it was scored that way on those rooms (tags ``rooms_key``,
-    ``selection``, ``selection_score``); otherwise ``rescore()``: scores of other rooms or of
-    another score are not comparable."""
-    if champion_tags.get("rooms_key") == rooms_key and champion_tags.get("selection") == selection:
+    Its registered score when it was scored that way on that data (tags ``data_key``, or
+    ``rooms_key`` as versions registered before 2026-12 call it, ``selection``,
+    ``selection_score``); otherwise ``rescore()``: scores of other rooms or of another score are
+    not comparable."""
+    registered_on = champion_tags.get("data_key", champion_tags.get("rooms_key"))
+    if registered_on == data_key and champion_tags.get("selection") == selection:
         return float(champion_tags["selection_score"])
     return float(rescore())
+
+
+Candidate = TypeVar("Candidate")
+
+
+def lowest_score(candidates: Iterable[Candidate], score: Callable[[Candidate], float]) -> Candidate:
+    """The selection rule: the candidate (epoch, learning rate, round) of lowest selection score,
+    the first of equals; a registered model replaces the champion by the same rule (:func:`champion_moves`)."""
+    return min(candidates, key=score)
 
 
 def champion_moves(selection_score: float, champion: float | None) -> bool:

@@ -15,11 +15,13 @@ or the new one, never half of one; hidden files are skipped by pyarrow and by ``
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import contextlib
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from urllib.parse import quote
 
 import numpy as np
+import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
@@ -187,3 +189,20 @@ def read_partition(tables_dir: Path, table: str, room: str) -> pa.Table:
 def read_table(tables_dir: Path, table: str) -> pa.Table:
     """All rooms' rows of ``table``."""
     return pq.read_table(Path(tables_dir) / table)
+
+
+def ground_truth_by_epoch(tables_dir: Path, rooms: Iterable[str]) -> dict[str, dict[int, dict[str, float]]]:
+    """Per run and epoch, the mean GT metrics of its checkpoint over the ``rooms`` with labels,
+    from the ``scores`` table (a room whose scoring failed has no rows and is left out)."""
+    parts = []
+    for room in rooms:
+        with contextlib.suppress(FileNotFoundError):
+            parts.append(read_partition(tables_dir, "scores", room).to_pandas())
+    if not parts:
+        return {}
+    rows = pd.concat(parts)
+    rows = rows[rows["kind"] == CHECKPOINT_ROWS].dropna(subset=list(SCORE_METRICS))
+    result: dict[str, dict[int, dict[str, float]]] = {}
+    for (run_id, epoch), metrics in rows.groupby(["run_id", "epoch"])[list(SCORE_METRICS)].mean().iterrows():
+        result.setdefault(run_id, {})[int(epoch)] = {name: float(value) for name, value in metrics.items()}
+    return result

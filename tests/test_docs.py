@@ -21,14 +21,11 @@ examples of outputs and inputs, compared with the real ones.
 from __future__ import annotations
 
 import ast
-import contextlib
 import json
 import os
 import re
 import shlex
 import shutil
-import signal
-import socket
 import subprocess
 import sys
 import time
@@ -39,6 +36,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import free_port, stop_group
 
 from mlc.atomic import write_bytes_atomic
 from mlc.geometry import pose_matrix, rotation_to_quaternion, yaw_rotation
@@ -181,13 +179,7 @@ class Workspace:
                 except OSError:
                     time.sleep(0.5)
         finally:
-            with contextlib.suppress(ProcessLookupError):  # the server's process group, all of it
-                os.killpg(server.pid, signal.SIGTERM)
-            try:
-                server.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                os.killpg(server.pid, signal.SIGKILL)
-                server.wait()
+            stop_group(server)  # the server's process group, all of it
         log = log_path.read_text()
         assert answers is not None, f"{command}: no answer at {url} within 120 s\n{log[-3000:]}"
         return Ran(command, json.dumps(answers), log, time.monotonic() - start)
@@ -207,12 +199,6 @@ class Workspace:
 def fetch(url: str) -> str:
     with urllib.request.urlopen(url, timeout=10) as response:
         return response.read().decode(errors="replace")
-
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 def make_capture(root: Path) -> dict[str, dict]:

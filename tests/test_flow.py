@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -17,14 +18,6 @@ pytestmark = pytest.mark.slow
 
 
 TINY = dict(domain="target", views=3, height=64, split="training")
-
-
-@pytest.fixture(scope="module")
-def harness():
-    from prefect.testing.utilities import prefect_test_harness
-
-    with prefect_test_harness(server_startup_timeout=120):
-        yield
 
 
 def run(data: Path, work: Path, **parameters) -> dict:
@@ -174,37 +167,23 @@ def test_up_to_scale_poses_get_their_scale_recovered_cached_and_recorded(harness
     assert "scale" not in metric["stages"] and "scales" not in metric and metric["stages"]["fine_tune"]["computed"] == 1
 
 
-def test_mlc_adapt_prints_the_summary_and_loads_the_champion_back(tmp_path):
+def test_mlc_adapt_prints_the_summary_and_loads_the_champion_back(prefect_api, tmp_path):
     data, work = tmp_path / "data", tmp_path / "work"
     generate_dataset(data, SynthConfig(rooms=2, seed=3, **TINY))
     command = [sys.executable, "-m", "flows.cli", "adapt", str(data), "--epochs", "1", "--workdir", str(work), "--json"]
-    first = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    env = {**os.environ, "PREFECT_API_URL": prefect_api}
+    first = subprocess.run(command, capture_output=True, text=True, timeout=600, env=env)
     assert first.returncode == 0, first.stderr[-3000:]
     summary = json.loads(first.stdout)
     assert set(summary) >= {"run_id", "selected_epoch", "h_mlc", "registered_version", "champion_version", "stages"}
     assert set(summary["stages"]) == {"ingest", "infer", "pseudo_labels", "fine_tune", "score", "register"}
     assert summary["lr"] == 3e-4 and summary["stages"]["fine_tune"]["computed"] == 1  # the measured default rate
 
-    again = subprocess.run(command + ["--checkpoint", "models:/room-layout@champion"], capture_output=True, text=True, timeout=600)
+    again = subprocess.run(command + ["--checkpoint", "models:/room-layout@champion"], capture_output=True, text=True, timeout=600, env=env)
     assert again.returncode == 0, again.stderr[-3000:]
     resumed = json.loads(again.stdout)
     assert resumed["stages"]["infer"]["computed"] == 2  # another checkpoint: boundaries are computed again
     assert resumed["champion_version"] in {"1", resumed["registered_version"]}
-
-
-def test_ground_truth_by_epoch_leaves_out_rooms_without_scores(tmp_path):
-    from flows.adapt import ground_truth_by_epoch
-    from mlc.tables import scores_table, write_partition
-
-    def row(room: str, epoch: int, iou: float | None) -> dict:
-        metrics = {} if iou is None else {"iou_2d": iou, "iou_3d": iou, "rmse": 0.1, "delta_1": 0.9}
-        return {"run_id": "r", "checkpoint": f"epoch_{epoch}.pth", "epoch": epoch, "room": room, "h_mlc": 9.0, **metrics}
-
-    write_partition(tmp_path, "scores", "a", scores_table([row("a", 0, 0.5), row("a", 1, 0.7)]))
-    write_partition(tmp_path, "scores", "unlabelled", scores_table([row("unlabelled", 0, None), row("unlabelled", 1, None)]))
-    by_epoch = ground_truth_by_epoch(str(tmp_path), {"a": ("f",), "unlabelled": ("g",), "scoring-failed": ("h",)})
-    assert by_epoch["r"][0]["iou_2d"] == pytest.approx(0.5) and by_epoch["r"][1]["iou_2d"] == pytest.approx(0.7)
-    assert ground_truth_by_epoch(str(tmp_path), {"scoring-failed": ("h",)}) == {}
 
 
 def test_a_table_replaced_or_removed_behind_the_cache_is_written_again(harness, tmp_path):

@@ -12,7 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from mlc.scenes.images import InvalidImage, check_image_bytes, decode_rgb, encode_image
-from mlc.scenes.mvl import InvalidInput, read_geometry, read_label
+from mlc.scenes.files import InvalidInput, read_geometry, read_label
 
 FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 

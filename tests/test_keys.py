@@ -15,8 +15,9 @@ CASES = {
     "pseudo_labels_key": (("images", "poses", 1.0, "ckpt", "median"), "85720c77a89c7e19"),
     "data_key": (([("room0", "images", "poses", 1.0)], "ckpt", "median"), "e86bd4b88a126d9a"),
     "round_key": (("data", 2, "ckpt"), "94be4cecaa8d7b5b"),
-    "fine_tune_key": (("data", {"epochs": 1}, 5e-05), "35d304d087acf905"),
-    "run_folder": (("data", {"epochs": 1}, 5e-05), "87984d4e1b8fbf1a"),
+    # Since 2026-12-16 the whole SelfTrainingConfig (learning rate included), not a few settings and the rate.
+    "fine_tune_key": (("data", {"epochs": 1, "lr": 5e-05}), "038fe1a00d563531"),
+    "run_folder": (("data", {"epochs": 1, "lr": 5e-05}), "98bc40219ebfa5ac"),
     "checkpoints_key": ((["a", "b"],), "cccb00f1aa26751e"),
     "score_key": (("files", "checkpoints"), "a38074e9fe7d24f1"),
     "pictures_key": (("data", "checkpoints", "run"), "ad7dd51317e6f9f4"),
@@ -51,4 +52,4 @@ def test_a_key_is_stable_and_depends_on_each_of_its_inputs(name):
 def test_stage_keys_differ_for_the_same_inputs():
     """Two stages reading the same things still get different keys (their names are part of them)."""
     assert keys.infer_key("images", "ckpt") != keys.scale_key("infer", "images", "", "ckpt")
-    assert keys.fine_tune_key("data", {}, 1e-4) != keys.run_folder("data", {}, 1e-4)
+    assert keys.fine_tune_key("data", {"lr": 1e-4}) != keys.run_folder("data", {"lr": 1e-4})

@@ -44,3 +44,41 @@ def test_importing_every_library_module_loads_neither_prefect_nor_mlflow():
     run = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True, timeout=300, check=True)
     result = json.loads(run.stdout.strip().splitlines()[-1])
     assert result["modules"] >= 20 and result["loaded"] == []
+
+
+# House rules of the code base (issue "A house that reads like its design"): a module a reader can
+# hold, and functions whose code (the docstring not counted) fits on a screen unless their
+# docstring says why they are long.
+MAX_MODULE_LINES = 400
+MAX_FUNCTION_LINES = 60
+LONG_REASON = "Long because"
+
+
+def overlong(source: str) -> list[tuple[str, int]]:
+    """The functions of ``source`` with more than MAX_FUNCTION_LINES lines of code (signature and
+    body, the docstring left out) whose docstring gives no reason."""
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            docstring = ast.get_docstring(node)
+            length = node.end_lineno - node.lineno + 1
+            if docstring is not None and len(node.body) > 1:
+                length -= node.body[1].lineno - node.body[0].lineno
+            if length > MAX_FUNCTION_LINES and LONG_REASON not in (docstring or ""):
+                found.append((node.name, length))
+    return found
+
+
+def test_the_length_check_sees_a_long_function_and_accepts_a_reason():
+    def body(lines: int) -> str:
+        return "".join(f"    x{i} = {i}\n" for i in range(lines))
+
+    assert overlong(f"def f():\n{body(MAX_FUNCTION_LINES)}") == [("f", MAX_FUNCTION_LINES + 1)]
+    assert overlong(f'def f():\n    """{LONG_REASON} it is one kernel."""\n{body(MAX_FUNCTION_LINES)}') == []
+    assert overlong(f'def f():\n    """A docstring\n    of lines\n    that do not count."""\n{body(MAX_FUNCTION_LINES - 1)}') == []
+
+
+def test_modules_and_functions_stay_readable():
+    sources = {str(path.relative_to(MLC.parent)): path.read_text() for folder in (MLC, MLC.parent / "flows") for path in sorted(folder.rglob("*.py"))}
+    assert {path: source.count("\n") for path, source in sources.items() if source.count("\n") > MAX_MODULE_LINES} == {}
+    assert {path: found for path, source in sources.items() if (found := overlong(source))} == {}

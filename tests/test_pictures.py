@@ -12,7 +12,7 @@ from matplotlib.image import imread
 from typer.testing import CliRunner
 
 from mlc import pictures
-from mlc.entropy import DEFAULT_GRID_SIZE, floor_points_world, h_mlc, histogram_entropy, points_h_mlc
+from mlc.entropy import DEFAULT_GRID_SIZE, density_map, floor_points_world, h_mlc, histogram_entropy, points_h_mlc, top_view_extent
 from mlc.models.checkpoints import SHIPPED_CHECKPOINT
 from mlc.pseudo_labels import multiview_pseudo_labels
 from mlc.scenes import load_split, read_label
@@ -69,8 +69,8 @@ def assert_picture(path: Path, size: tuple[int, int]) -> np.ndarray:
 
 def test_density_map_is_normalised_on_the_h_mlc_grid(room, gt):
     points = floor_points_world(gt, room.poses, room.cam_h)
-    extent = pictures.top_view_extent(points)
-    histogram = pictures.density_map(points, DEFAULT_GRID_SIZE, extent)
+    extent = top_view_extent(points)
+    histogram = density_map(points, DEFAULT_GRID_SIZE, extent)
     n_x = round((extent[1] - extent[0]) / DEFAULT_GRID_SIZE)
     n_z = round((extent[3] - extent[2]) / DEFAULT_GRID_SIZE)
     assert histogram.shape == (n_z, n_x)
@@ -82,15 +82,15 @@ def test_density_map_is_normalised_on_the_h_mlc_grid(room, gt):
     assert points_h_mlc(points) == pytest.approx(h_mlc(gt, room.poses, room.cam_h), abs=1e-12)
     # Points outside an extent are left out; none inside gives zeros.
     far = (extent[1] + 10, extent[1] + 20, extent[3] + 10, extent[3] + 20)
-    assert not pictures.density_map(points, DEFAULT_GRID_SIZE, far).any()
+    assert not density_map(points, DEFAULT_GRID_SIZE, far).any()
 
 
 def test_perfect_boundaries_give_a_sharper_density_map_than_noisy_ones(room, gt, noisy):
     perfect = floor_points_world(gt, room.poses, room.cam_h)
     blurred = floor_points_world(noisy, room.poses, room.cam_h)
-    extent = pictures.top_view_extent(perfect, blurred)  # one extent for both, as in the picture
-    sharp = histogram_entropy(pictures.density_map(perfect, DEFAULT_GRID_SIZE, extent))
-    smeared = histogram_entropy(pictures.density_map(blurred, DEFAULT_GRID_SIZE, extent))
+    extent = top_view_extent(perfect, blurred)  # one extent for both, as in the picture
+    sharp = histogram_entropy(density_map(perfect, DEFAULT_GRID_SIZE, extent))
+    smeared = histogram_entropy(density_map(blurred, DEFAULT_GRID_SIZE, extent))
     assert sharp < smeared - 0.3, (sharp, smeared)
 
 

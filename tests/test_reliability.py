@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
+from conftest import free_port
 
 from mlc.models.checkpoints import read_checkpoint
 from mlc.synth.generate import SynthConfig, generate_dataset
@@ -21,6 +22,14 @@ from mlc.synth.generate import SynthConfig, generate_dataset
 pytestmark = pytest.mark.slow
 
 TINY = dict(domain="target", views=3, height=64, split="training")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def shared_prefect_server(prefect_api):
+    """Every `mlc adapt` of this module (a child process) uses the session's Prefect server."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("PREFECT_API_URL", prefect_api)
+        yield
 
 
 def adapt_command(data: Path, work: Path, epochs: int) -> list[str]:
@@ -52,7 +61,7 @@ def test_a_run_killed_during_fine_tuning_resumes_after_its_last_epoch(tmp_path):
     work = tmp_path / "work"
     process = subprocess.Popen(adapt_command(data, work, epochs), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     first_epoch = wait_for("runs/*/epoch_001.pth", work, process)
-    os.killpg(process.pid, signal.SIGKILL)  # the CLI, its Prefect server and everything else in its group
+    os.killpg(process.pid, signal.SIGKILL)  # the CLI and everything it started
     process.wait()
     run_dir = first_epoch.parent
     done_before = {p.name: p.stat().st_mtime_ns for p in run_dir.glob("epoch_*.pth")}
@@ -142,8 +151,6 @@ def start_mlflow_server(root: Path, port: int) -> subprocess.Popen:
 
 
 def test_the_tracking_server_going_away_before_registration_loses_no_training(tmp_path):
-    from test_stack import free_port
-
     data, work, store = tmp_path / "data", tmp_path / "work", tmp_path / "store"
     generate_dataset(data, SynthConfig(rooms=2, seed=22, **TINY))
     port = free_port()

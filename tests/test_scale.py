@@ -13,7 +13,8 @@ from typer.testing import CliRunner
 from flows.cli import app
 from mlc.scale import camera_spread, recover_scale, scaled_poses
 from mlc.scenes import load_split
-from mlc.scenes.mvl import InvalidInput, parse_geometry, read_room_labels, read_scene_metadata
+from mlc.scenes.files import InvalidInput, parse_geometry
+from mlc.scenes.mvl import read_room_labels, read_scene_metadata
 from mlc.synth.generate import SynthConfig, generate_dataset
 
 POSE_SCALE = 3.7

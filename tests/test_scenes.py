@@ -13,7 +13,7 @@ import pytest
 from mlc.geometry import pose_matrix, quaternion_to_rotation, rotation_to_quaternion, yaw_rotation
 from mlc.scenes import DataDirError, FrameGeometry, load_split, write_frame, write_scene_list
 from mlc.scenes.images import MAX_PIXELS, encode_image
-from mlc.scenes.mvl import parse_geometry
+from mlc.scenes.files import parse_geometry
 
 MLC = str(Path(sys.executable).with_name("mlc"))
 HEIGHT, WIDTH = 32, 64

@@ -72,10 +72,20 @@ def test_the_champion_is_compared_by_its_own_score_only_on_the_same_rooms_and_sc
         calls.append(1)
         return 0.25
 
-    tags = {"rooms_key": "rooms-a", "selection": "vote_spread", "selection_score": "0.5"}
+    tags = {"data_key": "rooms-a", "selection": "vote_spread", "selection_score": "0.5"}
     assert champion_score(tags, "rooms-a", "vote_spread", rescore) == 0.5 and calls == []  # comparable: its tag
+    older = {"rooms_key": "rooms-a", "selection": "vote_spread", "selection_score": "0.5"}
+    assert champion_score(older, "rooms-a", "vote_spread", rescore) == 0.5 and calls == []  # the tag's name before 2026-12
     assert champion_score(tags, "rooms-b", "vote_spread", rescore) == 0.25 and len(calls) == 1  # other rooms: re-scored
     assert champion_score(tags, "rooms-a", "official", rescore) == 0.25 and len(calls) == 2  # another score: re-scored
     assert champion_score({}, "rooms-a", "vote_spread", rescore) == 0.25 and len(calls) == 3  # an untagged (older) version
     assert champion_moves(0.4, None) and champion_moves(0.4, 0.5)
     assert not champion_moves(0.5, 0.5) and not champion_moves(0.6, 0.5)  # ties keep the first
+
+
+def test_the_selection_rule_takes_the_lowest_score_and_the_first_of_equals():
+    from mlc.selection import lowest_score
+
+    candidates = [("a", 0.3), ("b", 0.1), ("c", 0.1), ("d", 0.2)]
+    assert lowest_score(candidates, lambda c: c[1]) == ("b", 0.1)
+    assert lowest_score(iter(candidates[::-1]), lambda c: c[1]) == ("c", 0.1)

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from conftest import free_port
 
 from mlc.selection import DEFAULT_SELECTION
 from mlc.synth.generate import SynthConfig, generate_dataset
@@ -18,12 +18,6 @@ pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
 TINY = dict(domain="target", views=3, height=64, split="training")
-
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 def test_deployment_runs_on_the_local_stack(tmp_path):
@@ -77,7 +71,7 @@ def test_deployment_runs_on_the_local_stack(tmp_path):
     assert not list((tmp_path / "stack" / "pids").glob("*.pid"))
 
 
-def test_per_room_tasks_run_on_a_dask_cluster(tmp_path):
+def test_per_room_tasks_run_on_a_dask_cluster(harness, tmp_path):
     from distributed import Client, LocalCluster
 
     from flows.adapt import run_adapt
@@ -85,10 +79,7 @@ def test_per_room_tasks_run_on_a_dask_cluster(tmp_path):
     data, work = tmp_path / "data", tmp_path / "work"
     generate_dataset(data, SynthConfig(rooms=2, seed=12, **TINY))
     with LocalCluster(n_workers=2, threads_per_worker=1, host="127.0.0.1", dashboard_address=None, processes=True) as cluster, Client(cluster) as client:
-        from prefect.testing.utilities import prefect_test_harness
-
-        with prefect_test_harness(server_startup_timeout=120):
-            summary = run_adapt("dask", cluster.scheduler_address, data_dir=str(data), workdir=str(work), epochs=1)
+        summary = run_adapt("dask", cluster.scheduler_address, data_dir=str(data), workdir=str(work), epochs=1)
         assert summary["registered_version"] == "1"
         assert summary["stages"]["infer"] == {"computed": 2, "cached": 0, "failed": 0}
         tasks_seen = client.run_on_scheduler(lambda dask_scheduler: sorted({str(key) for key in dask_scheduler.task_prefixes}))

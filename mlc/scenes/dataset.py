@@ -23,7 +23,8 @@ from torch.utils.data import Dataset
 
 from mlc.geometry import resample_columns
 from mlc.scenes.images import read_rgb
-from mlc.scenes.mvl import Frame, read_label
+from mlc.scenes.files import read_label
+from mlc.scenes.mvl import Frame
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,8 @@ from typing import Callable
 import numpy as np
 
 from mlc.geometry import pose_matrix, rotation_to_quaternion, yaw_rotation
-from mlc.scenes.mvl import FrameGeometry, read_scene_list, read_scene_metadata, scene_list_path, write_frame, write_scene_list
+from mlc.scenes.files import FrameGeometry
+from mlc.scenes.mvl import read_scene_list, read_scene_metadata, scene_list_path, write_frame, write_scene_list
 from mlc.synth.layout import NoCameraPlace, footprint_boundaries, sample_camera_positions
 from mlc.synth.render import render_panorama
 from mlc.synth.rooms import Domain, RoomSpec, random_room

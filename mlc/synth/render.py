@@ -77,7 +77,6 @@ def render_panorama(
     distance = np.where(hits_wall, wall_distance[None], plane_distance)  # horizontal, (H, W)
     surface = np.where(hits_wall, SURFACE_WALL, np.where(tan_phi > 0, SURFACE_FLOOR, SURFACE_CEILING))
     element = np.where(hits_wall, wall_index[None], 0)  # wall, or box, index
-    box_edge = np.zeros_like(element)
 
     if flat:
         image = np.zeros((height, width, 3), dtype=np.uint8)
@@ -85,6 +84,25 @@ def render_panorama(
             image[surface == kind] = color
         return image
 
+    distance, surface, element, box_edge = _in_front_of_furniture(spec, origin, dir_xz, tan_phi, cam_h, distance, surface, element)
+
+    # World coordinates of every visible point (y down; floor at floor_y).
+    x = origin[0] + distance * dir_xz[None, :, 0]
+    z = origin[1] + distance * dir_xz[None, :, 1]
+    drop = distance * tan_phi  # below the camera
+    floor_y = pose[1, 3] + cam_h
+    above_floor = cam_h - drop
+    color, normal = _albedo_and_normals(spec, surface, element, box_edge, x, z, above_floor)
+    image = _lit(spec, color, normal, np.stack([x, floor_y - above_floor, z], axis=-1))
+    return _sensor(spec, image, noise_seed)
+
+
+def _in_front_of_furniture(
+    spec: RoomSpec, origin: np.ndarray, dir_xz: np.ndarray, tan_phi: np.ndarray, cam_h: float, distance: np.ndarray, surface: np.ndarray, element: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The pixels where a box's side or top is nearer than the room's surfaces: their distance,
+    surface class, box index and (sides) the box edge hit."""
+    box_edge = np.zeros_like(element)
     for b, box in enumerate(spec.furniture):
         t_in, t_out, entry = _ray_convex_span(origin, dir_xz, box.footprint_xz)
         drop_in = t_in[None] * tan_phi  # how far below the camera the ray is on entering
@@ -97,14 +115,14 @@ def render_panorama(
         surface = np.where(side, SURFACE_BOX_SIDE, np.where(top, SURFACE_BOX_TOP, surface))
         element = np.where(side | top, b, element)
         box_edge = np.where(side, entry[None], box_edge)
+    return distance, surface, element, box_edge
 
-    # World coordinates of every visible point (y down; floor at floor_y).
-    x = origin[0] + distance * dir_xz[None, :, 0]
-    z = origin[1] + distance * dir_xz[None, :, 1]
-    drop = distance * tan_phi  # below the camera
-    floor_y = pose[1, 3] + cam_h
-    above_floor = cam_h - drop
 
+def _albedo_and_normals(
+    spec: RoomSpec, surface: np.ndarray, element: np.ndarray, box_edge: np.ndarray, x: np.ndarray, z: np.ndarray, above_floor: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel, the material's colour at the visible point and the surface normal (towards the camera's side)."""
+    height, width = surface.shape
     color = np.zeros((height, width, 3))
     normal = np.zeros((height, width, 3))
     for kind, material, up in ((SURFACE_FLOOR, spec.floor, -1.0), (SURFACE_CEILING, spec.ceiling, 1.0)):
@@ -131,18 +149,27 @@ def render_panorama(
                 # Slightly darker than the top: furniture sides catch less light.
                 color[mask] = 0.85 * albedo(box.material, u, above_floor[mask])
                 normal[mask] = (-box_inward[k, 0], 0.0, -box_inward[k, 1])
+    return color, normal
 
+
+def _lit(spec: RoomSpec, color: np.ndarray, normal: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Ambient plus Lambertian lights with distance falloff, times the exposure."""
+    height, width = color.shape[:2]
     shading = np.full((height, width), spec.ambient)[..., None] * np.ones(3)
-    points = np.stack([x, floor_y - above_floor, z], axis=-1)
     for light in spec.lights:
         to_light = light.position - points
         dist = np.linalg.norm(to_light, axis=-1)
         lambert = np.clip((normal * to_light).sum(axis=-1) / np.maximum(dist, 1e-6), 0.0, None)
         shading += (light.intensity * lambert / (1.0 + (dist / LIGHT_FALLOFF_M) ** 2))[..., None] * np.asarray(light.color)
-    image = color * shading * spec.sensor.exposure
+    return color * shading * spec.sensor.exposure
 
+
+def _sensor(spec: RoomSpec, image: np.ndarray, noise_seed: int) -> np.ndarray:
+    """Blur (scaled with the image height) and noise of the sensor, as uint8."""
+    height = image.shape[0]
     rng = np.random.default_rng(noise_seed)
     if spec.sensor.blur_px > 0:
         image = cv2.GaussianBlur(image, (0, 0), spec.sensor.blur_px * height / 512)
     image = image + rng.normal(0.0, spec.sensor.noise_std, image.shape)
     return (np.clip(image, 0.0, 1.0) * 255 + 0.5).astype(np.uint8)
+

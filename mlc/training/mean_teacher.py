@@ -26,7 +26,8 @@ from mlc.scenes.dataset import Augmentation, LayoutDataset, LayoutSample
 from mlc.scenes.mvl import Room
 from mlc.training import plain_data
 from mlc.selection import DEFAULT_SELECTION
-from mlc.training.self_training import EpochScore, SelfTrainingRecord, checkpoint_epoch, cycled_source_batches, optimise, select_epoch, source_loss
+from mlc.training import Optimiser
+from mlc.training.self_training import EpochScore, SelfTrainingRecord, checkpoint_epoch, cycled_source_batches, select_epoch, source_loss
 
 
 @dataclass(frozen=True)
@@ -43,6 +44,10 @@ class MeanTeacherConfig:
     selection: str = DEFAULT_SELECTION  # the label-free score that selects the epoch (mlc.selection)
     seed: int = 0
     augmentation: Augmentation = field(default_factory=lambda: Augmentation(gamma_range=(1.0, 1.0), luminance_range=(1.0, 1.0)))
+
+    @property
+    def optimiser(self) -> Optimiser:
+        return Optimiser(self.lr, self.lr_decay, self.grad_clip_inf_norm)
 
 
 @torch.no_grad()
@@ -87,8 +92,7 @@ def mean_teacher_train(
     target = LayoutDataset([LayoutSample(f.image_path) for room in rooms.values() for f in room.frames], height, config.augmentation, seed=config.seed)
     target_loader = DataLoader(target, batch_size=config.batch_size, shuffle=True, generator=torch.Generator().manual_seed(config.seed))
     source_batches = cycled_source_batches(source_samples, height, config.batch_size, config.seed + 1) if source_samples else None
-    optimizer = torch.optim.Adam(student.parameters(), lr=config.lr)
-    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=config.lr_decay)
+    optimizer, scheduler = config.optimiser.build(student.parameters())
     plain_config = plain_data(asdict(config))
     metadata = {**(metadata or {}), "mean_teacher": plain_config}
 
@@ -107,7 +111,7 @@ def mean_teacher_train(
             loss = config.consistency_weight * (student_bon - teacher_bon).abs().mean()
             if source_batches is not None:
                 loss = loss + source_loss(student, source_batches, device)
-            losses.append(optimise(optimizer, loss, student.parameters(), config.grad_clip_inf_norm))
+            losses.append(config.optimiser.step(optimizer, loss, student.parameters()))
             ema_update(teacher, student, config.ema_decay)
         scheduler.step()
         teacher.eval()

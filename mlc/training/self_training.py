@@ -37,8 +37,8 @@ from mlc.models.horizonnet import HorizonNet
 from mlc.pseudo_labels import Aggregate, multiview_pseudo_labels
 from mlc.scenes.dataset import Augmentation, LayoutDataset, LayoutSample
 from mlc.scenes.mvl import Room
-from mlc.selection import DEFAULT_SELECTION, check_selection, room_scores
-from mlc.training import plain_data
+from mlc.selection import DEFAULT_SELECTION, check_selection, lowest_score, room_scores
+from mlc.training import Optimiser, plain_data
 
 Loss = Literal["wbc", "l1"]
 
@@ -62,6 +62,11 @@ class SelfTrainingConfig:
 
     def __post_init__(self) -> None:
         check_selection(self.selection)
+
+    @property
+    def optimiser(self) -> Optimiser:
+        # Clipped as the official code does: the WBC weights reach 1 / (std_floor + min_std)^2.
+        return Optimiser(self.lr, self.lr_decay, self.grad_clip_inf_norm)
 
 
 # The learning rates the flow fine-tunes when none are given. Measured (BENCHMARKS.md, "Adaptation
@@ -165,15 +170,6 @@ def source_loss(model: HorizonNet, source_batches: Iterator[dict], device: torch
     return l1_loss(bon, labelled["phi"].to(device))
 
 
-def optimise(optimizer: torch.optim.Optimizer, loss: torch.Tensor, parameters, clip_inf_norm: float) -> float:
-    """One step: backward, gradient clipping in inf-norm (as the official code), update; returns the loss."""
-    optimizer.zero_grad()
-    loss.backward()
-    torch.nn.utils.clip_grad_norm_(parameters, clip_inf_norm, norm_type=float("inf"))
-    optimizer.step()
-    return loss.item()
-
-
 def checkpoint_epoch(
     model: HorizonNet,
     rooms: dict[str, Room],
@@ -248,7 +244,7 @@ EPOCH_KEYS = ("epoch", "h_mlc", "loss", "room_h_mlc", "seconds", "selection_scor
 
 def select_epoch(epochs: list[EpochScore]) -> int:
     """The label-free selection rule: the epoch whose checkpoint has the lowest selection score."""
-    return min(epochs, key=lambda e: e.selection_score).epoch
+    return lowest_score(epochs, lambda e: e.selection_score).epoch
 
 
 def self_train(
@@ -282,8 +278,7 @@ def self_train(
     dataset = LayoutDataset(pseudo_label_samples(pseudo), model.config.input_height, config.augmentation, seed=config.seed)
     shuffle = torch.Generator().manual_seed(config.seed)
     loader = DataLoader(dataset, batch_size=config.batch_size, shuffle=True, generator=shuffle)
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
-    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=config.lr_decay)
+    optimizer, scheduler = config.optimiser.build(model.parameters())
     plain_config = plain_data(asdict(config))
     metadata = plain_data({**(metadata or {}), "self_training": plain_config})
 
@@ -313,7 +308,7 @@ def self_train(
                 loss = l1_loss(bon, target, std)
             if source_batches is not None:
                 loss = loss + source_loss(model, source_batches, device)
-            losses.append(optimise(optimizer, loss, model.parameters(), config.grad_clip_inf_norm))
+            losses.append(config.optimiser.step(optimizer, loss, model.parameters()))
         scheduler.step()
         save_training_state(state_path(out_dir, epoch), optimizer, scheduler, shuffle)
         epochs.append(checkpoint_epoch(model, rooms, out_dir, epoch, float(np.mean(losses)), start, metadata, on_epoch, config.selection))
@@ -363,4 +358,4 @@ def self_training_rounds(
 
 def best_round(records: list[SelfTrainingRecord]) -> int:
     """The index of the round whose selected checkpoint has the lowest selection score (the first on ties)."""
-    return min(range(len(records)), key=lambda i: records[i].selected.selection_score)
+    return lowest_score(range(len(records)), lambda i: records[i].selected.selection_score)

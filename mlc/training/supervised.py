@@ -24,7 +24,7 @@ from mlc.models.checkpoints import save_checkpoint
 from mlc.models.horizonnet import CPU_CONFIG, HorizonNet, HorizonNetConfig
 from mlc.scenes.dataset import Augmentation, LayoutDataset, LayoutSample
 from mlc.scenes.mvl import Room
-from mlc.training import plain_data
+from mlc.training import Optimiser, plain_data
 
 
 @dataclass(frozen=True)
@@ -38,6 +38,12 @@ class PretrainConfig:
     half: bool = False  # store the best checkpoint in float16 (the shipped one)
     model: HorizonNetConfig = CPU_CONFIG
     augmentation: Augmentation = field(default_factory=Augmentation)
+
+    @property
+    def optimiser(self) -> Optimiser:
+        # Not clipped: the L1 loss on labels has gradients of at most 1 per column (the shipped
+        # checkpoint was trained so); fine-tuning clips because its WBC weights reach ~1,000.
+        return Optimiser(self.lr, self.lr_decay)
 
 
 def split_rooms(rooms: dict[str, Room], val_fraction: float, seed: int) -> tuple[dict[str, Room], dict[str, Room]]:
@@ -80,8 +86,7 @@ def pretrain(
     model = HorizonNet(config.model).to(device)
     dataset = LayoutDataset(samples, config.model.input_height, config.augmentation, seed=config.seed)
     loader = DataLoader(dataset, batch_size=config.batch_size, shuffle=True, drop_last=len(dataset) > config.batch_size, generator=torch.Generator().manual_seed(config.seed))
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
-    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=config.lr_decay)
+    optimizer, scheduler = config.optimiser.build(model.parameters())
     record: dict = {"epochs": [], "best_epoch": None, "best": None, "train_frames": len(samples), "val_rooms": sorted(val_rooms)}
     best_score = -np.inf
     for epoch in range(1, config.epochs + 1):
@@ -91,11 +96,7 @@ def pretrain(
         losses = []
         for batch in loader:
             bon, _ = model(batch["image"].to(device))
-            loss = l1_loss(bon, batch["phi"].to(device))
-            optimizer.zero_grad()
-            loss.backward()
-            optimizer.step()
-            losses.append(loss.item())
+            losses.append(config.optimiser.step(optimizer, l1_loss(bon, batch["phi"].to(device)), model.parameters()))
         scheduler.step()
         seconds = time.perf_counter() - start
         entry = {"epoch": epoch, "loss": float(np.mean(losses)), "seconds": seconds, "images_per_second": len(losses) * config.batch_size / seconds}
