@@ -70,14 +70,9 @@ def speed(repeats: int) -> str:
             f"| {exact['median']:.1%} / {exact['ray_casting']:.1%} | {error['median']:.4f} / {error['ray_casting']:.4f} |"
         )
         print(lines[-1], file=sys.stderr, flush=True)
-    return "\n".join([
-        "## Ray-cast pseudo-labels: speed",
-        "",
-        f"Median of {repeats} runs after a warm-up (numba compiled and cached), L-shaped room (6 x 6 m), noise {NOISE_RAD} rad on the exact boundaries. "
-        "Command: `.venv/bin/python benchmarks/ray_casting.py --part speed --write`.",
-        "",
-        *lines,
-    ])
+    return section(
+        "speed", f"Median of {repeats} runs after a warm-up (numba compiled and cached), L-shaped room (6 x 6 m), noise {NOISE_RAD} rad on the exact boundaries.", lines
+    )
 
 
 def occluded_columns(truth: np.ndarray, poses: np.ndarray, cam_h: np.ndarray, margin: float = 0.05) -> np.ndarray:
@@ -129,15 +124,10 @@ def quality(work: Path, rooms: int, views: int) -> str:
             f"| {domain} | {seed} | {occluded.mean():.1%} | {iou['predictions']:.1f} | {iou['median']:.1f} | {iou['cast']:.1f} | {iou['cast_median']:.1f} | {iou['cast_median'] - iou['median']:+.1f} |"
         )
         print(lines[-1], file=sys.stderr, flush=True)
-    return "\n".join([
-        "## Ray-cast pseudo-labels: quality on the model's predictions",
-        "",
+    return section("quality", (
         f"The shipped model's predictions on {rooms} rooms x {views} views (256 x 512) per set and seed (rooms of seeds {', '.join(map(str, SEEDS))}); "
-        "GT 2D IoU over the frames. Ray casting with the defaults of `mlc.ray_casting` (15 cycles, the published thresholds in camera heights, the closest surface of at least 3 points). "
-        "Command: `.venv/bin/python benchmarks/ray_casting.py --part quality --write`.",
-        "",
-        *lines,
-    ])
+        "GT 2D IoU over the frames. Ray casting with the defaults of `mlc.ray_casting` (15 cycles, the published thresholds in camera heights, the closest surface of at least 3 points)."
+    ), lines)
 
 
 CYCLES = (0, 1, 3, 15)
@@ -163,15 +153,19 @@ def cycles(work: Path, rooms: int, views: int) -> str:
         "|---:|---:|---:|---|---:|",
         *(f"| {count} | {exact[count][0]:.1%} | {exact[count][1]:.1%} | {', '.join(f'{g:+.1f}' for g in gains[count])} | {np.mean(gains[count]):+.2f} |" for count in CYCLES),
     ]
-    return "\n".join([
-        "## Ray-cast pseudo-labels: consensus cycles",
-        "",
+    return section("cycles", (
         f"Ray casting from the median labels (the default start) with 0-15 cycles. Left: the analytic L-shaped room of the tests (16 views at W = 1024, exact boundaries; {dragged.mean():.1%} of its floor columns have the median dragged by more than 0.01 rad). "
-        f"Right: the shipped model's predictions on the {rooms} x {views} rooms of part `quality`, 2D IoU of the ray-cast labels minus the median's. "
-        "Command: `.venv/bin/python benchmarks/ray_casting.py --part cycles --write`.",
-        "",
-        *lines,
-    ])
+        f"Right: the shipped model's predictions on the {rooms} x {views} rooms of part `quality`, 2D IoU of the ray-cast labels minus the median's."
+    ), lines)
+
+
+TITLES = {"speed": "speed", "quality": "quality on the model's predictions", "cycles": "consensus cycles"}
+
+
+def section(part: str, description: str, lines: list[str]) -> str:
+    """A BENCHMARKS.md section of one part: title, what was measured and the command, the table."""
+    command = f"Command: `.venv/bin/python benchmarks/ray_casting.py --part {part} --write`."
+    return "\n".join([f"## Ray-cast pseudo-labels: {TITLES[part]}", "", f"{description} {command}", "", *lines])
 
 
 def main() -> None:

@@ -17,6 +17,7 @@ Named parts, each within an hour on 2 cores:
     .venv/bin/python benchmarks/selection.py --part rooms --write      # 10, 20, 40 rooms of 6 views
     .venv/bin/python benchmarks/selection.py --part ablations --write  # median / mode / mean / L1 on the sparse capture
     .venv/bin/python benchmarks/selection.py --part methods --write    # 360-MLC against SSLayout360-ST and the supervised bound, same budget
+    .venv/bin/python benchmarks/selection.py --part recipes --write    # at the default rate: median+WBC, mode+L1, ray casting in both regimes
     .venv/bin/python benchmarks/selection.py --part quick              # a minute, nothing written
 
 Every run's rows are kept in ``<work>/runs/*.json`` as it finishes, named by what it computes, so
@@ -84,6 +85,12 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
     "ablations": (tuple(Capture(f"sparse, {name}", rooms=40, views=6, epochs=6, learning_rates=(1e-4,), **change) for name, change in (
         ("median", {}), ("mode", {"aggregate": "mode"}), ("mean", {"aggregate": "mean"}), ("L1", {"loss": "l1"}),
     )), (0, 1, 2)),
+    # The default rate (3e-4) with the ablations' winners (mode labels, L1 loss) and the ray-cast labels, in both regimes.
+    "recipes": (tuple(
+        Capture(f"{regime}, {name}", rooms=rooms, views=views, epochs=6, learning_rates=(3e-4,), **change)
+        for regime, rooms, views in (("sparse", 40, 6), ("dense", 16, 24))
+        for name, change in (("median+WBC", {}), ("mode+L1", {"aggregate": "mode", "loss": "l1"}), ("ray casting+WBC", {"aggregate": "ray_casting"}))
+    ), (0, 1, 2)),
     "methods": (tuple(Capture(f"sparse, {method}", rooms=40, views=6, epochs=6, learning_rates=(1e-4,), method=method) for method in METHODS), (0, 1, 2)),
     "quick": ((Capture("quick", rooms=2, views=3, epochs=1),), (0,)),
 }

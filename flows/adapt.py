@@ -41,7 +41,7 @@ from mlc.models.checkpoints import file_sha256, resolve_checkpoint
 from mlc.scenes.mvl import first_listing, listed_elsewhere, read_scene_metadata, room_fingerprint
 from mlc.selection import DEFAULT_SELECTION, lowest_score
 from mlc.tables import partition_provenance, read_partition
-from mlc.training.self_training import ADAPT_LEARNING_RATES, SelfTrainingConfig, another_round
+from mlc.training.self_training import ADAPT_LEARNING_RATES, ADAPT_RECIPE, SelfTrainingConfig, another_round
 
 @dataclass
 class StageCounts:
@@ -194,31 +194,34 @@ def adapt(
     data_dir: str,
     checkpoint: str | None = None,
     split: str = "training",
-    epochs: int = SelfTrainingConfig.epochs,
+    epochs: int = ADAPT_RECIPE.epochs,
     learning_rates: list[float] | None = None,
-    batch_size: int = SelfTrainingConfig.batch_size,
-    aggregate: str = SelfTrainingConfig.aggregate,
-    std_floor: float = SelfTrainingConfig.std_floor,
+    batch_size: int = ADAPT_RECIPE.batch_size,
+    aggregate: str = ADAPT_RECIPE.aggregate,
+    std_floor: float = ADAPT_RECIPE.std_floor,
     workdir: str = ".mlc",
     model_name: str = tracking.MODEL_NAME,
     poses: str | None = None,
     selection: str = DEFAULT_SELECTION,
     rounds: int = 1,
+    loss: str = ADAPT_RECIPE.loss,
 ) -> dict:
     """Adapt a layout model to the rooms of ``data_dir`` without labels; register the checkpoint of lowest selection score.
 
     ``checkpoint``: a ``.pth`` path or ``models:/name@alias`` (default: the shipped checkpoint).
-    ``learning_rates``: one fine-tune per rate, taking turns (default ``ADAPT_LEARNING_RATES``: 3e-4, measured);
+    Defaults: ``mlc.training.self_training.ADAPT_RECIPE``, the measured recipe.
+    ``learning_rates``: one fine-tune per rate, taking turns (default ``ADAPT_LEARNING_RATES``: 3e-4);
     the winner is the lowest ``selection`` score (:mod:`mlc.selection`) over all of their
     epochs; the official H_MLC is computed and reported beside it. ``rounds``: self-training
     rounds; each after the first re-labels the rooms with the last round's selected checkpoint
     and fine-tunes it again, and the rounds stop when the selection score stops improving.
     ``poses``: ``metric`` or ``up-to-scale`` (default: what the scene list's metadata declares);
     the scale of an up-to-scale room (and of one whose frames give no ``cam_h``) is recovered
-    from the boundaries before its pseudo-labels. Returns the JSON summary of ``mlc adapt``.
+    from the boundaries before its pseudo-labels. ``loss``: ``wbc`` (weighted by the pseudo-labels'
+    std, the paper's) or ``l1``. Returns the JSON summary of ``mlc adapt``.
     """
-    scenes = check_arguments(data_dir, split, poses=poses, aggregate=aggregate, selection=selection, rounds=rounds)
-    config = SelfTrainingConfig(epochs=epochs, batch_size=batch_size, aggregate=aggregate, std_floor=std_floor, selection=selection)
+    scenes = check_arguments(data_dir, split, poses=poses, aggregate=aggregate, selection=selection, rounds=rounds, loss=loss)
+    config = replace(ADAPT_RECIPE, epochs=epochs, batch_size=batch_size, aggregate=aggregate, std_floor=std_floor, selection=selection, loss=loss)
     configs = [replace(config, lr=lr) for lr in learning_rates or ADAPT_LEARNING_RATES]
     work = writable_workdir(workdir)
     uri = tracking.tracking_uri(work)

@@ -12,7 +12,7 @@ from mlc.atomic import write_bytes_atomic
 from mlc.pseudo_labels import AGGREGATES
 from mlc.scenes.mvl import POSE_KINDS, read_scene_list
 from mlc.selection import DEFAULT_SELECTION, check_selection
-from mlc.training.self_training import SelfTrainingConfig
+from mlc.training.self_training import ADAPT_RECIPE, LOSSES
 
 TASK_RUNNERS = ("thread", "dask")
 
@@ -22,7 +22,10 @@ def check_choice(name: str, value: str | None, allowed: tuple[str | None, ...]) 
         raise ValueError(f"{name} must be one of {', '.join(a for a in allowed if a is not None)}, got {value!r}")
 
 
-def check_arguments(data_dir: str, split: str, *, task_runner: str = "thread", poses: str | None = None, aggregate: str = SelfTrainingConfig.aggregate, selection: str = DEFAULT_SELECTION, rounds: int = 1) -> dict:
+def check_arguments(
+    data_dir: str, split: str, *, task_runner: str = "thread", poses: str | None = None, aggregate: str = ADAPT_RECIPE.aggregate, selection: str = DEFAULT_SELECTION, rounds: int = 1,
+    loss: str = ADAPT_RECIPE.loss,
+) -> dict:
     """Every check on the flow's arguments, cheap enough to run before a server starts (the CLI does).
 
     Returns the split's scene list; raises ValueError, or DataDirError when ``data_dir`` has no
@@ -30,6 +33,7 @@ def check_arguments(data_dir: str, split: str, *, task_runner: str = "thread", p
     check_choice("task runner", task_runner, TASK_RUNNERS)
     check_choice("poses", poses, (None, *POSE_KINDS))
     check_choice("aggregate", aggregate, AGGREGATES)
+    check_choice("loss", loss, LOSSES)
     check_selection(selection)
     if rounds < 1:
         raise ValueError(f"rounds must be at least 1, got {rounds}")

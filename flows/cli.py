@@ -307,9 +307,10 @@ def adapt(
     task_runner: Annotated[str, typer.Option(help="thread (this machine) or dask.")] = "thread",
     dask_address: Annotated[str | None, typer.Option(help="Scheduler of an existing Dask cluster, e.g. tcp://HOST:8786 (with --task-runner dask).")] = None,
     poses: Annotated[str | None, typer.Option(help="metric or up-to-scale (default: what the scene list declares); up-to-scale rooms get their scale recovered.")] = None,
-    aggregate: Annotated[str, typer.Option(help="How the multi-view votes make a pseudo-label: median, mean, mode, or ray_casting (the closest surface per ray: for occluded walls).")] = "median",
+    aggregate: Annotated[str, typer.Option(help="How the multi-view votes make a pseudo-label: mode (the default, measured: BENCHMARKS.md), median (the paper's), mean, or ray_casting (the closest surface per ray: for occluded walls).")] = "mode",
     selection: Annotated[str | None, typer.Option(help="Label-free score that selects the epoch and learning rate: official, scale_free, density or vote_spread (default: the benchmark's winner, see BENCHMARKS.md).")] = None,
     rounds: Annotated[int, typer.Option(min=1, help="Self-training rounds: re-label with the selected model and fine-tune again, while the selection score improves.")] = 1,
+    loss: Annotated[str, typer.Option(help="Fine-tuning loss: l1 (the default, measured: BENCHMARKS.md) or wbc (weighted by the pseudo-labels' uncertainty, the paper's).")] = "l1",
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Run the Prefect flow `adapt`: pseudo-label, fine-tune, select without labels and register the winner in MLflow."""
@@ -322,7 +323,7 @@ def adapt(
     selection = selection or DEFAULT_SELECTION
     try:
         # Before a Prefect server or a Dask cluster starts, so that a mistake is one line and costs nothing.
-        check_arguments(str(data_dir), split, task_runner=task_runner, poses=poses, aggregate=aggregate, selection=selection, rounds=rounds)
+        check_arguments(str(data_dir), split, task_runner=task_runner, poses=poses, aggregate=aggregate, selection=selection, rounds=rounds, loss=loss)
         writable_workdir(str(workdir))
     except (ValueError, DataDirError, UnusableWorkdir) as error:
         typer.echo(f"error: {error}", err=True)
@@ -334,7 +335,7 @@ def adapt(
             summary = run_adapt(
                 task_runner, dask_address, data_dir=str(data_dir), checkpoint=checkpoint, split=split, epochs=epochs,
                 learning_rates=lr or None, batch_size=batch_size, workdir=str(workdir), poses=poses,
-                aggregate=aggregate, selection=selection, rounds=rounds,
+                aggregate=aggregate, selection=selection, rounds=rounds, loss=loss,
             )
     except (DataDirError, CheckpointError, FileNotFoundError, UnusableWorkdir) as error:
         typer.echo(f"error: {error}", err=True)

@@ -82,6 +82,7 @@ def test_adapt_checks_its_arguments_before_anything_starts(tmp_path, monkeypatch
         (data, "--split", "nosuchsplit"): "scene_list__nosuchsplit.json",
         (data, "--poses", "exact"): "poses must be one of metric, up-to-scale, got 'exact'",
         (data, "--aggregate", "max"): "aggregate must be one of median, mean, mode, ray_casting, got 'max'",
+        (data, "--loss", "l2"): "loss must be one of wbc, l1, got 'l2'",
         (data, "--selection", "best"): "selection score must be one of",
         (data, "--task-runner", "ray"): "task runner must be one of thread, dask, got 'ray'",
         (data, "--workdir", str(tmp_path / "a-file")): "is not usable",
@@ -95,7 +96,7 @@ def test_adapt_checks_its_arguments_before_anything_starts(tmp_path, monkeypatch
 
 def test_adapt_defaults_are_the_library_defaults():
     """The command line writes its defaults out (importing the training code would cost every ``mlc`` call
-    seconds of start-up), so this test holds them to the flow's, which read SelfTrainingConfig's."""
+    seconds of start-up), so this test holds them to the flow's, which read ADAPT_RECIPE (a SelfTrainingConfig)."""
     import inspect
 
     import typer
@@ -103,13 +104,14 @@ def test_adapt_defaults_are_the_library_defaults():
     from flows.adapt import adapt
     from flows.cli import app
     from mlc.selection import DEFAULT_SELECTION
-    from mlc.training.self_training import ADAPT_LEARNING_RATES, SelfTrainingConfig
+    from mlc.training.self_training import ADAPT_LEARNING_RATES, ADAPT_RECIPE
 
     options = {p.name: p.default for p in typer.main.get_command(app).commands["adapt"].params}
     flow = inspect.signature(adapt.fn).parameters
-    for name in ("epochs", "batch_size", "aggregate", "split", "rounds"):
+    for name in ("epochs", "batch_size", "aggregate", "split", "rounds", "loss"):
         assert options[name] == flow[name].default, name
-    assert (flow["epochs"].default, flow["batch_size"].default, flow["aggregate"].default) == (SelfTrainingConfig.epochs, SelfTrainingConfig.batch_size, SelfTrainingConfig.aggregate)
+    for name in ("epochs", "batch_size", "aggregate", "std_floor", "loss"):
+        assert flow[name].default == getattr(ADAPT_RECIPE, name), name
     assert options["selection"] is None and flow["selection"].default == DEFAULT_SELECTION  # None: the flow's default
     lr = next(p for p in typer.main.get_command(app).commands["adapt"].params if p.name == "lr")
     assert options["lr"] is None and ADAPT_LEARNING_RATES == (3e-4,) and "default 3e-4" in lr.help

@@ -23,9 +23,9 @@ TINY = dict(domain="target", views=3, height=64, split="training")
 def run(data: Path, work: Path, **parameters) -> dict:
     from flows.adapt import run_adapt
 
-    # The rate these tests' rooms were chosen at (some need two scores to disagree on them); the
-    # default rate runs in test_mlc_adapt_prints_the_summary_and_loads_the_champion_back.
-    return run_adapt(data_dir=str(data), workdir=str(work), **{"epochs": 1, "learning_rates": [5e-5], **parameters})
+    # The recipe these tests' rooms were chosen at, the official one (some need two scores to
+    # disagree on them); the default recipe runs in test_mlc_adapt_prints_the_summary_and_loads_the_champion_back.
+    return run_adapt(data_dir=str(data), workdir=str(work), **{"epochs": 1, "learning_rates": [5e-5], "aggregate": "median", "loss": "wbc", **parameters})
 
 
 def computed(summary: dict) -> dict[str, int]:
@@ -178,6 +178,10 @@ def test_mlc_adapt_prints_the_summary_and_loads_the_champion_back(prefect_api, t
     assert set(summary) >= {"run_id", "selected_epoch", "h_mlc", "registered_version", "champion_version", "stages"}
     assert set(summary["stages"]) == {"ingest", "infer", "pseudo_labels", "fine_tune", "score", "register"}
     assert summary["lr"] == 3e-4 and summary["stages"]["fine_tune"]["computed"] == 1  # the measured default rate
+    from mlflow import MlflowClient
+
+    params = MlflowClient(tracking_uri=summary["tracking_uri"]).get_run(summary["run_id"]).data.params
+    assert (params["aggregate"], params["loss"], float(params["lr"])) == ("mode", "l1", 3e-4)  # ... and recipe
 
     again = subprocess.run(command + ["--checkpoint", "models:/room-layout@champion"], capture_output=True, text=True, timeout=600, env=env)
     assert again.returncode == 0, again.stderr[-3000:]
