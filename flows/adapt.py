@@ -177,9 +177,9 @@ class FlowRun:
             for room, frames in rooms.items()
         })
 
-    def register(self, rooms: dict[str, tuple[str, ...]], scales: dict[str, float], winner: FineTune, parent: Path, data_key: str, model_name: str) -> dict | None:
+    def register(self, rooms: dict[str, tuple[str, ...]], scales: dict[str, float], winner: FineTune, parent: Path, parent_sha: str, data_key: str, model_name: str) -> dict | None:
         """The registration's outcome; None when it failed (most likely the tracking server)."""
-        arguments = (self.data, self.split, rooms, scales, winner, str(parent), file_sha256(parent), data_key, self.tables, self.uri, str(self.work), model_name)
+        arguments = (self.data, self.split, rooms, scales, winner, str(parent), parent_sha, data_key, self.tables, self.uri, str(self.work), model_name)
         return self.progress.settle("register", {"register": self.tasks["register"].submit(*arguments)}).get("register")
 
     def pictures(self, rooms: dict[str, tuple[str, ...]], scales: dict[str, float], winner: FineTune, fine_tunes: list[FineTune], data_key: str) -> list[str]:
@@ -258,7 +258,7 @@ def adapt(
         for number, best in best_of_each_round(fine_tunes).items()
     ]
     summary.update(run_id=winner.run_id, selected_epoch=winner.selected_epoch, h_mlc=winner.selected["h_mlc"], selection_score=winner.selected["selection_score"], lr=winner.lr, round=winner.round_number)
-    registered = run.register(rooms, scales, winner, parent, data_key, model_name)
+    registered = run.register(rooms, scales, winner, parent, parent_sha, data_key, model_name)
     if registered is None:  # the tracking server is what failed, most likely: the next run draws the pictures
         return finish(summary, run)
     summary.update({key: registered[key] for key in ("registered_version", "champion_version", "champion_moved")})
