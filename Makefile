@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup lock demo test test-fast bench clean
+.PHONY: setup lock demo test test-fast bench clean postgres
 
 # Re-installs only when pyproject.toml or the lock changes. constraints.txt pins every package to
 # the version CI tested, so a fresh machine gets the same environment.
@@ -31,9 +31,17 @@ demo: setup
 	$(BIN)/mlc adapt $(DEMO)/data --epochs 4 --lr 5e-5 --lr 1e-4 --lr 3e-4 --workdir $(DEMO)/work
 	$(BIN)/mlc evaluate $(DEMO)/data --split testing --checkpoint models:/room-layout@champion --workdir $(DEMO)/work
 
-## The test suite (the ten slowest tests are listed at the end).
-test: setup
-	$(BIN)/python -m pytest --durations=10
+## The test suite (the ten slowest tests are listed at the end), then, as its own step, the stack
+## on PostgreSQL (tests marked postgres; the server from Debian's packages, installed if missing).
+test: setup postgres
+	$(BIN)/python -m pytest -m "not postgres" --durations=10
+	$(BIN)/python -m pytest -m postgres --durations=5
+
+## PostgreSQL from the Debian packages, for the stack on Postgres (infra/stack.sh, MLC_STACK_DB=postgres).
+postgres:
+	@ls /usr/lib/postgresql/*/bin/postgres >/dev/null 2>&1 || { \
+	  [ "$$(id -u)" = 0 ] || { echo "PostgreSQL is not installed: run sudo apt-get install postgresql" >&2; exit 1; }; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql >/dev/null; }
 
 ## The fast lane for iteration: every test not marked slow (flows, servers, training runs, benchmarks).
 ## CI runs everything (make test).

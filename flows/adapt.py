@@ -261,7 +261,7 @@ def adapt(
     registered = run.register(rooms, scales, winner, parent, parent_sha, data_key, model_name)
     if registered is None:  # the tracking server is what failed, most likely: the next run draws the pictures
         return finish(summary, run)
-    summary.update({key: registered[key] for key in ("registered_version", "champion_version", "champion_moved")})
+    summary.update({key: registered[key] for key in ("registered_version", "champion_version", "champion_moved", "previous_champion_score")})
     summary["pictures"] = run.pictures(rooms, scales, winner, fine_tunes, data_key)
     return finish(summary, run)
 
@@ -347,6 +347,13 @@ def picture_lines(summary: dict, work: Path) -> str:
     return f"\n## Pictures\n\nIn the artifacts of MLflow run {tracking.run_link(summary['tracking_uri'], summary['experiment_id'], summary['run_id'])} (and under `{folder}`):\n\n{lines}\n"
 
 
+def champion_note(summary: dict) -> str:
+    """Why the champion moved or stayed: the previous champion's score on these rooms."""
+    if summary.get("previous_champion_score") is None:
+        return ""
+    return f" ({'moved' if summary['champion_moved'] else 'stayed'}: the previous champion scores {summary['previous_champion_score']} on these rooms)"
+
+
 def finish(summary: dict, run: FlowRun) -> dict:
     """Complete the summary and publish the Prefect artifacts (a per-room table and a markdown summary)."""
     progress, ingested, uri, work = run.progress, run.ingested, run.uri, run.work
@@ -371,7 +378,8 @@ def finish(summary: dict, run: FlowRun) -> dict:
         key="adapt-summary",
         markdown=(
             f"# Adaptation\n\nMLflow run {tracking.run_link(uri, summary['experiment_id'], summary['run_id'])}, selected epoch {summary['selected_epoch']}, "
-            f"selection score ({summary['selection']}) {summary['selection_score']}, H_MLC {summary['h_mlc']}, registered version {summary['registered_version']}, champion {summary['champion_version']}.\n\n"
+            f"selection score ({summary['selection']}) {summary['selection_score']}, H_MLC {summary['h_mlc']}, registered version {summary['registered_version']}, champion {summary['champion_version']}"
+            f"{champion_note(summary)}.\n\n"
             f"| stage | computed | cached | failed |\n|---|---:|---:|---:|\n{stage_lines}\n"
             + picture_lines(summary, work)
         ),

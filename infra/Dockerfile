@@ -5,10 +5,10 @@ ENV PIP_NO_CACHE_DIR=1 PYTHONUNBUFFERED=1 PREFECT_SERVER_ANALYTICS_ENABLED=false
 WORKDIR /opt/mlc
 # CPU build of torch; a GPU host swaps the index for its CUDA one.
 RUN pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md constraints.txt ./
 COPY mlc ./mlc
 COPY flows ./flows
 COPY infra ./infra
-RUN pip install . boto3 psycopg2-binary
+RUN pip install -c constraints.txt ".[postgres]" boto3
 ENV MLC_REPO=/opt/mlc
 CMD ["prefect", "worker", "start", "--pool", "mlc-process", "--type", "process"]

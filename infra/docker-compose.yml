@@ -15,7 +15,7 @@ x-secrets: &secrets
 
 services:
   postgres:
-    image: postgres:16
+    image: postgres:15  # the major version of Debian 12's postgresql package, which tests/test_stack.py runs
     environment:
       <<: *secrets
       POSTGRES_DB: prefect
@@ -53,7 +53,7 @@ services:
       MINIO_ROOT_PASSWORD: ${MINIO_ROOT_PASSWORD:-change-me-too}
 
   prefect-server:
-    image: prefecthq/prefect:3.9.4-python3.11
+    image: prefecthq/prefect:3.9.8-python3.11  # the version of constraints.txt
     command: prefect server start --host 0.0.0.0 --port 4200
     environment:
       PREFECT_API_DATABASE_CONNECTION_URL: postgresql+asyncpg://${POSTGRES_USER:-mlc}:${POSTGRES_PASSWORD:-change-me}@postgres:5432/prefect
@@ -64,11 +64,11 @@ services:
       postgres: {condition: service_healthy}
 
   mlflow:
-    image: ghcr.io/mlflow/mlflow:v3.18.0
+    image: ghcr.io/mlflow/mlflow:v3.18.0  # the version of constraints.txt
     command: >-
-      sh -c "pip install --quiet psycopg2-binary boto3 &&
+      sh -c "pip install --quiet "psycopg[binary]==3.3.10" boto3 &&
       mlflow server --host 0.0.0.0 --port 5000
-      --backend-store-uri postgresql://$${POSTGRES_USER}:$${POSTGRES_PASSWORD}@postgres:5432/mlflow
+      --backend-store-uri postgresql+psycopg://$${POSTGRES_USER}:$${POSTGRES_PASSWORD}@postgres:5432/mlflow
       --artifacts-destination s3://mlflow/"
     environment:
       <<: *secrets

@@ -2,7 +2,7 @@
 #   infra/stack.sh deploy          (or: prefect --no-prompt deploy --all --prefect-file infra/prefect.yaml)
 # {{ $VAR }} values are read from the environment at deploy time; infra/stack.sh sets them.
 name: mlc360
-prefect-version: 3.9.4
+prefect-version: 3.9.8
 
 build: null
 push: null

@@ -11,6 +11,12 @@
 # MLC_WORK_POOL (mlc-process), MLC_WORKDIR (work directory of deployed runs, $MLC_STACK_DIR/work),
 # MLC_NIGHTLY_DATA_DIR (what the nightly deployment adapts on, .mlc/demo/data), MLC_FINE_TUNE_LIMIT
 # (fine-tunes at once, 1).
+#
+# MLC_STACK_DB=postgres (default sqlite) puts both servers' stores on PostgreSQL, as in
+# docker-compose.yml: a server from the Debian packages (apt-get install postgresql) started by this
+# script on 127.0.0.1:$POSTGRES_PORT (5432) with its data in $MLC_STACK_DIR/postgres, owned by the
+# postgres user when the script runs as root; databases prefect and mlflow, role $POSTGRES_USER (mlc)
+# with $POSTGRES_PASSWORD (change-me); PG_BIN names the server's binaries (the newest installed).
 set -euo pipefail
 
 MLC_REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -26,6 +32,10 @@ export PREFECT_HOME="$STACK/prefect-home"
 export PREFECT_API_URL="http://127.0.0.1:$PREFECT_PORT/api"
 export PREFECT_SERVER_ANALYTICS_ENABLED=false
 export MLFLOW_TRACKING_URI="http://127.0.0.1:$MLFLOW_PORT"
+MLC_STACK_DB="${MLC_STACK_DB:-sqlite}"
+POSTGRES_PORT="${POSTGRES_PORT:-5432}"
+POSTGRES_USER="${POSTGRES_USER:-mlc}"
+POSTGRES_PASSWORD="${POSTGRES_PASSWORD:-change-me}"
 mkdir -p "$STACK/pids" "$STACK/logs"
 
 running() { [[ -f "$STACK/pids/$1.pid" ]] && kill -0 "$(cat "$STACK/pids/$1.pid")" 2>/dev/null; }
@@ -49,9 +59,47 @@ wait_for() {
   echo "$name did not answer at $url within 120 s" >&2; exit 1
 }
 
+# PostgreSQL refuses to run as root: as root, the server and its data belong to the postgres user.
+AS_POSTGRES=()
+[[ $(id -u) == 0 ]] && AS_POSTGRES=(runuser -u postgres --)
+
+start_postgres() {
+  local bin="${PG_BIN:-$(ls -d /usr/lib/postgresql/*/bin 2>/dev/null | sort -V | tail -1)}" data="$STACK/postgres"
+  [[ -x "$bin/postgres" ]] || { echo "no PostgreSQL server found (PG_BIN=$bin); install it: apt-get install postgresql" >&2; exit 1; }
+  if [[ ! -f "$data/PG_VERSION" ]]; then
+    mkdir -p "$data"
+    [[ $(id -u) == 0 ]] && chown postgres: "$data"
+    "${AS_POSTGRES[@]}" test -w "$data" || { echo "the postgres user cannot write $data: every folder above MLC_STACK_DIR must be readable by it" >&2; exit 1; }
+    (umask 077 && printf '%s\n' "$POSTGRES_PASSWORD" > "$STACK/pgpass.tmp")
+    [[ $(id -u) == 0 ]] && chown postgres: "$STACK/pgpass.tmp"
+    "${AS_POSTGRES[@]}" "$bin/initdb" -D "$data" -U "$POSTGRES_USER" --pwfile="$STACK/pgpass.tmp" --auth=scram-sha-256 >"$STACK/logs/initdb.log" 2>&1 \
+      || { rm -f "$STACK/pgpass.tmp"; tail -20 "$STACK/logs/initdb.log" >&2; exit 1; }
+    rm -f "$STACK/pgpass.tmp"
+  fi
+  # TCP on loopback only, no Unix socket (its default folder belongs to the system's own cluster).
+  launch postgres "${AS_POSTGRES[@]}" "$bin/postgres" -D "$data" -p "$POSTGRES_PORT" -c listen_addresses=127.0.0.1 -c unix_socket_directories=
+  for _ in $(seq 1 120); do "$bin/pg_isready" -q -h 127.0.0.1 -p "$POSTGRES_PORT" && break; running postgres || { tail -20 "$STACK/logs/postgres.log" >&2; exit 1; }; sleep 0.5; done
+  "$bin/pg_isready" -q -h 127.0.0.1 -p "$POSTGRES_PORT" || { echo "postgres did not accept connections within 60 s; see $STACK/logs/postgres.log" >&2; exit 1; }
+  export PGPASSWORD="$POSTGRES_PASSWORD"
+  local psql=("$bin/psql" -h 127.0.0.1 -p "$POSTGRES_PORT" -U "$POSTGRES_USER" -d postgres -v ON_ERROR_STOP=1 -qtA)
+  # The databases of docker-compose.yml: prefect (its POSTGRES_DB) and those of postgres-init.sql.
+  [[ -n $("${psql[@]}" -c "SELECT 1 FROM pg_database WHERE datname = 'prefect'") ]] || "${psql[@]}" -c "CREATE DATABASE prefect"
+  [[ -n $("${psql[@]}" -c "SELECT 1 FROM pg_database WHERE datname = 'mlflow'") ]] || "${psql[@]}" -f "$MLC_REPO/infra/postgres-init.sql"
+}
+
 start() {
+  local mlflow_store="sqlite:///$STACK/mlflow.db"
+  case "$MLC_STACK_DB" in
+    sqlite) ;;
+    postgres)
+      start_postgres
+      local server="$POSTGRES_USER:$POSTGRES_PASSWORD@127.0.0.1:$POSTGRES_PORT"
+      mlflow_store="postgresql+psycopg://$server/mlflow"
+      export PREFECT_API_DATABASE_CONNECTION_URL="postgresql+asyncpg://$server/prefect" ;;
+    *) echo "MLC_STACK_DB must be sqlite or postgres, not $MLC_STACK_DB" >&2; exit 2 ;;
+  esac
   launch mlflow "$BIN/mlflow" server --host 127.0.0.1 --port "$MLFLOW_PORT" --workers 1 \
-    --backend-store-uri "sqlite:///$STACK/mlflow.db" --artifacts-destination "$STACK/mlartifacts"
+    --backend-store-uri "$mlflow_store" --artifacts-destination "$STACK/mlartifacts"
   launch prefect-server "$BIN/prefect" server start --host 127.0.0.1 --port "$PREFECT_PORT"
   wait_for prefect-server "$PREFECT_API_URL/health"
   "$BIN/prefect" work-pool inspect "$MLC_WORK_POOL" >/dev/null 2>&1 || "$BIN/prefect" work-pool create "$MLC_WORK_POOL" --type process >/dev/null
@@ -70,12 +118,14 @@ deploy() {
 }
 
 stop() {
-  for name in prefect-worker prefect-server mlflow; do
-    local file="$STACK/pids/$name.pid"
+  # The database last, once its clients are gone; SIGINT is PostgreSQL's fast shutdown.
+  for name in prefect-worker prefect-server mlflow postgres; do
+    local file="$STACK/pids/$name.pid" signal=TERM
     [[ -f "$file" ]] || continue
+    [[ $name == postgres ]] && signal=INT
     local pid; pid="$(cat "$file")"
     if kill -0 "$pid" 2>/dev/null; then
-      kill -TERM -- "-$pid" 2>/dev/null || kill -TERM "$pid"
+      kill -"$signal" -- "-$pid" 2>/dev/null || kill -"$signal" "$pid"
       for _ in $(seq 1 30); do kill -0 "$pid" 2>/dev/null || break; sleep 0.5; done
       kill -0 "$pid" 2>/dev/null && kill -KILL -- "-$pid" 2>/dev/null
       echo "stopped $name (pid $pid)"
@@ -85,7 +135,9 @@ stop() {
 }
 
 status() {
-  for name in prefect-server prefect-worker mlflow; do
+  local services=(prefect-server prefect-worker mlflow)
+  [[ $MLC_STACK_DB == postgres || -f "$STACK/pids/postgres.pid" ]] && services+=(postgres)
+  for name in "${services[@]}"; do
     if running "$name"; then echo "$name: running (pid $(cat "$STACK/pids/$name.pid"))"; else echo "$name: stopped"; fi
   done
 }

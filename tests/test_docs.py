@@ -593,7 +593,7 @@ def test_cluster_and_gpu(cluster_and_gpu, workspace):
 
 def test_scheduling(scheduling, workspace):
     assert workspace.output("scheduling", "status").stdout.splitlines() == ["prefect-server: stopped", "prefect-worker: stopped", "mlflow: stopped"]
-    assert [block.marker[1] for block in scheduling] == ["tests/test_stack.py"]
+    assert [block.marker[1] for block in scheduling] == ["tests/test_stack.py", "tests/test_stack.py"]  # SQLite, then PostgreSQL
 
 
 def test_a_changed_command_is_caught():

@@ -8,11 +8,15 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
 
 from mlc.synth.generate import SynthConfig, generate_dataset
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 pytestmark = pytest.mark.slow
 
@@ -211,7 +215,7 @@ def test_a_table_replaced_or_removed_behind_the_cache_is_written_again(harness, 
     assert second["h_mlc"] == first["h_mlc"]
 
 
-def epoch_scores(tables: Path, run_id: str | None) -> "pd.DataFrame":
+def epoch_scores(tables: Path, run_id: str | None) -> pd.DataFrame:
     """Per epoch of one run (of every run, by learning rate and epoch, for None), the mean over rooms
     of the official H_MLC and the selection score (``scores`` table)."""
     import pandas as pd

@@ -36,3 +36,29 @@ def test_compose_and_stack_script_agree():
     dockerfile = (INFRA / "Dockerfile").read_text()
     for copied in re.findall(r"^COPY (\S+)", dockerfile, re.MULTILINE):
         assert (INFRA.parent / copied).exists(), copied
+
+
+def locked_version(package: str) -> str:
+    lock = (INFRA.parent / "constraints.txt").read_text()
+    return re.search(rf"^{re.escape(package)}==(\S+)$", lock, re.MULTILINE).group(1)
+
+
+def test_compose_runs_what_the_stack_test_runs():
+    """docker-compose.yml's images are the versions CI runs: the locked Prefect and MLflow, and the
+    PostgreSQL major version of the server that tests/test_stack.py starts, with the same role,
+    databases and drivers as infra/stack.sh."""
+    compose = yaml.safe_load((INFRA / "docker-compose.yml").read_text())
+    services = compose["services"]
+    stack = (INFRA / "stack.sh").read_text()
+    assert services["prefect-server"]["image"] == f"prefecthq/prefect:{locked_version('prefect')}-python3.11"
+    assert services["mlflow"]["image"] == f"ghcr.io/mlflow/mlflow:v{locked_version('mlflow')}"
+    assert f'prefect-version: {locked_version("prefect")}' in (INFRA / "prefect.yaml").read_text()
+    servers = sorted(Path("/usr/lib/postgresql").glob("*/bin/postgres"))
+    if servers:
+        assert services["postgres"]["image"] == f"postgres:{servers[-1].parent.parent.name}"
+    assert "POSTGRES_USER:-mlc" in stack and "${POSTGRES_USER:-mlc}" in compose["x-secrets"]["POSTGRES_USER"]
+    assert "POSTGRES_PASSWORD:-change-me}" in stack and "${POSTGRES_PASSWORD:-change-me}" in compose["x-secrets"]["POSTGRES_PASSWORD"]
+    assert services["postgres"]["environment"]["POSTGRES_DB"] == "prefect" and "CREATE DATABASE mlflow" in (INFRA / "postgres-init.sql").read_text()
+    assert "postgresql+asyncpg://" in services["prefect-server"]["environment"]["PREFECT_API_DATABASE_CONNECTION_URL"] and "postgresql+asyncpg://" in stack
+    assert "postgresql+psycopg://" in services["mlflow"]["command"] and "postgresql+psycopg://" in stack
+    assert f"psycopg[binary]=={locked_version('psycopg')}" in services["mlflow"]["command"]

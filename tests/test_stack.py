@@ -1,11 +1,17 @@
-"""Integration: the documented local stack runs a deployment; per-room tasks run on a Dask cluster."""
+"""Integration: the documented local stack (on SQLite and on PostgreSQL) runs deployments; per-room
+tasks run on a Dask cluster."""
 
 from __future__ import annotations
 
 import os
+import re
+import shutil
 import subprocess
 import sys
+import tempfile
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import pytest
 from conftest import free_port
@@ -18,57 +24,127 @@ pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
 TINY = dict(domain="target", views=3, height=64, split="training")
+STACK = [str(REPO / "infra" / "stack.sh")]
 
 
-def test_deployment_runs_on_the_local_stack(tmp_path):
-    from mlflow import MlflowClient
+@dataclass
+class Stack:
+    """A running infra/stack.sh: the environment its commands need, and where the nightly run reads."""
 
-    data = tmp_path / "data"
-    generate_dataset(data, SynthConfig(rooms=2, seed=11, **TINY))
-    env = {**os.environ, "MLC_STACK_DIR": str(tmp_path / "stack"), "PREFECT_PORT": str(free_port()), "MLFLOW_PORT": str(free_port()), "MLC_BIN": str(BIN)}
+    database: str
+    env: dict[str, str]
+    root: Path
+    nightly_data: Path
+
+    def mlflow(self):
+        from mlflow import MlflowClient
+
+        uri = self.env["MLFLOW_TRACKING_URI"]
+        return MlflowClient(tracking_uri=uri, registry_uri=uri)
+
+
+@pytest.fixture(scope="module", params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def stack(request) -> Iterator[Stack]:
+    """infra/stack.sh started and deployed on ``request.param``'s stores, stopped by its recorded PIDs."""
+    database = request.param
+    if database == "postgres" and not list(Path("/usr/lib/postgresql").glob("*/bin/postgres")):
+        pytest.skip("no PostgreSQL server installed (apt-get install postgresql; make test installs it)")
+    # Not under pytest's tmp_path: as root the stack runs PostgreSQL as the postgres user, who must reach its folder.
+    root = Path(tempfile.mkdtemp(prefix=f"mlc-stack-{database}-"))
+    root.chmod(0o755)
+    nightly_data = root / "nightly"
+    env = {
+        **os.environ, "MLC_STACK_DIR": str(root / "stack"), "MLC_STACK_DB": database, "MLC_NIGHTLY_DATA_DIR": str(nightly_data), "MLC_BIN": str(BIN),
+        "PREFECT_PORT": str(free_port()), "MLFLOW_PORT": str(free_port()), "POSTGRES_PORT": str(free_port()), "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
+    }
     env.pop("PREFECT_API_URL", None)
     env.pop("MLFLOW_TRACKING_URI", None)
-    stack = [str(REPO / "infra" / "stack.sh")]
     try:
-        started = subprocess.run(stack + ["start"], env=env, capture_output=True, text=True, timeout=300)
+        started = subprocess.run(STACK + ["start"], env=env, capture_output=True, text=True, timeout=300)
         assert started.returncode == 0, started.stdout + started.stderr
-        stack_env = dict(line.removeprefix("export ").split("=", 1) for line in subprocess.run(stack + ["env"], env=env, capture_output=True, text=True, check=True).stdout.splitlines())
-        for name in ("mlc-fine-tune", "mlc-registry"):
-            limit = subprocess.run([str(BIN / "prefect"), "gcl", "inspect", name], env={**env, **stack_env}, capture_output=True, text=True, timeout=60)
-            assert limit.returncode == 0 and "limit" in limit.stdout, limit.stdout + limit.stderr
-        deployed = subprocess.run(stack + ["deploy"], env=env, capture_output=True, text=True, timeout=300, cwd=REPO)
+        env.update(line.removeprefix("export ").split("=", 1) for line in subprocess.run(STACK + ["env"], env=env, capture_output=True, text=True, check=True).stdout.splitlines())
+        deployed = subprocess.run(STACK + ["deploy"], env=env, capture_output=True, text=True, timeout=300, cwd=REPO)
         assert deployed.returncode == 0, deployed.stdout[-3000:] + deployed.stderr[-3000:]
-        run_env = {**env, **stack_env, "PREFECT_SERVER_ANALYTICS_ENABLED": "false"}
-        ran = subprocess.run(
-            [str(BIN / "prefect"), "deployment", "run", "adapt/on-demand", "-p", f"data_dir={data}", "-p", "epochs=1", "--watch", "--watch-timeout", "400"],
-            env=run_env, capture_output=True, text=True, timeout=450,
-        )
-        assert ran.returncode == 0 and "Completed" in ran.stdout, ran.stdout[-3000:] + ran.stderr[-3000:]
-        client = MlflowClient(tracking_uri=stack_env["MLFLOW_TRACKING_URI"], registry_uri=stack_env["MLFLOW_TRACKING_URI"])
-        champion = client.get_model_version_by_alias("room-layout", "champion")
-        assert champion.version in ("1", 1) and float(champion.tags["h_mlc"]) > 0 and champion.tags["selection"] == DEFAULT_SELECTION
-        assert "model.pth" in {Path(a.path).name for a in client.list_artifacts(champion.run_id, "model")}
-
-        # Two runs at once that share only the stack (own work directories, so no common file
-        # lock): the Prefect limit `mlc-registry` makes their compare-and-set atomic, and the
-        # champion ends on the lowest selection score of all versions scored on these rooms.
-        runs = [
-            subprocess.Popen(
-                [str(BIN / "mlc"), "adapt", str(data), "--epochs", str(epochs), "--lr", lr, "--workdir", str(tmp_path / f"work{epochs}"), "--json"],
-                env=run_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-            )
-            for epochs, lr in ((1, "1e-4"), (2, "2e-4"))
-        ]
-        outputs = [run.communicate(timeout=600) for run in runs]
-        assert [run.returncode for run in runs] == [0, 0], [err[-3000:] for _, err in outputs]
-        versions = client.search_model_versions("name = 'room-layout'")
-        assert len(versions) >= 2
-        best = min(versions, key=lambda v: float(v.tags["selection_score"]))
-        assert client.get_model_version_by_alias("room-layout", "champion").version == best.version
+        yield Stack(database, env, root, nightly_data)
     finally:
-        stopped = subprocess.run(stack + ["stop"], env=env, capture_output=True, text=True, timeout=120)
+        stopped = subprocess.run(STACK + ["stop"], env=env, capture_output=True, text=True, timeout=120)
         assert stopped.returncode == 0, stopped.stderr
-    assert not list((tmp_path / "stack" / "pids").glob("*.pid"))
+        assert not list((root / "stack" / "pids").glob("*.pid"))
+        shutil.rmtree(root, ignore_errors=True)
+
+
+def test_deployment_runs_on_the_local_stack(stack):
+    data = stack.root / "data"
+    generate_dataset(data, SynthConfig(rooms=2, seed=11, **TINY))
+    for name in ("mlc-fine-tune", "mlc-registry"):
+        limit = subprocess.run([str(BIN / "prefect"), "gcl", "inspect", name], env=stack.env, capture_output=True, text=True, timeout=60)
+        assert limit.returncode == 0 and "limit" in limit.stdout, limit.stdout + limit.stderr
+    ran = subprocess.run(
+        [str(BIN / "prefect"), "deployment", "run", "adapt/on-demand", "-p", f"data_dir={data}", "-p", "epochs=1", "--watch", "--watch-timeout", "400"],
+        env=stack.env, capture_output=True, text=True, timeout=450,
+    )
+    assert ran.returncode == 0 and "Completed" in ran.stdout, ran.stdout[-3000:] + ran.stderr[-3000:]
+    client = stack.mlflow()
+    champion = client.get_model_version_by_alias("room-layout", "champion")
+    assert champion.version in ("1", 1) and float(champion.tags["h_mlc"]) > 0 and champion.tags["selection"] == DEFAULT_SELECTION
+    assert "model.pth" in {Path(a.path).name for a in client.list_artifacts(champion.run_id, "model")}
+
+    # Two runs at once that share only the stack (own work directories, so no common file
+    # lock): the Prefect limit `mlc-registry` makes their compare-and-set atomic, and the
+    # champion ends on the lowest selection score of all versions scored on these rooms.
+    runs = [
+        subprocess.Popen(
+            [str(BIN / "mlc"), "adapt", str(data), "--epochs", str(epochs), "--lr", lr, "--workdir", str(stack.root / f"work{epochs}"), "--json"],
+            env=stack.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )
+        for epochs, lr in ((1, "1e-4"), (2, "2e-4"))
+    ]
+    outputs = [run.communicate(timeout=600) for run in runs]
+    assert [run.returncode for run in runs] == [0, 0], [err[-3000:] for _, err in outputs]
+    versions = client.search_model_versions("name = 'room-layout'")
+    assert len(versions) >= 2
+    best = min(versions, key=lambda v: float(v.tags["selection_score"]))
+    assert client.get_model_version_by_alias("room-layout", "champion").version == best.version
+    if stack.database == "postgres":  # the stores really are the database's, not files beside it
+        assert not (stack.root / "stack" / "mlflow.db").exists() and (stack.root / "stack" / "postgres" / "PG_VERSION").exists()
+
+
+def nightly_run(stack: Stack) -> tuple[dict[str, tuple[int, int]], re.Match]:
+    """One run of the deployment adapt/nightly: (computed, cached) per stage and the champion line of its summary artifact."""
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterFlowRunId, ArtifactFilterKey
+    from prefect.deployments import run_deployment
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    with temporary_settings(updates={PREFECT_API_URL: stack.env["PREFECT_API_URL"]}):
+        flow_run = run_deployment("adapt/nightly", parameters={"epochs": 1}, timeout=400)
+        assert flow_run.state.is_completed(), flow_run.state
+        with get_client(sync_client=True) as client:
+            artifact_filter = ArtifactFilter(key=ArtifactFilterKey(any_=["adapt-summary"]), flow_run_id=ArtifactFilterFlowRunId(any_=[flow_run.id]))
+            (summary,) = client.read_artifacts(artifact_filter=artifact_filter)
+    stages = {stage: (int(computed), int(cached)) for stage, computed, cached in re.findall(r"^\| (\w+) \| (\d+) \| (\d+) \| \d+ \|$", summary.data, re.MULTILINE)}
+    champion = re.search(r"selection score \(\w+\) (\S+), H_MLC \S+, registered version (\d+), champion (\d+)(?: \((moved|stayed): the previous champion scores (\S+) on these rooms\))?", summary.data)
+    assert champion, summary.data
+    return stages, champion
+
+
+def test_nightly_deployment_computes_only_the_new_rooms(stack):
+    """Rooms arrive between two nights: only they are ingested, inferred and pseudo-labelled on the
+    second, and the champion moves only if the new model scores lower on the same (grown) rooms."""
+    generate_dataset(stack.nightly_data, SynthConfig(rooms=2, seed=13, **TINY))
+    first, _ = nightly_run(stack)
+    assert {stage: first[stage] for stage in ("ingest", "infer", "pseudo_labels")} == {"ingest": (2, 0), "infer": (2, 0), "pseudo_labels": (2, 0)}
+    before = stack.mlflow().get_model_version_by_alias("room-layout", "champion").version
+
+    generate_dataset(stack.nightly_data, SynthConfig(rooms=1, seed=14, **TINY))
+    second, champion = nightly_run(stack)
+    assert {stage: second[stage] for stage in ("ingest", "infer", "pseudo_labels")} == {"ingest": (1, 2), "infer": (1, 2), "pseudo_labels": (1, 2)}
+    assert second["fine_tune"] == (1, 0)  # the data changed
+    score, registered, now, moved, previous = champion.groups()
+    assert previous is not None, "the first night registered a champion, so the second compares against it"
+    assert (moved == "moved") == (float(score) < float(previous))
+    assert now == (registered if moved == "moved" else str(before))
+    assert stack.mlflow().get_model_version_by_alias("room-layout", "champion").version == now
 
 
 def test_per_room_tasks_run_on_a_dask_cluster(harness, tmp_path):
