@@ -91,7 +91,8 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
         for regime, rooms, views in (("sparse", 40, 6), ("dense", 16, 24))
         for name, change in (("median+WBC", {}), ("mode+L1", {"aggregate": "mode", "loss": "l1"}), ("ray casting+WBC", {"aggregate": "ray_casting"}))
     ), (0, 1, 2)),
-    "methods": (tuple(Capture(f"sparse, {method}", rooms=40, views=6, epochs=6, learning_rates=(1e-4,), method=method) for method in METHODS), (0, 1, 2)),
+    # Each method at the recipe of ``mlc adapt`` (lr 3e-4; mode labels and L1 for 360-MLC; the labels and L1 for the bound).
+    "methods": (tuple(Capture(f"sparse, {method}", rooms=40, views=6, epochs=6, learning_rates=(3e-4,), aggregate="mode", loss="l1", method=method) for method in METHODS), (0, 1, 2)),
     "quick": ((Capture("quick", rooms=2, views=3, epochs=1),), (0,)),
 }
 

@@ -1,0 +1,286 @@
+"""How the flow `adapt` grows with rooms: cold run, cached re-run and one added room at 1 to 1,000 rooms.
+
+Tiny frames (4 views at 64x128, resized to the model's 256x512 as always), 1 epoch, one learning
+rate, so that orchestration and I/O dominate. One Prefect server (`prefect server start`, SQLite,
+on 127.0.0.1) serves every run, as a deployment's runs on a running stack; each size runs in its
+own process, so its peak memory is its own. Per size and run: wall time, seconds per room per stage
+(the Prefect task runs' own run time summed over the stage's tasks, divided by the rooms), peak
+resident memory of the flow process, task runs created, files written and the work directory's size.
+With ``--profile`` each run of the largest size is sampled by py-spy (20 Hz, not pausing the
+process), and a table says where each run's time went.
+
+    .venv/bin/python benchmarks/pipeline_scale.py --write                  # 1, 10, 100 and 1,000 rooms: about 40 minutes on 2 cores
+    .venv/bin/python benchmarks/pipeline_scale.py --sizes 1 10 --repeats 1  # a smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import resource
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from collections import Counter
+from pathlib import Path
+from typing import Iterator
+
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from common import write_section  # noqa: E402
+
+os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+VIEWS, HEIGHT, EPOCHS = 4, 64, 1
+SIZES = (1, 10, 100, 1000)
+RUNS = ("cold", "cached", "added room")
+# Task run names (flows/stages.py) start with their stage's name.
+STAGE_PREFIXES = {"ingest": "ingest-", "infer": "infer-", "scale": "scale-", "pseudo_labels": "pseudo-labels-", "fine_tune": "fine-tune-", "score": "score-", "register": "register", "pictures": "pictures"}
+TARGETS = {"cold_marginal_s": 0.6, "cached_marginal_s": 0.030, "linearity": 1.2, "cached_1000_s": 60.0, "added_over_cold_1_plus_fine_tune": 2.0, "peak_gib": 2.0}
+
+
+def make_data(data: Path, rooms: int, seed: int = 0) -> None:
+    from mlc.synth.generate import SynthConfig, generate_dataset
+
+    generate_dataset(data, SynthConfig(domain="target", rooms=rooms, views=VIEWS, height=HEIGHT, split="training", seed=seed))
+
+
+def folder_stats(folder: Path) -> tuple[int, int]:
+    """Files under ``folder`` and their bytes."""
+    files = [p for p in folder.rglob("*") if p.is_file()]
+    return len(files), sum(p.stat().st_size for p in files)
+
+
+def task_runs_of_last_flow_run() -> tuple[list, float]:
+    """The task runs of the newest flow run on the server, once the server has recorded all of them,
+    and the seconds it needed for that after the flow returned. Task runs reach the server as events;
+    the next run starts only when their count has stopped growing, so it does not share the CPU with
+    the server catching up (a cached 100-room run took 41 s instead of 7 s right after a cold one)."""
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
+    from prefect.client.schemas.sorting import FlowRunSort
+
+    start = time.perf_counter()
+    with get_client(sync_client=True) as client:
+        (flow_run,) = client.read_flow_runs(sort=FlowRunSort.START_TIME_DESC, limit=1)
+        of_flow_run = FlowRunFilter(id=FlowRunFilterId(any_=[flow_run.id]))
+        counts = [-1]
+        while len(counts) < 3 or counts[-1] != counts[-3] and time.perf_counter() - start < 300:
+            time.sleep(1)
+            counts.append(client.request("POST", "/task_runs/count", json={"flow_runs": of_flow_run.model_dump(mode="json", exclude_unset=True)}).json())
+        caught_up = time.perf_counter() - start - 2  # the last two polls only confirmed it
+        runs, page = [], 200
+        while batch := client.read_task_runs(flow_run_filter=of_flow_run, limit=page, offset=len(runs)):
+            runs.extend(batch)
+            if len(batch) < page:
+                break
+    return runs, max(caught_up, 0.0)
+
+
+def stage_seconds(task_runs: list) -> dict[str, float]:
+    """Run time summed per stage."""
+    seconds: Counter[str] = Counter()
+    for run in task_runs:
+        stage = next((s for s, prefix in STAGE_PREFIXES.items() if run.name.startswith(prefix)), "other")
+        seconds[stage] += run.total_run_time.total_seconds()
+    return dict(seconds)
+
+
+@contextlib.contextmanager
+def sampled(profile: Path | None) -> Iterator[None]:
+    """py-spy sampling this process (every thread, 20 Hz, without pausing it) into ``profile``; nothing if None."""
+    if profile is None:
+        yield
+        return
+    command = [str(Path(sys.executable).parent / "py-spy"), "record", "--pid", str(os.getpid()), "--rate", "20", "--nonblocking", "--format", "raw", "-o", str(profile)]
+    spy = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    time.sleep(1)  # attached
+    try:
+        yield
+    finally:
+        spy.send_signal(signal.SIGINT)  # py-spy writes its file on Ctrl-C
+        spy.wait(timeout=60)
+
+
+def child(rooms: int, root: Path, profile: bool) -> dict:
+    """Cold, cached and added-room runs of ``rooms`` rooms in this process (the server is PREFECT_API_URL)."""
+    from flows.adapt import run_adapt
+
+    data, work = root / "data", root / "work"
+    make_data(data, rooms)
+    results = {}
+    for name in RUNS:
+        if name == "added room":
+            make_data(data, 1, seed=99)
+        files_before, _ = folder_stats(work) if work.exists() else (0, 0)
+        start = time.perf_counter()
+        with sampled(root / f"profile-{name.replace(' ', '-')}.txt" if profile else None):
+            summary = run_adapt(data_dir=str(data), workdir=str(work), epochs=EPOCHS)
+        seconds = time.perf_counter() - start
+        task_runs, caught_up = task_runs_of_last_flow_run()
+        files, size = folder_stats(work)
+        results[name] = {
+            "seconds": seconds, "server_catch_up_s": caught_up, "stages": summary["stages"], "stage_seconds": stage_seconds(task_runs), "task_runs": len(task_runs),
+            "files_written": files - files_before, "workdir_mib": size / 2**20, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            **({"hotspots": where_time_goes(root / f"profile-{name.replace(' ', '-')}.txt")} if profile else {}),
+        }
+        print(f"[{rooms} rooms] {name}: {seconds:.1f} s", file=sys.stderr, flush=True)
+    return results
+
+
+def run_size(rooms: int, api_url: str, profile: bool) -> dict:
+    """One size in a fresh process (each of its runs sampled by py-spy if ``profile``)."""
+    with tempfile.TemporaryDirectory() as root:
+        command = [sys.executable, __file__, "--child", str(rooms), "--root", root, *(["--profile"] if profile else [])]
+        subprocess.run(command, env={**os.environ, "PREFECT_API_URL": api_url, "PREFECT_LOGGING_LEVEL": "WARNING"}, check=True, stdout=subprocess.DEVNULL)
+        return json.loads((Path(root) / "results.json").read_text())
+
+
+def where_time_goes(profile: Path, top: int = 12) -> list[tuple[str, float]]:
+    """Share of the samples per library or module (the innermost frame of our own code or of a library's)."""
+    owners: Counter[str] = Counter()
+    total = 0
+    for line in profile.read_text().splitlines():
+        stack, _, count = line.rpartition(" ")
+        if not stack:
+            continue
+        frames = stack.split(";")
+        total += int(count)
+        owners[owner(frames)] += int(count)
+    return [(name, n / total) for name, n in owners.most_common(top)]
+
+
+def owner(frames: list[str]) -> str:
+    """What a sample is spent in: the innermost frame that is a library we use, or our own module."""
+    libraries = ("torch", "prefect", "pyarrow", "pandas", "mlflow", "sqlalchemy", "httpx", "httpcore", "pydantic", "numpy", "cv2", "numba", "anyio", "asyncio", "json", "hashlib", "cloudpickle")
+    for frame in reversed(frames):
+        location = frame[frame.rfind("(") + 1:]
+        for library in libraries:
+            if f"/{library}/" in location or location.startswith(f"{library}/"):
+                return library
+        for ours in ("mlc/", "flows/"):
+            if ours in location:
+                module = location.split(ours, 1)[1].split(":", 1)[0]
+                return f"{ours}{module}"
+    return "other"
+
+
+def start_server(home: Path) -> tuple[subprocess.Popen, str]:
+    """`prefect server start` on a free port of 127.0.0.1, with its database under ``home``."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    env = {**os.environ, "PREFECT_HOME": str(home)}
+    env.pop("PREFECT_API_URL", None)
+    server = subprocess.Popen(
+        [str(Path(sys.executable).parent / "prefect"), "server", "start", "--host", "127.0.0.1", "--port", str(port), "--no-ui"],
+        env=env, stdout=(home / "server.log").open("w"), stderr=subprocess.STDOUT, start_new_session=True,
+    )
+    url = f"http://127.0.0.1:{port}/api"
+    for _ in range(240):
+        try:
+            urllib.request.urlopen(f"{url}/health", timeout=2)
+            return server, url
+        except OSError:
+            if server.poll() is not None:
+                raise RuntimeError(f"the Prefect server exited; see {home / 'server.log'}")
+            time.sleep(0.5)
+    raise RuntimeError("the Prefect server did not answer within 120 s")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--sizes", type=int, nargs="+", default=list(SIZES))
+    parser.add_argument("--profile", action="store_true", help="sample each run of the largest size with py-spy and report where its time went")
+    parser.add_argument("--write", action="store_true")
+    parser.add_argument("--child", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--root", type=Path, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child is not None:
+        (args.root / "results.json").write_text(json.dumps(child(args.child, args.root, args.profile)))
+        return
+
+    with tempfile.TemporaryDirectory() as home:
+        server, url = start_server(Path(home))
+        try:
+            sizes = sorted(args.sizes)
+            results = {rooms: run_size(rooms, url, args.profile and rooms == sizes[-1]) for rooms in sizes}
+        finally:
+            os.killpg(server.pid, signal.SIGTERM)
+            server.wait(timeout=60)
+    report = {"results": results}
+    print(json.dumps(report, indent=1))
+    if args.write:
+        write_section("pipeline_scale", render(report))
+
+
+def marginal(results: dict, run: str, small: int, large: int) -> float:
+    return (results[large][run]["seconds"] - results[small][run]["seconds"]) / (large - small)
+
+
+def render(report: dict) -> str:
+    results = {int(k): v for k, v in report["results"].items()}
+    sizes = sorted(results)
+    stages = [s for s in STAGE_PREFIXES if any(s in r[run]["stage_seconds"] for r in results.values() for run in RUNS)]
+    rows = []
+    for rooms in sizes:
+        for run in RUNS:
+            r = results[rooms][run]
+            per_stage = ", ".join(f"{s} {1000 * r['stage_seconds'].get(s, 0.0) / rooms:.0f}" for s in stages)
+            rows.append(
+                f"| {rooms} | {run} | {r['seconds']:.1f} | {1000 * r['seconds'] / rooms:.0f} | {r['server_catch_up_s']:.0f} | {per_stage} | {r['peak_rss_mib']:.0f} | {r['task_runs']} | {r['files_written']} | {r['workdir_mib']:.1f} |"
+            )
+    partial = "" if sizes == list(SIZES) else f" (PARTIAL: {', '.join(map(str, sizes))} rooms of {', '.join(map(str, SIZES))})"
+    lines = [
+        f"## Pipeline at building scale: cost per room (flow `adapt`){partial}",
+        "",
+        f"Rooms of {VIEWS} views at {HEIGHT}x{2 * HEIGHT} (the model reads them at 256x512), {EPOCHS} epoch, one learning rate; the added room has {VIEWS} views. "
+        "One Prefect server (SQLite) for all runs, each size in its own process from an empty work directory. Stage times are the Prefect task runs' run time "
+        "summed over the stage (tasks run 4 at a time on threads, so they add up to more than the wall time). Server catch-up: how long after the flow returned "
+        "the server took to record all of its task runs (they arrive as events); the next run waits for it. Command: `.venv/bin/python benchmarks/pipeline_scale.py --profile --write`.",
+        "",
+        "| rooms | run | wall s | ms per room | server catch-up s | per room per stage (ms of task run time) | peak RSS of the flow process (MiB) | task runs | files written | work directory (MiB) |",
+        "|---:|---|---:|---:|---:|---|---:|---:|---:|---:|",
+        *rows,
+    ]
+    if len(sizes) >= 2:
+        small, large = sizes[-2], sizes[-1]
+        cold, cached = marginal(results, "cold", small, large), marginal(results, "cached", small, large)
+        linearity = results[large]["cold"]["seconds"] / (large / small * results[small]["cold"]["seconds"])
+        fine_tune = results[large]["added room"]["stage_seconds"].get("fine_tune", 0.0)
+        added = results[large]["added room"]["seconds"] / (results[sizes[0]]["cold"]["seconds"] + fine_tune)
+        peak = max(r[run]["peak_rss_mib"] for r in results.values() for run in RUNS) / 1024
+
+        def verdict(value: float, target: float) -> str:
+            return "met" if value <= target else "missed"
+
+        lines += [
+            "",
+            f"Targets (issue 16), from the {small}- and {large}-room runs:",
+            "",
+            "| quantity | measured | target | |",
+            "|---|---:|---:|---|",
+            f"| a room's marginal cost, cold | {cold:.2f} s | {TARGETS['cold_marginal_s']} s | {verdict(cold, TARGETS['cold_marginal_s'])} |",
+            f"| a room's marginal cost, cached | {1000 * cached:.0f} ms | {1000 * TARGETS['cached_marginal_s']:.0f} ms | {verdict(cached, TARGETS['cached_marginal_s'])} |",
+            f"| cold {large} rooms / ({large // small} x cold {small} rooms) | {linearity:.2f} | {TARGETS['linearity']} | {verdict(linearity, TARGETS['linearity'])} |",
+            f"| cached re-run of {large} rooms | {results[large]['cached']['seconds']:.0f} s | {TARGETS['cached_1000_s']:.0f} s | {verdict(results[large]['cached']['seconds'], TARGETS['cached_1000_s'])} |",
+            f"| one added room to {large} / (cold {sizes[0]}-room run + the fine-tune) | {added:.2f} | {TARGETS['added_over_cold_1_plus_fine_tune']} | {verdict(added, TARGETS['added_over_cold_1_plus_fine_tune'])} |",
+            f"| peak memory of the flow process | {peak:.2f} GiB | {TARGETS['peak_gib']} GiB | {verdict(peak, TARGETS['peak_gib'])} |",
+        ]
+    largest = results[sizes[-1]]
+    if all("hotspots" in largest[run] for run in RUNS):
+        shares = [{name: share for name, share in largest[run]["hotspots"]} for run in RUNS]
+        names = list(dict.fromkeys(name for run in RUNS for name, _ in largest[run]["hotspots"]))
+        lines += ["", f"Where the {sizes[-1]}-room runs spent their time (py-spy samples of the flow process's busy threads, by the innermost frame "
+                  "that is a library's or one of our modules'; the biggest owners of each run):", "",
+                  f"| in | {' | '.join(RUNS)} |", "|---|" + "---:|" * len(RUNS),
+                  *(f"| `{name}` | {' | '.join(f'{share[name]:.0%}' if name in share else '-' for share in shares)} |" for name in names)]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()
