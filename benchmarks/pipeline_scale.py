@@ -1,7 +1,8 @@
 """How the flow `adapt` grows with rooms: cold run, cached re-run and one added room at 1 to 1,000 rooms.
 
 Tiny frames (4 views at 64x128, resized to the model's 256x512 as always), 1 epoch, one learning
-rate, so that orchestration and I/O dominate. One Prefect server (`prefect server start`, SQLite,
+rate, so that orchestration and I/O dominate; the rooms come without labels, as a user's capture
+does (``--labelled`` keeps them: the score stage then evaluates every checkpoint on every room). One Prefect server (`prefect server start`, SQLite,
 on 127.0.0.1) serves every run, as a deployment's runs on a running stack; each size runs in its
 own process, so its peak memory is its own. Per size and run: wall time, seconds per room per stage
 (the Prefect task runs' own run time summed over the stage's tasks, divided by the rooms), peak
@@ -9,7 +10,7 @@ resident memory of the flow process, task runs created, files written and the wo
 With ``--profile`` each run of the largest size is sampled by py-spy (20 Hz, not pausing the
 process), and a table says where each run's time went.
 
-    .venv/bin/python benchmarks/pipeline_scale.py --write                  # 1, 10, 100 and 1,000 rooms: about 40 minutes on 2 cores
+    .venv/bin/python benchmarks/pipeline_scale.py --profile --write        # 1, 10, 100 and 1,000 rooms: about an hour on 2 cores
     .venv/bin/python benchmarks/pipeline_scale.py --sizes 1 10 --repeats 1  # a smoke run
 """
 
@@ -20,6 +21,7 @@ import contextlib
 import json
 import os
 import resource
+import shutil
 import signal
 import socket
 import subprocess
@@ -43,10 +45,14 @@ STAGE_PREFIXES = {"ingest": "ingest-", "infer": "infer-", "scale": "scale-", "ps
 TARGETS = {"cold_marginal_s": 0.6, "cached_marginal_s": 0.030, "linearity": 1.2, "cached_1000_s": 60.0, "added_over_cold_1_plus_fine_tune": 2.0, "peak_gib": 2.0}
 
 
-def make_data(data: Path, rooms: int, seed: int = 0) -> None:
+def make_data(data: Path, rooms: int, labelled: bool, seed: int = 0) -> None:
+    """Target-domain rooms; unless ``labelled``, without their label files, as a user's capture comes
+    (the score stage then has no GT metrics to compute, so it runs no model)."""
     from mlc.synth.generate import SynthConfig, generate_dataset
 
     generate_dataset(data, SynthConfig(domain="target", rooms=rooms, views=VIEWS, height=HEIGHT, split="training", seed=seed))
+    if not labelled:
+        shutil.rmtree(data / "labels", ignore_errors=True)
 
 
 def folder_stats(folder: Path) -> tuple[int, int]:
@@ -106,16 +112,16 @@ def sampled(profile: Path | None) -> Iterator[None]:
         spy.wait(timeout=60)
 
 
-def child(rooms: int, root: Path, profile: bool) -> dict:
+def child(rooms: int, root: Path, profile: bool, labelled: bool) -> dict:
     """Cold, cached and added-room runs of ``rooms`` rooms in this process (the server is PREFECT_API_URL)."""
     from flows.adapt import run_adapt
 
     data, work = root / "data", root / "work"
-    make_data(data, rooms)
+    make_data(data, rooms, labelled)
     results = {}
     for name in RUNS:
         if name == "added room":
-            make_data(data, 1, seed=99)
+            make_data(data, 1, labelled, seed=99)
         files_before, _ = folder_stats(work) if work.exists() else (0, 0)
         start = time.perf_counter()
         with sampled(root / f"profile-{name.replace(' ', '-')}.txt" if profile else None):
@@ -132,10 +138,10 @@ def child(rooms: int, root: Path, profile: bool) -> dict:
     return results
 
 
-def run_size(rooms: int, api_url: str, profile: bool) -> dict:
+def run_size(rooms: int, api_url: str, profile: bool, labelled: bool) -> dict:
     """One size in a fresh process (each of its runs sampled by py-spy if ``profile``)."""
     with tempfile.TemporaryDirectory() as root:
-        command = [sys.executable, __file__, "--child", str(rooms), "--root", root, *(["--profile"] if profile else [])]
+        command = [sys.executable, __file__, "--child", str(rooms), "--root", root, *(["--profile"] if profile else []), *(["--labelled"] if labelled else [])]
         subprocess.run(command, env={**os.environ, "PREFECT_API_URL": api_url, "PREFECT_LOGGING_LEVEL": "WARNING"}, check=True, stdout=subprocess.DEVNULL)
         return json.loads((Path(root) / "results.json").read_text())
 
@@ -196,26 +202,27 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", type=int, nargs="+", default=list(SIZES))
     parser.add_argument("--profile", action="store_true", help="sample each run of the largest size with py-spy and report where its time went")
+    parser.add_argument("--labelled", action="store_true", help="keep the rooms' label files (the score stage then evaluates every checkpoint on them)")
     parser.add_argument("--write", action="store_true")
     parser.add_argument("--child", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--root", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child is not None:
-        (args.root / "results.json").write_text(json.dumps(child(args.child, args.root, args.profile)))
+        (args.root / "results.json").write_text(json.dumps(child(args.child, args.root, args.profile, args.labelled)))
         return
 
     with tempfile.TemporaryDirectory() as home:
         server, url = start_server(Path(home))
         try:
             sizes = sorted(args.sizes)
-            results = {rooms: run_size(rooms, url, args.profile and rooms == sizes[-1]) for rooms in sizes}
+            results = {rooms: run_size(rooms, url, args.profile and rooms == sizes[-1], args.labelled) for rooms in sizes}
         finally:
             os.killpg(server.pid, signal.SIGTERM)
             server.wait(timeout=60)
-    report = {"results": results}
+    report = {"results": results, "labelled": args.labelled}
     print(json.dumps(report, indent=1))
     if args.write:
-        write_section("pipeline_scale", render(report))
+        write_section("pipeline_scale_labelled" if args.labelled else "pipeline_scale", render(report))
 
 
 def marginal(results: dict, run: str, small: int, large: int) -> float:
@@ -235,13 +242,17 @@ def render(report: dict) -> str:
                 f"| {rooms} | {run} | {r['seconds']:.1f} | {1000 * r['seconds'] / rooms:.0f} | {r['server_catch_up_s']:.0f} | {per_stage} | {r['peak_rss_mib']:.0f} | {r['task_runs']} | {r['files_written']} | {r['workdir_mib']:.1f} |"
             )
     partial = "" if sizes == list(SIZES) else f" (PARTIAL: {', '.join(map(str, sizes))} rooms of {', '.join(map(str, SIZES))})"
+    labelled = report.get("labelled", False)
     lines = [
-        f"## Pipeline at building scale: cost per room (flow `adapt`){partial}",
+        f"## Pipeline at building scale: cost per room (flow `adapt`), {'labelled' if labelled else 'unlabelled'} rooms{partial}",
         "",
-        f"Rooms of {VIEWS} views at {HEIGHT}x{2 * HEIGHT} (the model reads them at 256x512), {EPOCHS} epoch, one learning rate; the added room has {VIEWS} views. "
+        f"Rooms of {VIEWS} views at {HEIGHT}x{2 * HEIGHT} (the model reads them at 256x512), "
+        + ("with their labels, so the score stage evaluates every checkpoint on them; " if labelled else "without labels, as a user's capture comes; ")
+        + f"{EPOCHS} epoch, one learning rate; the added room has {VIEWS} views. "
         "One Prefect server (SQLite) for all runs, each size in its own process from an empty work directory. Stage times are the Prefect task runs' run time "
         "summed over the stage (tasks run 4 at a time on threads, so they add up to more than the wall time). Server catch-up: how long after the flow returned "
-        "the server took to record all of its task runs (they arrive as events); the next run waits for it. Command: `.venv/bin/python benchmarks/pipeline_scale.py --profile --write`.",
+        "the server took to record all of its task runs (they arrive as events); the next run waits for it. Command: `.venv/bin/python benchmarks/pipeline_scale.py"
+        + (f" --sizes {' '.join(map(str, sizes))}" if partial else "") + " --profile --write" + (" --labelled" if labelled else "") + "`.",
         "",
         "| rooms | run | wall s | ms per room | server catch-up s | per room per stage (ms of task run time) | peak RSS of the flow process (MiB) | task runs | files written | work directory (MiB) |",
         "|---:|---|---:|---:|---:|---|---:|---:|---:|---:|",

@@ -117,21 +117,37 @@ deploy() {
   "$BIN/prefect" --no-prompt deploy --all --prefect-file infra/prefect.yaml
 }
 
-stop() {
-  # The database last, once its clients are gone; SIGINT is PostgreSQL's fast shutdown.
-  for name in prefect-worker prefect-server mlflow postgres; do
-    local file="$STACK/pids/$name.pid" signal=TERM
-    [[ -f "$file" ]] || continue
-    [[ $name == postgres ]] && signal=INT
-    local pid; pid="$(cat "$file")"
+# Stop the named services together: SIGTERM to each process group (SIGINT for PostgreSQL, its fast
+# shutdown), up to 15 s for all of them to exit, then SIGKILL. (The Prefect worker takes all 15.)
+halt() {
+  local name pid names=() pids=()
+  for name in "$@"; do
+    [[ -f "$STACK/pids/$name.pid" ]] || continue
+    pid="$(cat "$STACK/pids/$name.pid")"
     if kill -0 "$pid" 2>/dev/null; then
-      kill -"$signal" -- "-$pid" 2>/dev/null || kill -"$signal" "$pid"
-      for _ in $(seq 1 30); do kill -0 "$pid" 2>/dev/null || break; sleep 0.5; done
-      kill -0 "$pid" 2>/dev/null && kill -KILL -- "-$pid" 2>/dev/null
-      echo "stopped $name (pid $pid)"
+      if [[ $name == postgres ]]; then kill -INT -- "-$pid" 2>/dev/null || kill -INT "$pid"; else kill -TERM -- "-$pid" 2>/dev/null || kill -TERM "$pid"; fi
+      names+=("$name") pids+=("$pid")
+    else
+      rm -f "$STACK/pids/$name.pid"
     fi
-    rm -f "$file"
   done
+  for _ in $(seq 1 30); do
+    local alive=0
+    for pid in "${pids[@]}"; do kill -0 "$pid" 2>/dev/null && alive=1; done
+    (( alive )) || break
+    sleep 0.5
+  done
+  for i in "${!pids[@]}"; do
+    kill -0 "${pids[$i]}" 2>/dev/null && kill -KILL -- "-${pids[$i]}" 2>/dev/null
+    rm -f "$STACK/pids/${names[$i]}.pid"
+    echo "stopped ${names[$i]} (pid ${pids[$i]})"
+  done
+  return 0
+}
+
+stop() {
+  halt prefect-worker prefect-server mlflow
+  halt postgres  # last, once its clients are gone
 }
 
 status() {

@@ -128,6 +128,8 @@ def nightly_run(stack: Stack) -> tuple[dict[str, tuple[int, int]], re.Match]:
     return stages, champion
 
 
+# On the production backend only: the caching it checks is the flow's own (tests/test_flow.py checks it on SQLite).
+@pytest.mark.parametrize("stack", [pytest.param("postgres", marks=pytest.mark.postgres)], indirect=True)
 def test_nightly_deployment_computes_only_the_new_rooms(stack):
     """Rooms arrive between two nights: only they are ingested, inferred and pseudo-labelled on the
     second, and the champion moves only if the new model scores lower on the same (grown) rooms."""
