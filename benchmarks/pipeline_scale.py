@@ -123,10 +123,10 @@ def child(rooms: int, root: Path, profile: bool, labelled: bool) -> dict:
         if name == "added room":
             make_data(data, 1, labelled, seed=99)
         files_before, _ = folder_stats(work) if work.exists() else (0, 0)
-        start = time.perf_counter()
         with sampled(root / f"profile-{name.replace(' ', '-')}.txt" if profile else None):
+            start = time.perf_counter()  # py-spy's attaching and writing its file stay out of the time
             summary = run_adapt(data_dir=str(data), workdir=str(work), epochs=EPOCHS)
-        seconds = time.perf_counter() - start
+            seconds = time.perf_counter() - start
         task_runs, caught_up = task_runs_of_last_flow_run()
         files, size = folder_stats(work)
         results[name] = {
