@@ -123,7 +123,8 @@ def child(rooms: int, root: Path, profile: bool, labelled: bool) -> dict:
         if name == "added room":
             make_data(data, 1, labelled, seed=99)
         files_before, _ = folder_stats(work) if work.exists() else (0, 0)
-        with sampled(root / f"profile-{name.replace(' ', '-')}.txt" if profile else None):
+        samples = root / f"profile-{name.replace(' ', '-')}.txt" if profile else None
+        with sampled(samples):
             start = time.perf_counter()  # py-spy's attaching and writing its file stay out of the time
             summary = run_adapt(data_dir=str(data), workdir=str(work), epochs=EPOCHS)
             seconds = time.perf_counter() - start
@@ -132,7 +133,7 @@ def child(rooms: int, root: Path, profile: bool, labelled: bool) -> dict:
         results[name] = {
             "seconds": seconds, "server_catch_up_s": caught_up, "stages": summary["stages"], "stage_seconds": stage_seconds(task_runs), "task_runs": len(task_runs),
             "files_written": files - files_before, "workdir_mib": size / 2**20, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-            **({"hotspots": where_time_goes(root / f"profile-{name.replace(' ', '-')}.txt")} if profile else {}),
+            **({"hotspots": where_time_goes(samples)} if samples else {}),
         }
         print(f"[{rooms} rooms] {name}: {seconds:.1f} s", file=sys.stderr, flush=True)
     return results

@@ -54,6 +54,12 @@ def l_room() -> RoomViews:
     return room(L_SHAPE, n_views=16)
 
 
+def postgres_major() -> str | None:
+    """The major version of the newest PostgreSQL server from the Debian packages (the one infra/stack.sh runs), or None."""
+    majors = [p.parent.parent.name for p in Path("/usr/lib/postgresql").glob("*/bin/postgres")]
+    return max(majors, key=int, default=None)
+
+
 def free_port() -> int:
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from conftest import postgres_major
 
 pytestmark = pytest.mark.slow
 
@@ -53,9 +54,8 @@ def test_compose_runs_what_the_stack_test_runs():
     assert services["prefect-server"]["image"] == f"prefecthq/prefect:{locked_version('prefect')}-python3.11"
     assert services["mlflow"]["image"] == f"ghcr.io/mlflow/mlflow:v{locked_version('mlflow')}"
     assert f'prefect-version: {locked_version("prefect")}' in (INFRA / "prefect.yaml").read_text()
-    servers = sorted(Path("/usr/lib/postgresql").glob("*/bin/postgres"))
-    if servers:
-        assert services["postgres"]["image"] == f"postgres:{servers[-1].parent.parent.name}"
+    if major := postgres_major():
+        assert services["postgres"]["image"] == f"postgres:{major}"
     assert "POSTGRES_USER:-mlc" in stack and "${POSTGRES_USER:-mlc}" in compose["x-secrets"]["POSTGRES_USER"]
     assert "POSTGRES_PASSWORD:-change-me}" in stack and "${POSTGRES_PASSWORD:-change-me}" in compose["x-secrets"]["POSTGRES_PASSWORD"]
     assert services["postgres"]["environment"]["POSTGRES_DB"] == "prefect" and "CREATE DATABASE mlflow" in (INFRA / "postgres-init.sql").read_text()

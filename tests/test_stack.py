@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Iterator
 
 import pytest
-from conftest import free_port
+from conftest import free_port, postgres_major
 
 from mlc.selection import DEFAULT_SELECTION
 from mlc.synth.generate import SynthConfig, generate_dataset
@@ -47,7 +47,7 @@ class Stack:
 def stack(request) -> Iterator[Stack]:
     """infra/stack.sh started and deployed on ``request.param``'s stores, stopped by its recorded PIDs."""
     database = request.param
-    if database == "postgres" and not list(Path("/usr/lib/postgresql").glob("*/bin/postgres")):
+    if database == "postgres" and postgres_major() is None:
         pytest.skip("no PostgreSQL server installed (apt-get install postgresql; make test installs it)")
     # Not under pytest's tmp_path: as root the stack runs PostgreSQL as the postgres user, who must reach its folder.
     root = Path(tempfile.mkdtemp(prefix=f"mlc-stack-{database}-"))
