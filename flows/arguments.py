@@ -6,9 +6,9 @@ the flow calls them again for callers that start it directly (deployments, tests
 
 from __future__ import annotations
 
+import tempfile
 from pathlib import Path
 
-from mlc.atomic import write_bytes_atomic
 from mlc.pseudo_labels import AGGREGATES
 from mlc.scenes.mvl import POSE_KINDS, read_scene_list
 from mlc.selection import DEFAULT_SELECTION, check_selection
@@ -45,12 +45,16 @@ class UnusableWorkdir(Exception):
 
 
 def writable_workdir(workdir: str) -> Path:
-    """The work directory, created if needed and proven writable, before any stage relies on it."""
+    """The work directory, created if needed and proven writable, before any stage relies on it.
+
+    The probe is an anonymous temporary file: two runs sharing a work directory start at once,
+    and a probe with a fixed name would let one run delete the other's before it is removed."""
     work = Path(workdir).expanduser().resolve()
     try:
         work.mkdir(parents=True, exist_ok=True)
-        write_bytes_atomic(work / ".write-probe", b"ok")
-        (work / ".write-probe").unlink()
+        with tempfile.TemporaryFile(dir=work) as probe:
+            probe.write(b"ok")
+            probe.flush()
     except OSError as error:
         raise UnusableWorkdir(f"work directory {work} is not usable: {error.strerror or error}") from error
     return work

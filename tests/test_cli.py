@@ -115,3 +115,15 @@ def test_adapt_defaults_are_the_library_defaults():
     assert options["selection"] is None and flow["selection"].default == DEFAULT_SELECTION  # None: the flow's default
     lr = next(p for p in typer.main.get_command(app).commands["adapt"].params if p.name == "lr")
     assert options["lr"] is None and ADAPT_LEARNING_RATES == (3e-4,) and "default 3e-4" in lr.help
+
+
+def test_runs_starting_at_once_on_one_work_directory_all_find_it_usable(tmp_path):
+    """Concurrent runs on one work directory each probe it; none may see another's probe vanish."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from flows.arguments import writable_workdir
+
+    work = tmp_path / "work"
+    with ThreadPoolExecutor(8) as pool:
+        probed = list(pool.map(lambda _: writable_workdir(str(work)), range(400)))
+    assert set(probed) == {work.resolve()} and list(work.iterdir()) == []
