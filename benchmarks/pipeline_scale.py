@@ -36,6 +36,8 @@ from typing import Iterator
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from common import write_section  # noqa: E402
 
+from flows.tasking import ROOMS_PER_TASK  # noqa: E402
+
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 VIEWS, HEIGHT, EPOCHS = 4, 64, 1
 SIZES = (1, 10, 100, 1000)
@@ -112,7 +114,7 @@ def sampled(profile: Path | None) -> Iterator[None]:
         spy.wait(timeout=60)
 
 
-def child(rooms: int, root: Path, profile: bool, labelled: bool) -> dict:
+def child(rooms: int, root: Path, profile: bool, labelled: bool, rooms_per_task: int) -> dict:
     """Cold, cached and added-room runs of ``rooms`` rooms in this process (the server is PREFECT_API_URL)."""
     from flows.adapt import run_adapt
 
@@ -126,7 +128,7 @@ def child(rooms: int, root: Path, profile: bool, labelled: bool) -> dict:
         samples = root / f"profile-{name.replace(' ', '-')}.txt" if profile else None
         with sampled(samples):
             start = time.perf_counter()  # py-spy's attaching and writing its file stay out of the time
-            summary = run_adapt(data_dir=str(data), workdir=str(work), epochs=EPOCHS)
+            summary = run_adapt(data_dir=str(data), workdir=str(work), epochs=EPOCHS, rooms_per_task=rooms_per_task)
             seconds = time.perf_counter() - start
         task_runs, caught_up = task_runs_of_last_flow_run()
         files, size = folder_stats(work)
@@ -136,13 +138,32 @@ def child(rooms: int, root: Path, profile: bool, labelled: bool) -> dict:
             **({"hotspots": where_time_goes(samples)} if samples else {}),
         }
         print(f"[{rooms} rooms] {name}: {seconds:.1f} s", file=sys.stderr, flush=True)
+    results["tables"] = query_tables(work / "tables")
     return results
 
 
-def run_size(rooms: int, api_url: str, profile: bool, labelled: bool) -> dict:
+def query_tables(tables: Path) -> dict[str, dict]:
+    """Per table, its files and the seconds of one DuckDB query reading all of them whole (every
+    column, into Arrow), in a fresh connection, as an analyst would run it."""
+    import duckdb
+
+    timings = {}
+    for folder in sorted(p for p in tables.iterdir() if p.is_dir()):
+        files = len(list(folder.glob("*/*.parquet")))
+        start = time.perf_counter()
+        with duckdb.connect() as connection:
+            table = connection.sql(f"SELECT * FROM read_parquet('{folder}/*/*.parquet', union_by_name=true)").to_arrow_table()
+        seconds = time.perf_counter() - start
+        timings[folder.name] = {"files": files, "rows": table.num_rows, "rooms": len(set(table.column("room").to_pylist())), "seconds": seconds}
+    return timings
+
+
+def run_size(rooms: int, api_url: str, profile: bool, labelled: bool, rooms_per_task: int) -> dict:
     """One size in a fresh process (each of its runs sampled by py-spy if ``profile``)."""
     with tempfile.TemporaryDirectory() as root:
-        command = [sys.executable, __file__, "--child", str(rooms), "--root", root, *(["--profile"] if profile else []), *(["--labelled"] if labelled else [])]
+        command = [
+            sys.executable, __file__, "--child", str(rooms), "--root", root, "--rooms-per-task", str(rooms_per_task), *(["--profile"] if profile else []), *(["--labelled"] if labelled else []),
+        ]
         subprocess.run(command, env={**os.environ, "PREFECT_API_URL": api_url, "PREFECT_LOGGING_LEVEL": "WARNING"}, check=True, stdout=subprocess.DEVNULL)
         return json.loads((Path(root) / "results.json").read_text())
 
@@ -204,26 +225,32 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=list(SIZES))
     parser.add_argument("--profile", action="store_true", help="sample each run of the largest size with py-spy and report where its time went")
     parser.add_argument("--labelled", action="store_true", help="keep the rooms' label files (the score stage then evaluates every checkpoint on them)")
+    parser.add_argument("--rooms-per-task", type=int, default=ROOMS_PER_TASK, help=f"the flow's rooms per task of a per-room stage (default {ROOMS_PER_TASK}; 1 is a task per room)")
     parser.add_argument("--write", action="store_true")
     parser.add_argument("--child", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--root", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child is not None:
-        (args.root / "results.json").write_text(json.dumps(child(args.child, args.root, args.profile, args.labelled)))
+        (args.root / "results.json").write_text(json.dumps(child(args.child, args.root, args.profile, args.labelled, args.rooms_per_task)))
         return
 
     with tempfile.TemporaryDirectory() as home:
         server, url = start_server(Path(home))
         try:
             sizes = sorted(args.sizes)
-            results = {rooms: run_size(rooms, url, args.profile and rooms == sizes[-1], args.labelled) for rooms in sizes}
+            results = {rooms: run_size(rooms, url, args.profile and rooms == sizes[-1], args.labelled, args.rooms_per_task) for rooms in sizes}
         finally:
             os.killpg(server.pid, signal.SIGTERM)
             server.wait(timeout=60)
-    report = {"results": results, "labelled": args.labelled}
+    report = {"results": results, "labelled": args.labelled, "rooms_per_task": args.rooms_per_task}
     print(json.dumps(report, indent=1))
     if args.write:
-        write_section("pipeline_scale_labelled" if args.labelled else "pipeline_scale", render(report))
+        write_section(section_name(args.labelled, args.rooms_per_task), render(report))
+
+
+def section_name(labelled: bool, rooms_per_task: int) -> str:
+    """BENCHMARKS.md's section: one per kind of room and, besides the default, per rooms per task."""
+    return "pipeline_scale" + ("_labelled" if labelled else "") + ("" if rooms_per_task == ROOMS_PER_TASK else f"_{rooms_per_task}_per_task")
 
 
 def marginal(results: dict, run: str, small: int, large: int) -> float:
@@ -243,9 +270,9 @@ def render(report: dict) -> str:
                 f"| {rooms} | {run} | {r['seconds']:.1f} | {1000 * r['seconds'] / rooms:.0f} | {r['server_catch_up_s']:.0f} | {per_stage} | {r['peak_rss_mib']:.0f} | {r['task_runs']} | {r['files_written']} | {r['workdir_mib']:.1f} |"
             )
     partial = "" if sizes == list(SIZES) else f" (PARTIAL: {', '.join(map(str, sizes))} rooms of {', '.join(map(str, SIZES))})"
-    labelled = report.get("labelled", False)
+    labelled, per_task = report.get("labelled", False), report.get("rooms_per_task", 1)
     lines = [
-        f"## Pipeline at building scale: cost per room (flow `adapt`), {'labelled' if labelled else 'unlabelled'} rooms{partial}",
+        f"## Pipeline at building scale: cost per room (flow `adapt`), {'labelled' if labelled else 'unlabelled'} rooms, {per_task} {'room' if per_task == 1 else 'rooms'} per task{partial}",
         "",
         f"Rooms of {VIEWS} views at {HEIGHT}x{2 * HEIGHT} (the model reads them at 256x512), "
         + ("with their labels, so the score stage evaluates every checkpoint on them; " if labelled else "without labels, as a user's capture comes; ")
@@ -253,7 +280,8 @@ def render(report: dict) -> str:
         "One Prefect server (SQLite) for all runs, each size in its own process from an empty work directory. Stage times are the Prefect task runs' run time "
         "summed over the stage (tasks run 4 at a time on threads, so they add up to more than the wall time). Server catch-up: how long after the flow returned "
         "the server took to record all of its task runs (they arrive as events); the next run waits for it. Command: `.venv/bin/python benchmarks/pipeline_scale.py"
-        + (f" --sizes {' '.join(map(str, sizes))}" if partial else "") + " --profile --write" + (" --labelled" if labelled else "") + "`.",
+        + (f" --sizes {' '.join(map(str, sizes))}" if partial else "") + ("" if per_task == ROOMS_PER_TASK else f" --rooms-per-task {per_task}")
+        + " --profile --write" + (" --labelled" if labelled else "") + "`.",
         "",
         "| rooms | run | wall s | ms per room | server catch-up s | per room per stage (ms of task run time) | peak RSS of the flow process (MiB) | task runs | files written | work directory (MiB) |",
         "|---:|---|---:|---:|---:|---|---:|---:|---:|---:|",
@@ -283,6 +311,11 @@ def render(report: dict) -> str:
             f"| one added room to {large} / (cold {sizes[0]}-room run + the fine-tune) | {added:.2f} | {TARGETS['added_over_cold_1_plus_fine_tune']} | {verdict(added, TARGETS['added_over_cold_1_plus_fine_tune'])} |",
             f"| peak memory of the flow process | {peak:.2f} GiB | {TARGETS['peak_gib']} GiB | {verdict(peak, TARGETS['peak_gib'])} |",
         ]
+    if all("tables" in results[rooms] for rooms in sizes):
+        lines += ["", "The tables after the added room's run, each read whole by one DuckDB query (`SELECT * FROM read_parquet('<workdir>/tables/<table>/*/*.parquet')` "
+                  "into Arrow, a fresh connection; one file per room per table):", "",
+                  "| rooms | table | files | rows | query s |", "|---:|---|---:|---:|---:|",
+                  *(f"| {rooms} | `{name}` | {t['files']} | {t['rows']} | {t['seconds']:.2f} |" for rooms in sizes for name, t in results[rooms]["tables"].items())]
     largest = results[sizes[-1]]
     if all("hotspots" in largest[run] for run in RUNS):
         shares = [{name: share for name, share in largest[run]["hotspots"]} for run in RUNS]

@@ -1,11 +1,12 @@
 """The Prefect flow ``adapt``: ingest -> infer -> pseudo-label -> fine-tune -> score -> register.
 
-Every stage but register is a task per room (fine-tune: per configuration), fanned out with
-``.submit`` and cached across flow runs on the content hash of what it reads (DESIGN 7, 10):
-ingest on the room's file bytes, infer on the images and the checkpoint bytes, pseudo-label
-on that and the poses, fine-tune on all of it and its settings, score on the checkpoints. A
-re-run with nothing new computes nothing; a new room computes its own ingest, infer and
-pseudo-label tasks (and the fine-tune, whose data changed). Transient errors (I/O, a tracking
+The per-room stages run in tasks of ``rooms_per_task`` rooms, fine-tune in one task per
+configuration, all fanned out with ``.submit`` and (register excepted) cached across flow runs
+on the content hash of what they read, room by room (DESIGN 7, 10): ingest on the room's file
+bytes, infer on the images and the checkpoint bytes, pseudo-label on that and the poses,
+fine-tune on all of it and its settings, score on the checkpoints. A re-run with nothing new
+computes nothing; a new room computes its own ingest, infer and pseudo-label rows (and the
+fine-tune, whose data changed). Transient errors (I/O, a tracking
 server that does not answer) retry with backoff; a room that fails validation is reported and
 set aside, never retried, and does not fail the run. The tasks and their declaration
 (``STAGES``) are in :mod:`flows.stages`, their cache keys in :mod:`flows.keys`.
@@ -36,11 +37,12 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from flows import keys, tracking
 from flows.arguments import TASK_RUNNERS, check_arguments, check_choice, writable_workdir
 from flows.keys import digest
-from flows.stages import CONTENT, SCALE_STAGE, STAGE, STAGES, FineTune, IngestedRoom
+from flows.stages import SCALE_STAGE, STAGE, STAGES, FineTune, IngestedRoom
+from flows.tasking import CONTENT, ROOMS_PER_TASK, RoomOutcome, run_room_stage
 from mlc.models.checkpoints import file_sha256, resolve_checkpoint
-from mlc.scenes.mvl import first_listing, listed_elsewhere, read_scene_metadata, room_fingerprint
+from mlc.scenes.mvl import first_listing, listed_elsewhere, owned_by, read_scene_metadata, room_fingerprint
 from mlc.selection import DEFAULT_SELECTION, lowest_score
-from mlc.tables import partition_provenance, read_partition
+from mlc.tables import read_partition
 from mlc.training.self_training import ADAPT_LEARNING_RATES, ADAPT_RECIPE, SelfTrainingConfig, another_round
 
 @dataclass
@@ -74,10 +76,8 @@ class Progress:
         return [f for f in self.failures if not STAGE[f["stage"]].per_room]
 
     def settle(self, stage: str, futures: dict[str, PrefectFuture]) -> dict[str, Any]:
-        """Wait for one stage; count its states; return the results of the rooms that succeeded."""
+        """Wait for one stage of per-run tasks; count their states; return the results of those that succeeded."""
         wait(list(futures.values()))
-        if futures and STAGE[stage].summary == "when run":
-            self.stages.setdefault(stage, StageCounts())
         results = {}
         for name, future in futures.items():
             state = future.state
@@ -88,6 +88,20 @@ class Progress:
             else:
                 self.failures.append({"stage": stage, "name": name, "reason": str(future.result(raise_on_failure=False))})
         return results
+
+    def settle_rooms(self, stage: str, outcomes: dict[str, RoomOutcome], failed: dict[str, str]) -> dict[str, Any]:
+        """Count a per-room stage room by room (``failed``: the rooms of tasks that failed, with
+        the failure); record the failures; return the results of the rooms that succeeded."""
+        if (outcomes or failed) and STAGE[stage].summary == "when run":
+            self.stages.setdefault(stage, StageCounts())
+        reasons = failed | {room: outcome.error for room, outcome in outcomes.items() if outcome.error is not None}
+        self.failures.extend({"stage": stage, "name": room, "reason": reason} for room, reason in reasons.items())
+        succeeded = {room: outcome for room, outcome in outcomes.items() if outcome.error is None}
+        if counts := self.stages.get(stage):
+            counts.failed += len(reasons)
+            counts.cached += sum(outcome.reused for outcome in succeeded.values())
+            counts.computed += sum(not outcome.reused for outcome in succeeded.values())
+        return {room: outcome.result for room, outcome in succeeded.items()}
 
 
 @dataclass
@@ -102,6 +116,7 @@ class FlowRun:
     uri: str
     experiment: str
     aggregate: str
+    rooms_per_task: int = ROOMS_PER_TASK
     progress: Progress = field(default_factory=Progress)
     ingested: dict[str, IngestedRoom] = field(default_factory=dict)
     tasks: dict[str, Any] = field(init=False)
@@ -114,44 +129,39 @@ class FlowRun:
     def tables(self) -> str:
         return str(self.work / "tables")
 
-    def room_stage(self, stage: str, tables: str, jobs: dict[str, tuple[tuple, str]]) -> dict[str, Any]:
-        """Submit a per-room stage, ``{room: (arguments, content key)}``; a room whose table no
-        longer carries its key (replaced by another run, or removed) is computed again."""
-        futures = {}
-        for room, (arguments, key) in jobs.items():
-            current = key in partition_provenance(Path(tables), STAGE[stage].table, room)
-            task = self.tasks[stage] if current else self.tasks[stage].with_options(refresh_cache=True)
-            futures[room] = task.submit(*arguments, content_key=key)
-        return self.progress.settle(stage, futures)
+    def room_stage(self, stage: str, tables: str, shared: tuple, jobs: dict[str, tuple[tuple, str]]) -> dict[str, Any]:
+        """Run a per-room stage (:func:`flows.tasking.run_room_stage`), count it room by room and
+        return the results of the rooms that succeeded."""
+        definition = STAGE[stage]
+        outcomes, failed = run_room_stage(self.tasks[stage], definition.table, definition.code, tables, shared, jobs, self.rooms_per_task)
+        return self.progress.settle_rooms(stage, outcomes, failed)
 
     def ingest(self, scenes: dict[str, list], up_to_scale: bool) -> dict[str, IngestedRoom]:
         owner = first_listing(scenes)
-        self.ingested = self.room_stage("ingest", self.tables, {
-            room: ((self.data, self.split, room, names, owner, up_to_scale, self.tables),
+        self.ingested = self.room_stage("ingest", self.tables, (self.data, self.split, up_to_scale), {
+            room: ((names, owned_by(names, owner)),
                    keys.ingest_key(self.split, room, up_to_scale, listed_elsewhere(names, owner, room), room_fingerprint(Path(self.data), names)))
             for room, names in scenes.items()
         })
         return self.ingested
 
     def infer(self, checkpoint: Path, checkpoint_sha: str, tables: str, rooms: Iterable[str]) -> dict[str, str]:
-        return self.room_stage("infer", tables, {
-            room: ((self.data, self.split, room, self.ingested[room].frames, str(checkpoint), checkpoint_sha, tables), keys.infer_key(self.ingested[room].images_key, checkpoint_sha))
-            for room in rooms
+        return self.room_stage("infer", tables, (self.data, self.split, str(checkpoint), checkpoint_sha), {
+            room: ((self.ingested[room].frames,), keys.infer_key(self.ingested[room].images_key, checkpoint_sha)) for room in rooms
         })
 
     def scales(self, rooms: Iterable[str], checkpoint_sha: str) -> dict[str, float]:
         """Per room, 1 for metric poses, else the scale recovered from its boundaries (a room that cannot be scaled is set aside)."""
         rooms = list(rooms)
-        recovered = self.room_stage(SCALE_STAGE, self.tables, {
-            room: ((self.data, self.split, room, self.ingested[room].frames, self.tables), keys.scale_key(SCALE_STAGE, self.ingested[room].images_key, self.ingested[room].poses_key, checkpoint_sha))
+        recovered = self.room_stage(SCALE_STAGE, self.tables, (self.data, self.split), {
+            room: ((self.ingested[room].frames,), keys.scale_key(SCALE_STAGE, self.ingested[room].images_key, self.ingested[room].poses_key, checkpoint_sha))
             for room in rooms if self.ingested[room].up_to_scale
         })
         return {room: 1.0 for room in rooms if not self.ingested[room].up_to_scale} | recovered
 
     def pseudo_label(self, checkpoint_sha: str, tables: str, scales: dict[str, float]) -> dict[str, str]:
-        return self.room_stage("pseudo_labels", tables, {
-            room: ((self.data, self.split, room, self.ingested[room].frames, scale, self.aggregate, tables),
-                   keys.pseudo_labels_key(self.ingested[room].images_key, self.ingested[room].poses_key, scale, checkpoint_sha, self.aggregate))
+        return self.room_stage("pseudo_labels", tables, (self.data, self.split, self.aggregate), {
+            room: ((self.ingested[room].frames, scale), keys.pseudo_labels_key(self.ingested[room].images_key, self.ingested[room].poses_key, scale, checkpoint_sha, self.aggregate))
             for room, scale in scales.items()
         })
 
@@ -172,9 +182,8 @@ class FlowRun:
 
     def score(self, rooms: dict[str, tuple[str, ...]], fine_tunes: list[FineTune], pseudo_label_sources: list[tuple[str, str]]) -> None:
         checkpoints = keys.checkpoints_key(run.key for run in fine_tunes)
-        self.room_stage("score", self.tables, {
-            room: ((self.data, self.split, room, frames, self.ingested[room].has_gt, fine_tunes, pseudo_label_sources, self.aggregate, self.tables), keys.score_key(self.ingested[room].files_key, checkpoints))
-            for room, frames in rooms.items()
+        self.room_stage("score", self.tables, (self.data, self.split, fine_tunes, pseudo_label_sources, self.aggregate), {
+            room: ((frames, self.ingested[room].has_gt), keys.score_key(self.ingested[room].files_key, checkpoints)) for room, frames in rooms.items()
         })
 
     def register(self, rooms: dict[str, tuple[str, ...]], scales: dict[str, float], winner: FineTune, parent: Path, parent_sha: str, data_key: str, model_name: str) -> dict | None:
@@ -202,9 +211,9 @@ def adapt(
     workdir: str = ".mlc",
     model_name: str = tracking.MODEL_NAME,
     poses: str | None = None,
-    selection: str = DEFAULT_SELECTION,
-    rounds: int = 1,
+    selection: str = DEFAULT_SELECTION, rounds: int = 1,
     loss: str = ADAPT_RECIPE.loss,
+    rooms_per_task: int = ROOMS_PER_TASK,
 ) -> dict:
     """Adapt a layout model to the rooms of ``data_dir`` without labels; register the checkpoint of lowest selection score.
 
@@ -218,14 +227,15 @@ def adapt(
     ``poses``: ``metric`` or ``up-to-scale`` (default: what the scene list's metadata declares);
     the scale of an up-to-scale room (and of one whose frames give no ``cam_h``) is recovered
     from the boundaries before its pseudo-labels. ``loss``: ``wbc`` (weighted by the pseudo-labels'
-    std, the paper's) or ``l1``. Returns the JSON summary of ``mlc adapt``.
+    std, the paper's) or ``l1``. ``rooms_per_task``: rooms per task of the per-room stages
+    (:data:`flows.tasking.ROOMS_PER_TASK`). Returns the JSON summary of ``mlc adapt``.
     """
-    scenes = check_arguments(data_dir, split, poses=poses, aggregate=aggregate, selection=selection, rounds=rounds, loss=loss)
+    scenes = check_arguments(data_dir, split, poses=poses, aggregate=aggregate, selection=selection, rounds=rounds, loss=loss, rooms_per_task=rooms_per_task)
     config = replace(ADAPT_RECIPE, epochs=epochs, batch_size=batch_size, aggregate=aggregate, std_floor=std_floor, selection=selection, loss=loss)
     configs = [replace(config, lr=lr) for lr in learning_rates or ADAPT_LEARNING_RATES]
     work = writable_workdir(workdir)
     uri = tracking.tracking_uri(work)
-    run = FlowRun(data=str(Path(data_dir).resolve()), split=split, work=work, uri=uri, experiment=tracking.experiment_id(uri, work), aggregate=aggregate)
+    run = FlowRun(data=str(Path(data_dir).resolve()), split=split, work=work, uri=uri, experiment=tracking.experiment_id(uri, work), aggregate=aggregate, rooms_per_task=rooms_per_task)
     parent = local_checkpoint(checkpoint, uri, work)
     parent_sha = file_sha256(parent)
     up_to_scale = (poses or read_scene_metadata(Path(run.data), split)["poses"]) == "up-to-scale"

@@ -24,7 +24,7 @@ def check_choice(name: str, value: str | None, allowed: tuple[str | None, ...]) 
 
 def check_arguments(
     data_dir: str, split: str, *, task_runner: str = "thread", poses: str | None = None, aggregate: str = ADAPT_RECIPE.aggregate, selection: str = DEFAULT_SELECTION, rounds: int = 1,
-    loss: str = ADAPT_RECIPE.loss,
+    loss: str = ADAPT_RECIPE.loss, rooms_per_task: int = 1,
 ) -> dict:
     """Every check on the flow's arguments, cheap enough to run before a server starts (the CLI does).
 
@@ -37,6 +37,8 @@ def check_arguments(
     check_selection(selection)
     if rounds < 1:
         raise ValueError(f"rounds must be at least 1, got {rounds}")
+    if rooms_per_task < 1:
+        raise ValueError(f"rooms per task must be at least 1, got {rooms_per_task}")
     return read_scene_list(Path(data_dir), split)
 
 

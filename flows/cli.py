@@ -311,6 +311,7 @@ def adapt(
     selection: Annotated[str | None, typer.Option(help="Label-free score that selects the epoch and learning rate: official, scale_free, density or vote_spread (default: the benchmark's winner, see BENCHMARKS.md).")] = None,
     rounds: Annotated[int, typer.Option(min=1, help="Self-training rounds: re-label with the selected model and fine-tune again, while the selection score improves.")] = 1,
     loss: Annotated[str, typer.Option(help="Fine-tuning loss: l1 (the default, measured: BENCHMARKS.md) or wbc (weighted by the pseudo-labels' uncertainty, the paper's).")] = "l1",
+    rooms_per_task: Annotated[int, typer.Option(min=1, help="Rooms per Prefect task of the per-room stages: fewer spread a small building over more workers, more cost less orchestration.")] = 16,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Run the Prefect flow `adapt`: pseudo-label, fine-tune, select without labels and register the winner in MLflow."""
@@ -323,7 +324,7 @@ def adapt(
     selection = selection or DEFAULT_SELECTION
     try:
         # Before a Prefect server or a Dask cluster starts, so that a mistake is one line and costs nothing.
-        check_arguments(str(data_dir), split, task_runner=task_runner, poses=poses, aggregate=aggregate, selection=selection, rounds=rounds, loss=loss)
+        check_arguments(str(data_dir), split, task_runner=task_runner, poses=poses, aggregate=aggregate, selection=selection, rounds=rounds, loss=loss, rooms_per_task=rooms_per_task)
         writable_workdir(str(workdir))
     except (ValueError, DataDirError, UnusableWorkdir) as error:
         typer.echo(f"error: {error}", err=True)
@@ -335,7 +336,7 @@ def adapt(
             summary = run_adapt(
                 task_runner, dask_address, data_dir=str(data_dir), checkpoint=checkpoint, split=split, epochs=epochs,
                 learning_rates=lr or None, batch_size=batch_size, workdir=str(workdir), poses=poses,
-                aggregate=aggregate, selection=selection, rounds=rounds, loss=loss,
+                aggregate=aggregate, selection=selection, rounds=rounds, loss=loss, rooms_per_task=rooms_per_task,
             )
     except (DataDirError, CheckpointError, FileNotFoundError, UnusableWorkdir) as error:
         typer.echo(f"error: {error}", err=True)

@@ -48,6 +48,16 @@ def pseudo_labels_key(images: str, poses: str, scale: float, checkpoint_sha: str
     return digest("pseudo_labels", images, poses, scale, checkpoint_sha, aggregate)
 
 
+def room_rows_key(stage_key: str, code: str) -> str:
+    """A room's rows of a per-room stage: its stage key and the code of the stage that writes them."""
+    return digest("rows", stage_key, code)
+
+
+def chunk_key(room_keys: Iterable[str]) -> str:
+    """A task of a per-room stage: the row keys of its rooms, in order."""
+    return digest("chunk", list(room_keys))
+
+
 def data_key(rooms: Iterable[tuple[str, str, str, float]], parent_sha: str, aggregate: str) -> str:
     """Everything a fine-tune learns from: per room (name, images, poses, scale), the parent checkpoint, the aggregate."""
     return digest(list(rooms), parent_sha, aggregate)

@@ -4,28 +4,29 @@ Every stage but register is cached on the content hash of what it reads (``conte
 functions of :mod:`flows.keys`) plus the task's source, never the run id, so a new flow run hits
 the cache of the last one; transient errors (I/O, a tracking server that does not answer) retry
 with backoff, while a room that breaks a rule of the format (:class:`InvalidInput`) or a full
-disk fails at once. The tasks are thin: the work is in :mod:`mlc`, MLflow in :mod:`flows.tracking`.
+disk fails at once (:mod:`flows.tasking`). A per-room stage's task takes a chunk of rooms and
+keeps per-room semantics inside it (:func:`flows.tasking.each_room`). The tasks are thin: the work is in
+:mod:`mlc`, MLflow in :mod:`flows.tracking`.
 """
 
 from __future__ import annotations
 
 import contextlib
-import errno
+import functools
+import inspect
+import json
 import threading
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Callable, Literal
 
 import numpy as np
 from prefect import get_run_logger, task
-from prefect.cache_policies import TASK_SOURCE, CachePolicy
 from prefect.concurrency.sync import concurrency
-from prefect.context import TaskRunContext
-from prefect.states import State
-from prefect.tasks import exponential_backoff
 
 from flows import keys, tracking
 from flows.keys import digest
+from flows.tasking import CONTENT, RETRIES, RoomJob, RoomOutcome, each_room, reuse_partition
 from mlc.evaluation import evaluate_rooms, score_predictions
 from mlc.inference import best_device, predict_boundaries, room_predictions
 from mlc.models.checkpoints import file_sha256, load_horizonnet
@@ -34,7 +35,7 @@ from mlc.pseudo_labels import multiview_pseudo_labels
 from mlc.scale import recover_scale
 from mlc.scenes.files import InvalidInput
 from mlc.scenes.mvl import Room, load_room
-from mlc.tables import boundaries_table, boundary_columns, frames_table, frames_with_scale, ground_truth_by_epoch, partition_provenance, pseudo_label_kind, pseudo_labels_table, read_partition, scores_table, write_partition
+from mlc.tables import boundaries_table, boundary_columns, frames_table, frames_with_scale, ground_truth_by_epoch, partition_notes, partition_provenance, predictions_of, pseudo_label_kind, pseudo_labels_table, read_partition, scores_table, write_partition
 from mlc.selection import DEFAULT_SELECTION, champion_score
 from mlc.training.self_training import EpochScore, RoomPseudoLabels, SelfTrainingConfig, dataset_score, self_train
 
@@ -68,31 +69,6 @@ class ProcessTurns:
 IN_PROCESS_FINE_TUNE = ProcessTurns()
 
 
-def _content_key(context: TaskRunContext, inputs: dict[str, Any]) -> str:
-    return inputs["content_key"]
-
-
-# The cache key is what the task reads (passed in as ``content_key``) plus the task's source;
-# never the run id, so a new flow run hits the cache of the last one.
-CONTENT = CachePolicy.from_cache_key_fn(_content_key) + TASK_SOURCE
-
-
-# A full disk, a file-size limit, a read-only or forbidden place: retrying cannot help.
-LASTING_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EACCES, errno.EPERM}
-
-
-def is_transient(task, task_run, state: State) -> bool:
-    """Retry I/O errors and a tracking server that does not answer; a validation failure or a
-    full disk would fail again, so they are not retried."""
-    error = state.result(raise_on_failure=False)
-    if isinstance(error, InvalidInput) or (isinstance(error, OSError) and error.errno in LASTING_ERRNOS):
-        return False
-    return isinstance(error, (OSError, TimeoutError)) or tracking.is_unreachable(error)
-
-
-RETRIES = dict(retries=3, retry_delay_seconds=exponential_backoff(backoff_factor=2), retry_jitter_factor=0.5, retry_condition_fn=is_transient)
-
-
 class RoomRejected(InvalidInput):
     """A room with fewer than two valid frames."""
 
@@ -123,63 +99,104 @@ def reload_room(data_dir: str, split: str, room: str, frames: tuple[str, ...], s
     return loaded if scale == 1.0 else loaded.rescaled(scale)
 
 
-@task(task_run_name="ingest-{room}", cache_policy=CONTENT, **RETRIES)
-def ingest_room(data_dir: str, split: str, room: str, names: list, owner: dict[str, str], declared_up_to_scale: bool, tables: str, content_key: str) -> IngestedRoom:
-    """Validate one room and write its ``frames`` rows (rejected frames with their reasons)."""
+def ingest_room(data_dir: str, split: str, declared_up_to_scale: bool, tables: str, job: RoomJob) -> IngestedRoom:
+    """Validate one room (``job.inputs``: its frame names and the room listing each first) and write
+    its ``frames`` rows (rejected frames with their reasons), with what ingest hands on."""
+    names, owner = job.inputs
+    room = job.room
     loaded, rejected = load_room(Path(data_dir), split, room, names, owner)
     frames = list(loaded.frames) if loaded else []
     up_to_scale = loaded is not None and loaded.needs_scale(declared_up_to_scale)
     image_sha = {f.name: file_sha256(f.image_path) for f in frames}
-    rows = frames_table(room, frames, [r for r in rejected if r.kind == "frame"], image_sha, scale=None if up_to_scale else 1.0)
-    write_partition(Path(tables), "frames", room, rows, provenance=[content_key])
-    for rejection in rejected:
-        get_run_logger().warning("rejected %s %s (%s): %s", rejection.kind, rejection.name, rejection.path, rejection.reason)
-    if loaded is None:
-        raise RoomRejected(rejected[-1].reason)
-    return IngestedRoom(
+    ingested = None if loaded is None else IngestedRoom(
         room=room,
         frames=tuple(f.name for f in frames),
-        files_key=content_key,
+        files_key=job.key,
         images_key=keys.images_key((f.name, image_sha[f.name]) for f in frames),
         poses_key=keys.poses_key((f.name, f.geometry.to_json()) for f in frames),
         has_gt=any(f.label_path is not None for f in frames),
         up_to_scale=up_to_scale,
     )
+    outcome = {"ingested": asdict(ingested)} if ingested else {"rejected": rejected[-1].reason}
+    rows = frames_table(room, frames, [r for r in rejected if r.kind == "frame"], image_sha, scale=None if up_to_scale else 1.0)
+    write_partition(Path(tables), "frames", room, rows, provenance=[job.key], notes={INGEST_NOTE: json.dumps(outcome)})
+    for rejection in rejected:
+        get_run_logger().warning("rejected %s %s (%s): %s", rejection.kind, rejection.name, rejection.path, rejection.reason)
+    if ingested is None:
+        raise RoomRejected(outcome["rejected"])
+    return ingested
 
 
-@task(task_run_name="infer-{room}", cache_policy=CONTENT, **RETRIES)
-def infer_room(data_dir: str, split: str, room: str, frames: tuple[str, ...], checkpoint: str, checkpoint_sha: str, tables: str, content_key: str) -> str:
-    """Predict the room's boundaries with one checkpoint; write its ``boundaries`` rows."""
-    loaded = reload_room(data_dir, split, room, frames)
-    model = load_horizonnet(Path(checkpoint)).to(best_device())
-    phi = np.stack(predict_boundaries(model, loaded.frames))
-    return str(write_partition(Path(tables), "boundaries", room, boundaries_table(room, list(frames), phi, checkpoint_sha), provenance=[content_key]))
+INGEST_NOTE = "mlc.ingest"  # the frames file's note of what ingest handed on, so a reused room needs no validation
+
+
+def reuse_ingest(tables: str, job: RoomJob) -> RoomOutcome:
+    outcome = json.loads(partition_notes(Path(tables), "frames", job.room)[INGEST_NOTE])
+    if "rejected" in outcome:
+        return RoomOutcome(error=outcome["rejected"], reused=True)
+    return RoomOutcome(result=IngestedRoom(**{**outcome["ingested"], "frames": tuple(outcome["ingested"]["frames"])}), reused=True)
+
+
+@task(task_run_name="ingest-{label}", cache_policy=CONTENT, **RETRIES)
+def ingest_rooms(data_dir: str, split: str, declared_up_to_scale: bool, tables: str, jobs: list[RoomJob], label: str, content_key: str) -> dict[str, RoomOutcome]:
+    """Ingest a chunk of rooms (:func:`ingest_room`)."""
+    return each_room(jobs, tables, "frames", lambda job: ingest_room(data_dir, split, declared_up_to_scale, tables, job), lambda job: reuse_ingest(tables, job))
+
+
+@task(task_run_name="infer-{label}", cache_policy=CONTENT, **RETRIES)
+def infer_rooms(data_dir: str, split: str, checkpoint: str, checkpoint_sha: str, tables: str, jobs: list[RoomJob], label: str, content_key: str) -> dict[str, RoomOutcome]:
+    """Predict the boundaries of a chunk of rooms (``job.inputs``: the frames) with one checkpoint,
+    loaded once for the chunk; write each room's ``boundaries`` rows."""
+    model = functools.cache(lambda: load_horizonnet(Path(checkpoint)).to(best_device()))
+
+    def infer(job: RoomJob) -> str:
+        (frames,) = job.inputs
+        phi = np.stack(predict_boundaries(model(), reload_room(data_dir, split, job.room, frames).frames))
+        return str(write_partition(Path(tables), "boundaries", job.room, boundaries_table(job.room, list(frames), phi, checkpoint_sha), provenance=[job.key]))
+
+    return each_room(jobs, tables, "boundaries", infer, reuse_partition(tables, "boundaries"))
 
 
 def read_boundaries(tables: str, room: str) -> np.ndarray:
     return boundary_columns(read_partition(Path(tables), "boundaries", room), "phi")
 
 
-@task(task_run_name="scale-{room}", cache_policy=CONTENT, **RETRIES)
-def scale_room(data_dir: str, split: str, room: str, frames: tuple[str, ...], tables: str, content_key: str) -> float:
-    """Recover an up-to-scale room's scale from its boundaries; record it in the room's ``frames`` rows."""
-    loaded = reload_room(data_dir, split, room, frames)
-    estimate = recover_scale(read_boundaries(tables, room), loaded.poses, loaded.cam_h)
+def scale_room(data_dir: str, split: str, tables: str, job: RoomJob) -> float:
+    """Recover an up-to-scale room's scale (``job.inputs``: its frames) from its boundaries; record it in the room's ``frames`` rows."""
+    (frames,) = job.inputs
+    loaded = reload_room(data_dir, split, job.room, frames)
+    estimate = recover_scale(read_boundaries(tables, job.room), loaded.poses, loaded.cam_h)
     if estimate.scale is None:
         raise RoomUnscalable(f"unscalable: {estimate.reason}")
-    rows = frames_with_scale(read_partition(Path(tables), "frames", room), estimate.scale)
-    write_partition(Path(tables), "frames", room, rows, provenance=[*partition_provenance(Path(tables), "frames", room), content_key])
-    get_run_logger().info("room %s: scale %.4g", room, estimate.scale)
+    previous = read_partition(Path(tables), "frames", job.room)
+    write_partition(Path(tables), "frames", job.room, frames_with_scale(previous, estimate.scale), provenance=[*partition_provenance(Path(tables), "frames", job.room), job.key])
+    get_run_logger().info("room %s: scale %.4g", job.room, estimate.scale)
     return estimate.scale
 
 
-@task(task_run_name="pseudo-labels-{room}", cache_policy=CONTENT, **RETRIES)
-def pseudo_label_room(data_dir: str, split: str, room: str, frames: tuple[str, ...], scale: float, aggregate: str, tables: str, content_key: str) -> str:
-    """Multi-view pseudo-labels of one room from its boundaries; write its ``pseudo_labels`` rows."""
-    loaded = reload_room(data_dir, split, room, frames, scale)
-    labels = multiview_pseudo_labels(read_boundaries(tables, room), loaded.poses, loaded.cam_h, aggregate)
-    rows = pseudo_labels_table(room, list(frames), labels.phi, labels.std, labels.support, digest(aggregate))
-    return str(write_partition(Path(tables), "pseudo_labels", room, rows, provenance=[content_key]))
+def reuse_scale(tables: str, job: RoomJob) -> RoomOutcome:
+    scales = {s for s in read_partition(Path(tables), "frames", job.room).column("scale").to_pylist() if s is not None}
+    return RoomOutcome(result=scales.pop(), reused=True)
+
+
+@task(task_run_name="scale-{label}", cache_policy=CONTENT, **RETRIES)
+def scale_rooms(data_dir: str, split: str, tables: str, jobs: list[RoomJob], label: str, content_key: str) -> dict[str, RoomOutcome]:
+    """Recover the scale of a chunk of up-to-scale rooms (:func:`scale_room`)."""
+    return each_room(jobs, tables, "frames", lambda job: scale_room(data_dir, split, tables, job), lambda job: reuse_scale(tables, job))
+
+
+@task(task_run_name="pseudo-labels-{label}", cache_policy=CONTENT, **RETRIES)
+def pseudo_label_rooms(data_dir: str, split: str, aggregate: str, tables: str, jobs: list[RoomJob], label: str, content_key: str) -> dict[str, RoomOutcome]:
+    """Multi-view pseudo-labels of a chunk of rooms (``job.inputs``: frames and scale) from their boundaries; write each room's ``pseudo_labels`` rows."""
+
+    def pseudo_label(job: RoomJob) -> str:
+        frames, scale = job.inputs
+        loaded = reload_room(data_dir, split, job.room, frames, scale)
+        labels = multiview_pseudo_labels(read_boundaries(tables, job.room), loaded.poses, loaded.cam_h, aggregate)
+        rows = pseudo_labels_table(job.room, list(frames), labels.phi, labels.std, labels.support, digest(aggregate))
+        return str(write_partition(Path(tables), "pseudo_labels", job.room, rows, provenance=[job.key]))
+
+    return each_room(jobs, tables, "pseudo_labels", pseudo_label, reuse_partition(tables, "pseudo_labels"))
 
 
 def read_pseudo_labels(tables: str, room: Room) -> RoomPseudoLabels:
@@ -220,6 +237,8 @@ def fine_tune(
     logger = get_run_logger()
     loaded = {name: reload_room(data_dir, split, name, frames, scales[name]) for name, frames in rooms.items()}
     pseudo = {name: read_pseudo_labels(tables, room) for name, room in loaded.items()}
+    start_sha = file_sha256(Path(checkpoint))  # the round's boundaries are its predictions, epoch 0's: not predicted again
+    known = {name: phi for name, frames in rooms.items() if (phi := predictions_of(Path(tables), name, frames, start_sha)) is not None}
     run_name = f"adapt-lr{config.lr:g}" if round_number == 1 else f"adapt-round{round_number}-lr{config.lr:g}"
     run_id = tracking.open_run(uri, experiment, content_key, run_name, {"data_dir": data_dir, "split": split})
     settings = {k: v for k, v in asdict(config).items() if k != "augmentation"}
@@ -236,7 +255,7 @@ def fine_tune(
         model = load_horizonnet(Path(checkpoint)).to(best_device())
         # One fine-tune at a time per Prefect server when the limit exists (infra/stack.sh creates it); none otherwise.
         with IN_PROCESS_FINE_TUNE, concurrency(FINE_TUNE_LIMIT, occupy=1, strict=False):
-            record = self_train(model, loaded, pseudo, Path(out_dir), config, metadata={"parent": checkpoint}, on_epoch=log_epoch)
+            record = self_train(model, loaded, pseudo, Path(out_dir), config, metadata={"parent": checkpoint}, on_epoch=log_epoch, start_predictions=known)
         for entry in record.epochs:  # epochs an interrupted run completed but could not log
             log_epoch(entry)
         tracking.client(uri).set_tag(run_id, "selected_epoch", str(record.selected_epoch))
@@ -247,34 +266,41 @@ def fine_tune(
     return FineTune(key=content_key, run_id=run_id, lr=config.lr, epochs=epochs, selected_epoch=record.selected_epoch, selection=config.selection, round_number=round_number)
 
 
-@task(task_run_name="score-{room}", cache_policy=CONTENT, **RETRIES)
-def score_room(
-    data_dir: str, split: str, room: str, frames: tuple[str, ...], has_gt: bool, fine_tunes: list[FineTune], pseudo_labels: list[tuple[str, str]], aggregate: str, tables: str, content_key: str
-) -> str:
-    """The ``scores`` rows of one room: the selection score and H_MLC of every checkpoint, and GT
-    metrics where labels exist, also of the pseudo-labels the fine-tunes learned from
-    (``pseudo_labels``: per round, the checkpoint that predicted them and the tables holding them).
+@task(task_run_name="score-{label}", cache_policy=CONTENT, **RETRIES)
+def score_rooms(
+    data_dir: str, split: str, fine_tunes: list[FineTune], pseudo_labels: list[tuple[str, str]], aggregate: str, tables: str, jobs: list[RoomJob], label: str, content_key: str
+) -> dict[str, RoomOutcome]:
+    """The ``scores`` rows of a chunk of rooms (``job.inputs``: frames and whether labels exist):
+    the selection score and H_MLC of every checkpoint, and GT metrics where labels exist, also
+    of the pseudo-labels the fine-tunes learned from (``pseudo_labels``: per round, the
+    checkpoint that predicted them and the tables holding them).
 
     The labels are read here only, after training and selection: nothing downstream of this
     table trains or selects.
     """
-    loaded = reload_room(data_dir, split, room, frames) if has_gt else None
-    rows = []
-    for run in fine_tunes:
-        for entry in run.epochs:
-            metrics: dict = {}
-            if loaded is not None:
-                metrics = evaluate_rooms(load_horizonnet(Path(entry["checkpoint"])).to(best_device()), {room: loaded}).labelled_metrics()
-            rows.append({
-                "run_id": run.run_id, "checkpoint": entry["checkpoint"], "epoch": entry["epoch"], "room": room, "h_mlc": entry["room_h_mlc"][room],
-                "selection": run.selection, "selection_score": entry["room_selection_score"][room], **metrics,
-            })
-    for parent, round_tables in pseudo_labels if loaded is not None else []:
-        pseudo = read_pseudo_labels(round_tables, loaded)
-        metrics = score_predictions({room: loaded}, {room: pseudo.phi}).labelled_metrics()
-        if metrics:
-            rows.append({"checkpoint": parent, "room": room, "kind": pseudo_label_kind(aggregate), **metrics})
-    return str(write_partition(Path(tables), "scores", room, scores_table(rows), provenance=[content_key]))
+
+    def score(job: RoomJob) -> str:
+        frames, has_gt = job.inputs
+        room = job.room
+        loaded = reload_room(data_dir, split, room, frames) if has_gt else None
+        rows = []
+        for run in fine_tunes:
+            for entry in run.epochs:
+                metrics: dict = {}
+                if loaded is not None:
+                    metrics = evaluate_rooms(load_horizonnet(Path(entry["checkpoint"])).to(best_device()), {room: loaded}).labelled_metrics()
+                rows.append({
+                    "run_id": run.run_id, "checkpoint": entry["checkpoint"], "epoch": entry["epoch"], "room": room, "h_mlc": entry["room_h_mlc"][room],
+                    "selection": run.selection, "selection_score": entry["room_selection_score"][room], **metrics,
+                })
+        for parent, round_tables in pseudo_labels if loaded is not None else []:
+            pseudo = read_pseudo_labels(round_tables, loaded)
+            metrics = score_predictions({room: loaded}, {room: pseudo.phi}).labelled_metrics()
+            if metrics:
+                rows.append({"checkpoint": parent, "room": room, "kind": pseudo_label_kind(aggregate), **metrics})
+        return str(write_partition(Path(tables), "scores", room, scores_table(rows), provenance=[job.key]))
+
+    return each_room(jobs, tables, "scores", score, reuse_partition(tables, "scores"))
 
 
 @task(task_run_name="register", **RETRIES)
@@ -341,12 +367,12 @@ def picture_rooms(
 class Stage:
     """One stage of the flow (DESIGN section 7), in order.
 
-    ``per_room``: one task per room (a failure sets that room aside) or one per run. ``table``: the
-    room table a per-room stage writes; a cached stage whose rows were since replaced (by a run
-    with another checkpoint, say) or removed runs again, so the tables always hold what the cached
-    results describe. ``summary``: whether the JSON summary counts its tasks always, only when it
-    ran (the scale stage: some room's poses are up to scale), or never (the pictures).
-    ``cached``: its results and cache records live in the work directory."""
+    ``per_room``: tasks of chunks of rooms (a failure sets that room aside) or one per run.
+    ``table``: the room table a per-room stage writes (its rows carry their keys: rows replaced or
+    removed are written again). ``summary``: whether the JSON summary counts it always, only when
+    it ran (scale: some room's poses are up to scale), or never (the pictures). ``cached``: its
+    results and cache records live in the work directory. ``helpers``: the functions besides the
+    task that do a per-room stage's work; their source and the task's make the stage's ``code``."""
 
     name: str
     task: Any
@@ -354,15 +380,20 @@ class Stage:
     table: str | None = None
     summary: Literal["always", "when run", "never"] = "always"
     cached: bool = True
+    helpers: tuple[Callable, ...] = ()
+
+    @functools.cached_property
+    def code(self) -> str:
+        return digest(*(inspect.getsource(function) for function in (self.task.fn, *self.helpers)))
 
 
 STAGES = (
-    Stage("ingest", ingest_room, per_room=True, table="frames"),
-    Stage("infer", infer_room, per_room=True, table="boundaries"),
-    Stage(SCALE_STAGE, scale_room, per_room=True, table="frames", summary="when run"),
-    Stage("pseudo_labels", pseudo_label_room, per_room=True, table="pseudo_labels"),
+    Stage("ingest", ingest_rooms, per_room=True, table="frames", helpers=(ingest_room, reuse_ingest)),
+    Stage("infer", infer_rooms, per_room=True, table="boundaries"),
+    Stage(SCALE_STAGE, scale_rooms, per_room=True, table="frames", summary="when run", helpers=(scale_room, reuse_scale)),
+    Stage("pseudo_labels", pseudo_label_rooms, per_room=True, table="pseudo_labels"),
     Stage("fine_tune", fine_tune, per_room=False),
-    Stage("score", score_room, per_room=True, table="scores"),
+    Stage("score", score_rooms, per_room=True, table="scores"),
     Stage("register", register, per_room=False, cached=False),  # compares with the registry as it is now
     Stage("pictures", picture_rooms, per_room=False, summary="never"),
 )

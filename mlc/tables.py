@@ -16,7 +16,7 @@ or the new one, never half of one; hidden files are skipped by pyarrow and by ``
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from urllib.parse import quote
 
@@ -156,34 +156,57 @@ def partition_path(tables_dir: Path, table: str, room: str) -> Path:
     return Path(tables_dir) / table / quote(room, safe="") / PART_NAME
 
 
-def write_partition(tables_dir: Path, table: str, room: str, rows: pa.Table, provenance: Sequence[str] = ()) -> Path:
+def write_partition(tables_dir: Path, table: str, room: str, rows: pa.Table, provenance: Sequence[str] = (), notes: Mapping[str, str] | None = None) -> Path:
     """Write (or replace) one room's file of ``table`` atomically; returns its path.
 
     ``provenance``: the keys of what wrote these rows (kept in the file's schema metadata), so
-    that a cached stage can tell whether the file is still the one it wrote.
+    that a cached stage can tell whether the file is still the one it wrote. ``notes``: more
+    schema metadata (text by name) for the stage that wrote it; notes already on ``rows`` stay.
     """
+    metadata = {**(rows.schema.metadata or {}), **{name.encode(): text.encode() for name, text in (notes or {}).items()}}
     if provenance:
-        rows = rows.replace_schema_metadata({**(rows.schema.metadata or {}), PROVENANCE_KEY: "|".join(provenance).encode()})
+        metadata[PROVENANCE_KEY] = "|".join(provenance).encode()
     sink = pa.BufferOutputStream()
-    pq.write_table(rows, sink)
+    pq.write_table(rows.replace_schema_metadata(metadata) if metadata else rows, sink)
     path = partition_path(tables_dir, table, room)
     write_bytes_atomic(path, sink.getvalue().to_pybytes())
     return path
 
 
+def partition_metadata(tables_dir: Path, table: str, room: str) -> dict[bytes, bytes]:
+    """The schema metadata of one room's file of ``table`` (empty when it is missing or unreadable)."""
+    try:
+        return pq.read_schema(partition_path(tables_dir, table, room)).metadata or {}
+    except (OSError, pa.ArrowException):
+        return {}
+
+
 def partition_provenance(tables_dir: Path, table: str, room: str) -> tuple[str, ...]:
     """The provenance keys of one room's file of ``table`` (empty when it is missing, unreadable or has none)."""
-    try:
-        metadata = pq.read_schema(partition_path(tables_dir, table, room)).metadata or {}
-    except (OSError, pa.ArrowException):
-        return ()
-    value = metadata.get(PROVENANCE_KEY)
+    value = partition_metadata(tables_dir, table, room).get(PROVENANCE_KEY)
     return tuple(value.decode().split("|")) if value else ()
+
+
+def partition_notes(tables_dir: Path, table: str, room: str) -> dict[str, str]:
+    """The notes (``write_partition``) of one room's file of ``table``."""
+    return {name.decode(): text.decode() for name, text in partition_metadata(tables_dir, table, room).items() if name != PROVENANCE_KEY}
 
 
 def read_partition(tables_dir: Path, table: str, room: str) -> pa.Table:
     """One room's rows of ``table``."""
     return pq.read_table(partition_path(tables_dir, table, room))
+
+
+def predictions_of(tables_dir: Path, room: str, frames: Sequence[str], model_sha256: str) -> np.ndarray | None:
+    """A room's boundaries (N, 2, W) from its ``boundaries`` rows when the model ``model_sha256``
+    predicted exactly its ``frames``, in order; None otherwise (rows missing, stale or of another model)."""
+    try:
+        rows = read_partition(tables_dir, "boundaries", room)
+    except (OSError, pa.ArrowException):
+        return None
+    if rows.column("frame").to_pylist() != list(frames) or set(rows.column("model_sha256").to_pylist()) != {model_sha256}:
+        return None
+    return boundary_columns(rows, "phi")
 
 
 def read_table(tables_dir: Path, table: str) -> pa.Table:

@@ -108,7 +108,7 @@ def test_adapt_defaults_are_the_library_defaults():
 
     options = {p.name: p.default for p in typer.main.get_command(app).commands["adapt"].params}
     flow = inspect.signature(adapt.fn).parameters
-    for name in ("epochs", "batch_size", "aggregate", "split", "rounds", "loss"):
+    for name in ("epochs", "batch_size", "aggregate", "split", "rounds", "loss", "rooms_per_task"):
         assert options[name] == flow[name].default, name
     for name in ("epochs", "batch_size", "aggregate", "std_floor", "loss"):
         assert flow[name].default == getattr(ADAPT_RECIPE, name), name

@@ -214,6 +214,20 @@ def test_a_table_replaced_or_removed_behind_the_cache_is_written_again(harness, 
     assert partition_provenance(tables, "pseudo_labels", room_b) != ("another run",)
     assert second["h_mlc"] == first["h_mlc"]
 
+    # Room b's boundaries broken behind the cache (rows without their arrays, still under the
+    # right key) fail its pseudo-labelling with an error that is no validation failure, which
+    # fails the task the two rooms share: that task is run again room by room, so room b alone
+    # is set aside and room a's pseudo-labels are computed.
+    import pyarrow as pa
+
+    write_partition(tables, "boundaries", room_b, pa.table({"room": [room_b]}), provenance=partition_provenance(tables, "boundaries", room_b))
+    for room in (room_a, room_b):
+        partition_path(tables, "pseudo_labels", room).unlink()
+    third = run(data, work)
+    assert third["stages"]["pseudo_labels"] == {"computed": 1, "cached": 0, "failed": 1}
+    assert [entry["room"] for entry in third["failed_rooms"]] == [room_b] and "pseudo_labels: " in third["failed_rooms"][0]["reason"]
+    assert read_partition(tables, "pseudo_labels", room_a).num_rows == 3 and not partition_path(tables, "pseudo_labels", room_b).exists()
+
 
 def epoch_scores(tables: Path, run_id: str | None) -> pd.DataFrame:
     """Per epoch of one run (of every run, by learning rate and epoch, for None), the mean over rooms

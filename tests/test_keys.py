@@ -13,6 +13,8 @@ CASES = {
     "infer_key": (("images", "ckpt"), "fb7da7e35e6477fc"),
     "scale_key": (("scale", "images", "poses", "ckpt"), "952bf7fb69ec62e5"),
     "pseudo_labels_key": (("images", "poses", 1.0, "ckpt", "median"), "85720c77a89c7e19"),
+    "room_rows_key": (("stage key", "code"), "a1d888645b1684e9"),
+    "chunk_key": ((["a", "b"],), "7dd527ed74990a93"),
     "data_key": (([("room0", "images", "poses", 1.0)], "ckpt", "median"), "e86bd4b88a126d9a"),
     "round_key": (("data", 2, "ckpt"), "94be4cecaa8d7b5b"),
     # Since 2026-12-16 the whole SelfTrainingConfig (learning rate included), not a few settings and the rate.

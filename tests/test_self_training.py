@@ -54,6 +54,23 @@ def test_self_training_checkpoints_every_epoch_and_selects_the_lowest_selection_
     assert np.isfinite(record.epochs[1].loss) and record.epochs[1].loss > 0
 
 
+def test_known_start_predictions_score_epoch_0_without_predicting_again(unlabelled_rooms, tmp_path):
+    """The pipeline hands the fine-tune its boundaries table (the starting model's predictions):
+    epoch 0 is scored on them, the same scores as predicting, and on nothing else."""
+    torch.manual_seed(0)
+    model = HorizonNet(TINY)
+    config = SelfTrainingConfig(epochs=0, batch_size=2)
+    pseudo = pseudo_label_rooms(model, unlabelled_rooms)
+    predicted = self_train(model, unlabelled_rooms, pseudo, tmp_path / "predicted", config).epochs[0]
+    known = room_predictions(model, unlabelled_rooms)
+    given = self_train(model, unlabelled_rooms, pseudo, tmp_path / "given", config, start_predictions=known).epochs[0]
+    assert given.selection_score == pytest.approx(predicted.selection_score) and given.h_mlc == pytest.approx(predicted.h_mlc)
+    flattened = {name: np.broadcast_to(phi.mean(axis=(0, 2), keepdims=True), phi.shape).copy() for name, phi in known.items()}
+    assert self_train(model, unlabelled_rooms, pseudo, tmp_path / "other", config, start_predictions=flattened).epochs[0].selection_score != pytest.approx(predicted.selection_score)
+    partial = self_train(model, unlabelled_rooms, pseudo, tmp_path / "partial", config, start_predictions=dict(list(flattened.items())[:1])).epochs[0]
+    assert partial.selection_score == pytest.approx(predicted.selection_score)  # not every room known: all are predicted
+
+
 def constant_model(ceiling_rad: float, floor_rad: float) -> HorizonNet:
     """A model that outputs the same boundaries whatever the image: its head ignores the features."""
     model = HorizonNet(TINY)

@@ -259,6 +259,11 @@ def listed_elsewhere(names: object, owner: dict[str, str], room: str) -> list[st
     return sorted(name for name in names if isinstance(name, str) and owner.get(name, room) != room) if isinstance(names, list) else []
 
 
+def owned_by(names: object, owner: dict[str, str]) -> dict[str, str]:
+    """The part of ``owner`` (:func:`first_listing`) that :func:`load_room` reads for a room listing ``names``."""
+    return {name: owner[name] for name in names if isinstance(name, str) and name in owner} if isinstance(names, list) else {}
+
+
 def load_room(
     data_dir: Path, split: str, room_name: str, names: object, owner: dict[str, str], decode_images: bool = True
 ) -> tuple[Room | None, list[Rejection]]:

@@ -187,12 +187,14 @@ def checkpoint_epoch(
     metadata: dict,
     on_epoch: Callable[[EpochScore], None] | None = None,
     selection: str = DEFAULT_SELECTION,
+    predictions: dict[str, np.ndarray] | None = None,
 ) -> EpochScore:
     """Save ``model`` as ``epoch_<k>.pth`` with its ``selection`` score and official H_MLC over
-    ``rooms`` (from its own predictions); report it to ``on_epoch``."""
+    ``rooms`` (from its own predictions, made here unless given); report it to ``on_epoch``."""
     path = epoch_path(out_dir, epoch)
-    with torch.random.fork_rng(devices=[]):  # scoring draws loader seeds; training's random stream must not depend on it
-        predictions = room_predictions(model, rooms)
+    if predictions is None:
+        with torch.random.fork_rng(devices=[]):  # scoring draws loader seeds; training's random stream must not depend on it
+            predictions = room_predictions(model, rooms)
     per_room = room_scores("official", rooms, predictions)
     per_room_selection = per_room if selection == "official" else room_scores(selection, rooms, predictions)
     scores = {
@@ -263,11 +265,14 @@ def self_train(
     source_samples: list[LayoutSample] | None = None,
     metadata: dict | None = None,
     on_epoch: Callable[[EpochScore], None] | None = None,
+    start_predictions: dict[str, np.ndarray] | None = None,
 ) -> SelfTrainingRecord:
     """Fine-tune ``model`` in place on ``pseudo``; checkpoint and score every epoch.
 
     ``rooms`` are the rooms scored after every epoch (the training rooms), with
-    ``config.selection`` and the official H_MLC.
+    ``config.selection`` and the official H_MLC. ``start_predictions``: ``model``'s own
+    predictions of every room as given, when they are known (the pipeline's ``boundaries``
+    table), so that epoch 0 is scored without predicting them again.
     ``source_samples``: labelled source frames mixed in one batch per pseudo-labelled batch
     with a plain L1 loss (the paper's Setting 1); None is Setting 2. Returns the per-epoch
     record; the selected epoch has the lowest selection score (epoch 0 is the model as given, so
@@ -300,7 +305,8 @@ def self_train(
         shuffle.set_state(state["shuffle"])
         torch.set_rng_state(state["torch_rng"])
     if not epochs:
-        epochs = [checkpoint_epoch(model, rooms, out_dir, 0, float("nan"), time.perf_counter(), metadata, on_epoch, config.selection)]
+        known = start_predictions if start_predictions is not None and set(start_predictions) == set(rooms) else None
+        epochs = [checkpoint_epoch(model, rooms, out_dir, 0, float("nan"), time.perf_counter(), metadata, on_epoch, config.selection, known)]
     for epoch in range(epochs[-1].epoch + 1, config.epochs + 1):
         start = time.perf_counter()
         dataset.set_epoch(epoch)
