@@ -281,7 +281,7 @@ def render(report: dict) -> str:
         "summed over the stage (tasks run 4 at a time on threads, so they add up to more than the wall time). Server catch-up: how long after the flow returned "
         "the server took to record all of its task runs (they arrive as events); the next run waits for it. Command: `.venv/bin/python benchmarks/pipeline_scale.py"
         + (f" --sizes {' '.join(map(str, sizes))}" if partial else "") + ("" if per_task == ROOMS_PER_TASK else f" --rooms-per-task {per_task}")
-        + " --profile --write" + (" --labelled" if labelled else "") + "`.",
+        + (" --profile" if any("hotspots" in results[rooms][run] for rooms in sizes for run in RUNS) else "") + " --write" + (" --labelled" if labelled else "") + "`.",
         "",
         "| rooms | run | wall s | ms per room | server catch-up s | per room per stage (ms of task run time) | peak RSS of the flow process (MiB) | task runs | files written | work directory (MiB) |",
         "|---:|---|---:|---:|---:|---|---:|---:|---:|---:|",

@@ -37,7 +37,8 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from flows import keys, tracking
 from flows.arguments import TASK_RUNNERS, check_arguments, check_choice, writable_workdir
 from flows.keys import digest
-from flows.stages import SCALE_STAGE, STAGE, STAGES, FineTune, IngestedRoom
+from flows.room_stages import IngestedRoom
+from flows.stages import SCALE_STAGE, STAGE, STAGES, FineTune
 from flows.tasking import CONTENT, ROOMS_PER_TASK, RoomOutcome, run_room_stage
 from mlc.models.checkpoints import file_sha256, resolve_checkpoint
 from mlc.scenes.mvl import first_listing, listed_elsewhere, owned_by, read_scene_metadata, room_fingerprint
