@@ -75,6 +75,7 @@ class Capture:
     aggregate: str = "median"
     loss: str = "wbc"
     method: str = "360-MLC"  # or "SSLayout360-ST" (mean teacher, no source data) or "supervised" (the labels, L1: the upper bound)
+    domain: str = "target"  # of the adapted and the held-out rooms: or "nonconvex" (L, T, U rooms, cluttered: occlusion is common)
 
 
 PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
@@ -93,15 +94,20 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
     ), (0, 1, 2)),
     # Each method at the recipe of ``mlc adapt`` (lr 3e-4; mode labels and L1 for 360-MLC; the labels and L1 for the bound).
     "methods": (tuple(Capture(f"sparse, {method}", rooms=40, views=6, epochs=6, learning_rates=(3e-4,), aggregate="mode", loss="l1", method=method) for method in METHODS), (0, 1, 2)),
+    # Median against ray-cast labels where occlusion is common: non-convex rooms, adapted and held out.
+    "nonconvex": (tuple(
+        Capture(f"non-convex, {name}", rooms=40, views=6, epochs=6, learning_rates=(3e-4,), domain="nonconvex", **change)
+        for name, change in (("median+WBC", {}), ("ray casting+WBC", {"aggregate": "ray_casting"}))
+    ), (0, 1, 2)),
     "quick": ((Capture("quick", rooms=2, views=3, epochs=1),), (0,)),
 }
 
 
-def rooms_of(root: Path, domain_seed: int, rooms: int, views: int, split: str) -> dict:
-    """Target-domain rooms generated once into ``root`` (deterministic for the seed)."""
-    data = root / f"{split}-s{domain_seed}-{rooms}x{views}"
+def rooms_of(root: Path, domain_seed: int, rooms: int, views: int, split: str, domain: str = "target") -> dict:
+    """Rooms of ``domain`` generated once into ``root`` (deterministic for the seed)."""
+    data = root / f"{split}-s{domain_seed}-{rooms}x{views}" if domain == "target" else root / f"{domain}-{split}-s{domain_seed}-{rooms}x{views}"
     if not (data / f"scene_list__{split}.json").exists():
-        generate_dataset(data, SynthConfig(domain="target", rooms=rooms, views=views, height=HEIGHT, seed=domain_seed, split=split))
+        generate_dataset(data, SynthConfig(domain=domain, rooms=rooms, views=views, height=HEIGHT, seed=domain_seed, split=split))
     return load_split(data, split).rooms
 
 
@@ -137,8 +143,8 @@ def fine_tune(capture: Capture, model, train: dict, predictions: dict, out: Path
 
 def adapt_and_score(capture: Capture, lr: float, seed: int, root: Path) -> dict:
     """One 360-MLC run; per checkpoint every candidate score and GT 2D IoU on adapted and held-out rooms."""
-    train = rooms_of(root / "data", 1000 + seed, capture.rooms, capture.views, "train")
-    test = rooms_of(root / "data", 3000 + seed, TEST_ROOMS, TEST_VIEWS, "test")
+    train = rooms_of(root / "data", 1000 + seed, capture.rooms, capture.views, "train", capture.domain)
+    test = rooms_of(root / "data", 3000 + seed, TEST_ROOMS, TEST_VIEWS, "test", capture.domain)
     model = load_horizonnet(SHIPPED_CHECKPOINT).to(best_device())
     predictions = room_predictions(model, train)
     quality = pseudo_label_quality(train, predictions)
@@ -156,13 +162,14 @@ def adapt_and_score(capture: Capture, lr: float, seed: int, root: Path) -> dict:
             "held_out_iou_2d": evaluate_rooms(checkpoint, test).iou_2d,
             "scores": {name: mean_score(score, train, predicted) for name, score in CANDIDATES.items()},
         })
-    return {"capture": capture.name, "method": capture.method, "rooms": capture.rooms, "views": capture.views, "lr": lr, "seed": seed, "aggregate": capture.aggregate, "loss": capture.loss, "training_s": training_s, "pseudo_label_quality": quality, "epochs": rows}
+    return {"capture": capture.name, "method": capture.method, "domain": capture.domain, "rooms": capture.rooms, "views": capture.views, "lr": lr, "seed": seed, "aggregate": capture.aggregate, "loss": capture.loss, "training_s": training_s, "pseudo_label_quality": quality, "epochs": rows}
 
 
 def run_name(capture: Capture, lr: float, seed: int) -> str:
     """A run's name from what it computes (not its part's label), so parts that share a run train it once."""
     method = "" if capture.method == "360-MLC" else f"-{capture.method}"
-    return f"{capture.rooms}x{capture.views}-e{capture.epochs}-r{capture.rounds}-{capture.aggregate}-{capture.loss}{method}-lr{lr:g}-seed{seed}"
+    domain = "" if capture.domain == "target" else f"{capture.domain}-"
+    return f"{domain}{capture.rooms}x{capture.views}-e{capture.epochs}-r{capture.rounds}-{capture.aggregate}-{capture.loss}{method}-lr{lr:g}-seed{seed}"
 
 
 def pick(rows: list[dict], candidate: str) -> dict:
@@ -320,8 +327,8 @@ def render(part: str, runs: list[dict], seconds: float) -> str:
     return "\n".join([
         f"## Selection scores and capture size: part `{part}`{partial}",
         "",
-        f"360-MLC Setting 2 (official defaults) from the shipped checkpoint on target-domain rooms of {HEIGHT}x{2 * HEIGHT}: {described}; seeds {', '.join(map(str, seeds))}. "
-        f"Held-out rooms: {TEST_ROOMS} rooms x {TEST_VIEWS} views of seed 3000 + seed. Every checkpoint is scored by every candidate on the adapted rooms "
+        f"360-MLC Setting 2 (official defaults) from the shipped checkpoint on {' and '.join(sorted({c.domain for c in captures}))}-domain rooms of {HEIGHT}x{2 * HEIGHT}: {described}; seeds {', '.join(map(str, seeds))}. "
+        f"Held-out rooms: {TEST_ROOMS} rooms x {TEST_VIEWS} views of seed 3000 + seed, of the same domain. Every checkpoint is scored by every candidate on the adapted rooms "
         f"(labels never read for that). Spearman: rank correlation of the score with GT 2D IoU across one run's checkpoints (negative is right). "
         f"Fine-tuning time summed over the runs {sum(r['training_s'] for r in runs) / 60:.0f} min (scoring every checkpoint comes on top; this invocation {seconds / 60:.0f} min). Command: `.venv/bin/python benchmarks/selection.py --part {part} --write`.",
         "",

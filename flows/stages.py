@@ -110,9 +110,10 @@ def fine_tune(
 
     log_epoch = tracking.EpochLog(uri, run_id, report)
     with tracking.finished_run(uri, run_id):
-        model = load_horizonnet(Path(checkpoint)).to(best_device())
         # One fine-tune at a time per Prefect server when the limit exists (infra/stack.sh creates it); none otherwise.
+        # The model is built in turn too: building one draws its initial weights from torch's generator.
         with IN_PROCESS_FINE_TUNE, concurrency(FINE_TUNE_LIMIT, occupy=1, strict=False):
+            model = load_horizonnet(Path(checkpoint)).to(best_device())
             record = self_train(model, loaded, pseudo, Path(out_dir), config, metadata={"parent": checkpoint}, on_epoch=log_epoch, start_predictions=known)
         for entry in record.epochs:  # epochs an interrupted run completed but could not log
             log_epoch(entry)

@@ -9,6 +9,6 @@ COPY pyproject.toml README.md constraints.txt ./
 COPY mlc ./mlc
 COPY flows ./flows
 COPY infra ./infra
-RUN pip install -c constraints.txt ".[postgres]" boto3
+RUN pip install -c constraints.txt ".[postgres,s3]"
 ENV MLC_REPO=/opt/mlc
 CMD ["prefect", "worker", "start", "--pool", "mlc-process", "--type", "process"]

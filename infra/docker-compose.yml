@@ -66,7 +66,7 @@ services:
   mlflow:
     image: ghcr.io/mlflow/mlflow:v3.18.0  # the version of constraints.txt
     command: >-
-      sh -c "pip install --quiet "psycopg[binary]==3.3.10" boto3 &&
+      sh -c "pip install --quiet "psycopg[binary]==3.3.10" boto3==1.45.1 &&
       mlflow server --host 0.0.0.0 --port 5000
       --backend-store-uri postgresql+psycopg://$${POSTGRES_USER}:$${POSTGRES_PASSWORD}@postgres:5432/mlflow
       --artifacts-destination s3://mlflow/"

@@ -17,6 +17,12 @@
 # script on 127.0.0.1:$POSTGRES_PORT (5432) with its data in $MLC_STACK_DIR/postgres, owned by the
 # postgres user when the script runs as root; databases prefect and mlflow, role $POSTGRES_USER (mlc)
 # with $POSTGRES_PASSWORD (change-me); PG_BIN names the server's binaries (the newest installed).
+#
+# MLC_STACK_ARTIFACTS=s3 (default files, under $MLC_STACK_DIR/mlartifacts) puts MLflow's artifacts
+# (checkpoints, pictures) in the bucket $S3_BUCKET (mlflow) of an S3 endpoint, as in
+# docker-compose.yml: $MLFLOW_S3_ENDPOINT_URL with AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY when
+# set (your MinIO or S3), else moto's S3 server (the dev extra) started by this script on
+# 127.0.0.1:$S3_PORT (9000). moto keeps its objects in memory: they go when it stops.
 set -euo pipefail
 
 MLC_REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -36,6 +42,9 @@ MLC_STACK_DB="${MLC_STACK_DB:-sqlite}"
 POSTGRES_PORT="${POSTGRES_PORT:-5432}"
 POSTGRES_USER="${POSTGRES_USER:-mlc}"
 POSTGRES_PASSWORD="${POSTGRES_PASSWORD:-change-me}"
+MLC_STACK_ARTIFACTS="${MLC_STACK_ARTIFACTS:-files}"
+S3_PORT="${S3_PORT:-9000}"
+S3_BUCKET="${S3_BUCKET:-mlflow}"
 mkdir -p "$STACK/pids" "$STACK/logs"
 
 running() { [[ -f "$STACK/pids/$1.pid" ]] && kill -0 "$(cat "$STACK/pids/$1.pid")" 2>/dev/null; }
@@ -87,8 +96,24 @@ start_postgres() {
   [[ -n $("${psql[@]}" -c "SELECT 1 FROM pg_database WHERE datname = 'mlflow'") ]] || "${psql[@]}" -f "$MLC_REPO/infra/postgres-init.sql"
 }
 
+# The S3 endpoint of MLflow's artifacts, with its bucket: the given one, else moto's server started here.
+start_s3() {
+  if [[ -z ${MLFLOW_S3_ENDPOINT_URL:-} ]]; then
+    export MLFLOW_S3_ENDPOINT_URL="http://127.0.0.1:$S3_PORT" AWS_ACCESS_KEY_ID="${AWS_ACCESS_KEY_ID:-mlc}" AWS_SECRET_ACCESS_KEY="${AWS_SECRET_ACCESS_KEY:-change-me-too}" AWS_DEFAULT_REGION="${AWS_DEFAULT_REGION:-us-east-1}"
+    launch s3 "$BIN/moto_server" -H 127.0.0.1 -p "$S3_PORT"
+    wait_for s3 "$MLFLOW_S3_ENDPOINT_URL/moto-api/"
+  fi
+  "$BIN/python" - "$S3_BUCKET" <<'PY'
+import os, sys
+import boto3
+s3 = boto3.client("s3", endpoint_url=os.environ["MLFLOW_S3_ENDPOINT_URL"], region_name=os.environ.get("AWS_DEFAULT_REGION", "us-east-1"))
+if sys.argv[1] not in {bucket["Name"] for bucket in s3.list_buckets()["Buckets"]}:
+    s3.create_bucket(Bucket=sys.argv[1])
+PY
+}
+
 start() {
-  local mlflow_store="sqlite:///$STACK/mlflow.db"
+  local mlflow_store="sqlite:///$STACK/mlflow.db" artifacts="$STACK/mlartifacts"
   case "$MLC_STACK_DB" in
     sqlite) ;;
     postgres)
@@ -98,8 +123,13 @@ start() {
       export PREFECT_API_DATABASE_CONNECTION_URL="postgresql+asyncpg://$server/prefect" ;;
     *) echo "MLC_STACK_DB must be sqlite or postgres, not $MLC_STACK_DB" >&2; exit 2 ;;
   esac
+  case "$MLC_STACK_ARTIFACTS" in
+    files) ;;
+    s3) start_s3; artifacts="s3://$S3_BUCKET/" ;;
+    *) echo "MLC_STACK_ARTIFACTS must be files or s3, not $MLC_STACK_ARTIFACTS" >&2; exit 2 ;;
+  esac
   launch mlflow "$BIN/mlflow" server --host 127.0.0.1 --port "$MLFLOW_PORT" --workers 1 \
-    --backend-store-uri "$mlflow_store" --artifacts-destination "$STACK/mlartifacts"
+    --backend-store-uri "$mlflow_store" --artifacts-destination "$artifacts"
   launch prefect-server "$BIN/prefect" server start --host 127.0.0.1 --port "$PREFECT_PORT"
   wait_for prefect-server "$PREFECT_API_URL/health"
   "$BIN/prefect" work-pool inspect "$MLC_WORK_POOL" >/dev/null 2>&1 || "$BIN/prefect" work-pool create "$MLC_WORK_POOL" --type process >/dev/null
@@ -147,12 +177,13 @@ halt() {
 
 stop() {
   halt prefect-worker prefect-server mlflow
-  halt postgres  # last, once its clients are gone
+  halt postgres s3  # last, once their clients are gone
 }
 
 status() {
   local services=(prefect-server prefect-worker mlflow)
   [[ $MLC_STACK_DB == postgres || -f "$STACK/pids/postgres.pid" ]] && services+=(postgres)
+  [[ $MLC_STACK_ARTIFACTS == s3 || -f "$STACK/pids/s3.pid" ]] && services+=(s3)
   for name in "${services[@]}"; do
     if running "$name"; then echo "$name: running (pid $(cat "$STACK/pids/$name.pid"))"; else echo "$name: stopped"; fi
   done

@@ -356,6 +356,10 @@ def test_two_rounds_relabel_with_the_selected_checkpoint_and_are_cached_on_rerun
 def test_fine_tunes_run_side_by_side_are_reproducible(harness, tmp_path):
     data = tmp_path / "data"
     generate_dataset(data, SynthConfig(rooms=2, seed=6, **TINY))
+    # The first training convolutions of a process can round differently from every later one
+    # (oneDNN; measured: with torch.backends.mkldnn disabled the first run matches the others),
+    # so a run that is the first to train in this process is a warm-up, not compared.
+    run(data, tmp_path / "warm-up", learning_rates=[3e-4])
     runs = [run(data, tmp_path / f"work{k}", learning_rates=[5e-5, 3e-4]) for k in (1, 2)]
     scores = [epoch_scores(tmp_path / f"work{k}" / "tables", None) for k in (1, 2)]
     assert scores[0].equals(scores[1]) and len(scores[0]) == 4  # 2 learning rates x epochs 0-1

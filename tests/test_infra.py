@@ -47,7 +47,8 @@ def locked_version(package: str) -> str:
 def test_compose_runs_what_the_stack_test_runs():
     """docker-compose.yml's images are the versions CI runs: the locked Prefect and MLflow, and the
     PostgreSQL major version of the server that tests/test_stack.py starts, with the same role,
-    databases and drivers as infra/stack.sh."""
+    databases and drivers as infra/stack.sh, and the same artifact bucket (MinIO there, moto's S3
+    server in the test)."""
     compose = yaml.safe_load((INFRA / "docker-compose.yml").read_text())
     services = compose["services"]
     stack = (INFRA / "stack.sh").read_text()
@@ -62,3 +63,9 @@ def test_compose_runs_what_the_stack_test_runs():
     assert "postgresql+asyncpg://" in services["prefect-server"]["environment"]["PREFECT_API_DATABASE_CONNECTION_URL"] and "postgresql+asyncpg://" in stack
     assert "postgresql+psycopg://" in services["mlflow"]["command"] and "postgresql+psycopg://" in stack
     assert f"psycopg[binary]=={locked_version('psycopg')}" in services["mlflow"]["command"]
+    # MLflow's artifacts: the same bucket, endpoint variable, keys and S3 client as MLC_STACK_ARTIFACTS=s3.
+    assert "--artifacts-destination s3://mlflow/" in services["mlflow"]["command"] and 'S3_BUCKET="${S3_BUCKET:-mlflow}"' in stack and 'artifacts="s3://$S3_BUCKET/"' in stack
+    assert f"boto3=={locked_version('boto3')}" in services["mlflow"]["command"]
+    environment = services["mlflow"]["environment"]
+    assert "MLFLOW_S3_ENDPOINT_URL" in environment and "MINIO_ROOT_USER:-mlc" in environment["AWS_ACCESS_KEY_ID"] and "AWS_ACCESS_KEY_ID:-mlc}" in stack
+    assert "MINIO_ROOT_PASSWORD:-change-me-too" in environment["AWS_SECRET_ACCESS_KEY"] and "AWS_SECRET_ACCESS_KEY:-change-me-too}" in stack

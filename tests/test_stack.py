@@ -56,9 +56,11 @@ def stack(request) -> Iterator[Stack]:
     env = {
         **os.environ, "MLC_STACK_DIR": str(root / "stack"), "MLC_STACK_DB": database, "MLC_NIGHTLY_DATA_DIR": str(nightly_data), "MLC_BIN": str(BIN),
         "PREFECT_PORT": str(free_port()), "MLFLOW_PORT": str(free_port()), "POSTGRES_PORT": str(free_port()), "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
+        # The production form, as docker-compose.yml: stores on PostgreSQL, artifacts in an S3 bucket (moto's server).
+        "MLC_STACK_ARTIFACTS": "s3" if database == "postgres" else "files", "S3_PORT": str(free_port()),
     }
-    env.pop("PREFECT_API_URL", None)
-    env.pop("MLFLOW_TRACKING_URI", None)
+    for name in ("PREFECT_API_URL", "MLFLOW_TRACKING_URI", "MLFLOW_S3_ENDPOINT_URL"):
+        env.pop(name, None)
     try:
         started = subprocess.run(STACK + ["start"], env=env, capture_output=True, text=True, timeout=300)
         assert started.returncode == 0, started.stdout + started.stderr
@@ -105,8 +107,18 @@ def test_deployment_runs_on_the_local_stack(stack):
     assert len(versions) >= 2
     best = min(versions, key=lambda v: float(v.tags["selection_score"]))
     assert client.get_model_version_by_alias("room-layout", "champion").version == best.version
-    if stack.database == "postgres":  # the stores really are the database's, not files beside it
+    if stack.database == "postgres":  # the stores really are the database's and the bucket's, not files beside them
         assert not (stack.root / "stack" / "mlflow.db").exists() and (stack.root / "stack" / "postgres" / "PG_VERSION").exists()
+        assert not (stack.root / "stack" / "mlartifacts").exists()
+        assert any(key.endswith("/model/model.pth") for key in bucket_keys(stack)), bucket_keys(stack)
+
+
+def bucket_keys(stack: Stack) -> list[str]:
+    """The keys in the stack's S3 bucket of MLflow artifacts."""
+    import boto3
+
+    s3 = boto3.client("s3", endpoint_url=f"http://127.0.0.1:{stack.env['S3_PORT']}", region_name="us-east-1", aws_access_key_id="mlc", aws_secret_access_key="change-me-too")
+    return [entry["Key"] for page in s3.get_paginator("list_objects_v2").paginate(Bucket="mlflow") for entry in page.get("Contents", [])]
 
 
 def nightly_run(stack: Stack) -> tuple[dict[str, tuple[int, int]], re.Match]:
