@@ -14,6 +14,8 @@ Named parts, each within an hour on 2 cores:
     .venv/bin/python benchmarks/selection.py --part views --write      # 2-32 views per room, 10 rooms
     .venv/bin/python benchmarks/selection.py --part regimes --write    # sparse (40 x 6) and dense (16 x 24) captures, 3 learning rates
     .venv/bin/python benchmarks/selection.py --part rounds --write     # 1-3 self-training rounds, 10 x 6
+    .venv/bin/python benchmarks/selection.py --part rounds_sparse --write  # 1-3 rounds at the default recipe, 40 x 6
+    .venv/bin/python benchmarks/selection.py --part rounds_dense --write   # the same, 16 x 24
     .venv/bin/python benchmarks/selection.py --part rooms --write      # 10, 20, 40 rooms of 6 views
     .venv/bin/python benchmarks/selection.py --part ablations --write  # median / mode / mean / L1 on the sparse capture
     .venv/bin/python benchmarks/selection.py --part methods --write    # 360-MLC against SSLayout360-ST and the supervised bound, same budget
@@ -94,11 +96,20 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
     ), (0, 1, 2)),
     # Each method at the recipe of ``mlc adapt`` (lr 3e-4; mode labels and L1 for 360-MLC; the labels and L1 for the bound).
     "methods": (tuple(Capture(f"sparse, {method}", rooms=40, views=6, epochs=6, learning_rates=(3e-4,), aggregate="mode", loss="l1", method=method) for method in METHODS), (0, 1, 2)),
-    # Median against ray-cast labels where occlusion is common: non-convex rooms, adapted and held out.
+    # Median against ray-cast labels where occlusion is common (non-convex rooms, adapted and held out),
+    # and the default recipe (mode + L1) against ray casting with L1.
     "nonconvex": (tuple(
         Capture(f"non-convex, {name}", rooms=40, views=6, epochs=6, learning_rates=(3e-4,), domain="nonconvex", **change)
-        for name, change in (("median+WBC", {}), ("ray casting+WBC", {"aggregate": "ray_casting"}))
+        for name, change in (
+            ("median+WBC", {}), ("ray casting+WBC", {"aggregate": "ray_casting"}),
+            ("mode+L1", {"aggregate": "mode", "loss": "l1"}), ("ray casting+L1", {"aggregate": "ray_casting", "loss": "l1"}),
+        )
     ), (0, 1, 2)),
+    # Rounds at the recipe of ``mlc adapt`` and realistic sizes, beside one round of 6 epochs (the recipes' run).
+    **{f"rounds_{regime}": ((
+        Capture(f"{regime}, 1 round", rooms=rooms, views=views, epochs=6, learning_rates=(3e-4,), aggregate="mode", loss="l1"),
+        Capture(f"{regime}, 3 rounds", rooms=rooms, views=views, epochs=3, learning_rates=(3e-4,), rounds=3, aggregate="mode", loss="l1"),
+    ), (0, 1, 2)) for regime, rooms, views in (("sparse", 40, 6), ("dense", 16, 24))},
     "quick": ((Capture("quick", rooms=2, views=3, epochs=1),), (0,)),
 }
 

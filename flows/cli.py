@@ -309,7 +309,7 @@ def adapt(
     poses: Annotated[str | None, typer.Option(help="metric or up-to-scale (default: what the scene list declares); up-to-scale rooms get their scale recovered.")] = None,
     aggregate: Annotated[str, typer.Option(help="How the multi-view votes make a pseudo-label: mode (the default, measured: BENCHMARKS.md), median (the paper's), mean, or ray_casting (the closest surface per ray: for occluded walls).")] = "mode",
     selection: Annotated[str | None, typer.Option(help="Label-free score that selects the epoch and learning rate: official, scale_free, density or vote_spread (default: the benchmark's winner, see BENCHMARKS.md).")] = None,
-    rounds: Annotated[int, typer.Option(min=1, help="Self-training rounds: re-label with the selected model and fine-tune again, while the selection score improves.")] = 1,
+    rounds: Annotated[int, typer.Option(min=1, help="Self-training rounds: re-label with the selected model and fine-tune again, while the selection score improves (measured with the default recipe at 40 x 6 and 16 x 24 views: later rounds improved the score but lost held-out 2D IoU in 5 of 6 seeds, BENCHMARKS.md).")] = 1,
     loss: Annotated[str, typer.Option(help="Fine-tuning loss: l1 (the default, measured: BENCHMARKS.md) or wbc (weighted by the pseudo-labels' uncertainty, the paper's).")] = "l1",
     rooms_per_task: Annotated[int, typer.Option(min=1, help="Rooms per Prefect task of the per-room stages: fewer spread a small building over more workers, more cost less orchestration.")] = 16,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
