@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import argparse
 import csv
+import time
 from pathlib import Path
+from typing import Mapping
 
 import numpy as np
 import shapely
@@ -25,7 +27,7 @@ import shapely.affinity
 from benchmarks.common import write_section
 from benchmarks.protocol import benchmark_seeds
 from mlc.geometry import FLOOR, pose_matrix, yaw_rotation
-from mlc.selection import SELECTION_SCORES
+from mlc.selection import SELECTION_SCORES, RoomScore
 from mlc.synth.layout import footprint_boundaries, sample_camera_positions
 
 VIEWS, WIDTH, ROOM_HEIGHT = 8, 256, 2.8
@@ -98,8 +100,8 @@ def smooth_errors(phi: np.ndarray, amplitude: float, rng: np.random.Generator) -
     return noisy.astype(np.float32)
 
 
-def room_rows(shape: str, seed: int, index: int) -> list[dict]:
-    """One room's scores: the exact layout, every wrong copy and every error size, by every score."""
+def room_rows(shape: str, seed: int, index: int, scores: Mapping[str, RoomScore] = SELECTION_SCORES) -> list[dict]:
+    """One room's scores: the exact layout, every wrong copy and every error size, by each of ``scores``."""
     rng = np.random.default_rng([seed, SHAPES.index(shape), index])
     true = footprint(shape, rng)
     inner = ring(shapely.affinity.scale(shapely.Polygon(true), 0.85, 0.85, origin=shapely.Polygon(true).centroid))
@@ -121,14 +123,23 @@ def room_rows(shape: str, seed: int, index: int) -> list[dict]:
     for amplitude in ERRORS[1:]:
         layouts[f"error {amplitude:g}"] = smooth_errors(exact, amplitude, np.random.default_rng([seed, index, 7]))
     rows = []
-    for score_name, score in SELECTION_SCORES.items():
+    for score_name, score in scores.items():
         for layout, phi in layouts.items():
+            start = time.perf_counter()
             try:
                 value = float(score(phi, poses, cam_h))
             except ValueError:  # a score that refuses a layout (no two votes on a column) cannot pick it
                 value = float("inf")
             rows.append(
-                {"shape": shape, "seed": seed, "room": index, "score": score_name, "layout": layout, "value": value}
+                {
+                    "shape": shape,
+                    "seed": seed,
+                    "room": index,
+                    "score": score_name,
+                    "layout": layout,
+                    "value": value,
+                    "seconds": time.perf_counter() - start,
+                }
             )
     return rows
 
@@ -139,29 +150,38 @@ def suite(seeds: tuple[int, ...], rooms_per_shape: int) -> list[dict]:
     ]
 
 
+def no_worse(values: dict[str, float], wrong: str) -> bool:
+    """Whether one room's exact layout scores no worse than its copy ``wrong`` (``values``: score by layout)."""
+    return values["exact"] <= values[wrong] + TOLERANCE * abs(values[wrong])
+
+
+def rises(values: dict[str, float]) -> bool:
+    """Whether one room's score grows at every step of the smooth per-view errors."""
+    chain = [values["exact"], *(values[f"error {a:g}"] for a in ERRORS[1:])]
+    return all(later > earlier for earlier, later in zip(chain, chain[1:]))
+
+
 def summary(rows: list[dict]) -> list[str]:
     """Per score: the share of rooms whose exact layout is no worse than each wrong copy, and whose score rises with
     the error at every step."""
     by_room: dict[tuple, dict[str, float]] = {}
     for row in rows:
         by_room.setdefault((row["score"], row["shape"], row["seed"], row["room"]), {})[row["layout"]] = row["value"]
-    lines = ["| score | " + " | ".join(WRONG) + " | rises with error | all |", "|---|" + "---:|" * (len(WRONG) + 2)]
+    lines = [
+        "| score | " + " | ".join(WRONG) + " | rises with error | all | ms per room, median |",
+        "|---|" + "---:|" * (len(WRONG) + 3),
+    ]
     for score in SELECTION_SCORES:
         rooms = [values for (name, *_), values in by_room.items() if name == score]
-
-        def no_worse(values: dict, wrong: str) -> bool:
-            return values["exact"] <= values[wrong] + TOLERANCE * abs(values[wrong])
-
-        def rises(values: dict) -> bool:
-            chain = [values["exact"], *(values[f"error {a:g}"] for a in ERRORS[1:])]
-            return all(later > earlier for earlier, later in zip(chain, chain[1:]))
 
         shares = [np.mean([no_worse(v, wrong) for v in rooms if wrong in v]) for wrong in WRONG]
         rising = np.mean([rises(v) for v in rooms])
         every = np.mean([all(no_worse(v, w) for w in WRONG if w in v) and rises(v) for v in rooms])
+        milliseconds = 1000 * np.median([row["seconds"] for row in rows if row["score"] == score])
         lines.append(
-            f"| `{score}` | " + " | ".join(f"{share:.0%}" for share in shares) + f" | {rising:.0%} | {every:.0%} |"
-        )
+            f"| `{score}` | " + " | ".join(f"{share:.0%}" for share in shares)
+            + f" | {rising:.0%} | {every:.0%} | {milliseconds:.1f} |"
+        )  # fmt: skip
     return lines
 
 
@@ -191,7 +211,8 @@ def main() -> None:
             " views but wrong (the first five: another footprint seen from the same cameras) or wrong otherwise"
             " (frame 0's boundary in every frame; 80% of the columns at the horizon). Rises with error: the score"
             f" grows at every step of smooth per-view errors of {', '.join(f'{a:g}' for a in ERRORS[1:])} rad. All:"
-            " both, for every copy. Per-room scores: `benchmarks/results/adversarial_rooms.csv`. Command:"
+            " both, for every copy. ms per room: the median time of one score of one layout (8 views x 256 columns),"
+            " alone on the machine. Per-room scores: `benchmarks/results/adversarial_rooms.csv`. Command:"
             " `.venv/bin/python -m benchmarks.adversarial --write`.\n\n" + "\n".join(lines),
         )
 

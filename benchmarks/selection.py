@@ -23,13 +23,18 @@ Named parts, each within an hour on 2 cores:
     .venv/bin/python -m benchmarks.selection --part methods --write
     # at the default rate: median+WBC, mode+L1, ray casting in both regimes
     .venv/bin/python -m benchmarks.selection --part recipes --write
+    # the recipe of mlc adapt (mode+L1, lr 3e-4) in both regimes: which score picks best
+    .venv/bin/python -m benchmarks.selection --part default_recipe --write
+    # 3 rounds picked and stopped by free_space against one round, both regimes
+    .venv/bin/python -m benchmarks.selection --part rounds_free_space --write
     .venv/bin/python -m benchmarks.selection --part quick              # a minute, nothing written
 
 Every run's rows are kept in ``<work>/runs/*.json`` as it finishes, named by what it computes, so
 an interrupted part resumes where it stopped and parts that share a run (the 40-room sparse
 capture at lr 1e-4 is in ``regimes``, ``rooms`` and ``ablations``) train it once; checkpoints stay
 under ``<work>/checkpoints`` (about 6 MB each), so deleting the rows scores them again without
-training.
+training. ``--write`` also copies the part's rows into ``benchmarks/results/selection/runs/`` (a few
+kB a run), which ``--stored --work benchmarks/results/selection`` renders again.
 """
 
 from __future__ import annotations
@@ -47,13 +52,14 @@ import numpy as np
 
 from benchmarks.common import spearman, write_section
 from benchmarks.protocol import benchmark_seeds, data_seed
+from mlc.atomic import write_text_atomic
 from mlc.entropy import h_mlc_density
 from mlc.evaluation import evaluate_rooms, score_predictions
 from mlc.inference import best_device, room_predictions
 from mlc.models.checkpoints import SHIPPED_CHECKPOINT, load_horizonnet
 from mlc.pseudo_labels import AGGREGATES, multiview_pseudo_labels
 from mlc.scenes import load_split
-from mlc.selection import SELECTION_SCORES, lowest_score, mean_score
+from mlc.selection import DEFAULT_SELECTION, SELECTION_SCORES, lowest_score, mean_score
 from mlc.synth.generate import SynthConfig, generate_dataset
 from mlc.training.mean_teacher import MeanTeacherConfig, mean_teacher_train
 from mlc.training.self_training import SelfTrainingConfig
@@ -63,6 +69,7 @@ from mlc.training.tuning import Candidate, tune_without_labels
 HEIGHT = 256
 DEV = benchmark_seeds("dev", 3)  # every part chooses: the defaults came from these
 TEST_ROOMS, TEST_VIEWS = 10, 4
+RUNS = Path(__file__).resolve().parent / "results" / "selection" / "runs"  # the runs behind BENCHMARKS.md's tables
 # The measured candidates: the library's scores and the density score at other cell sizes.
 CANDIDATES = {**SELECTION_SCORES, **{f"density_{m}": partial(h_mlc_density, points_per_cell=m) for m in (8, 128)}}
 
@@ -86,6 +93,8 @@ class Capture:
     method: str = "360-MLC"
     # of the adapted and the held-out rooms: or "nonconvex" (L, T, U rooms, cluttered: occlusion is common)
     domain: str = "target"
+    # the score that picks each round's model and stops the rounds (every checkpoint is scored by every candidate)
+    selection: str = DEFAULT_SELECTION
 
 
 PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
@@ -190,6 +199,42 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
         )
         for regime, rooms, views in (("sparse", 40, 6), ("dense", 16, 24))
     },
+    # Rounds picked and stopped by the occlusion-aware score, beside one round (the runs of ``default_recipe``).
+    "rounds_free_space": (
+        tuple(
+            Capture(
+                f"{regime}, {rounds} round{'s' * (rounds > 1)}",
+                rooms=rooms,
+                views=views,
+                epochs=6 if rounds == 1 else 3,
+                learning_rates=(3e-4,),
+                rounds=rounds,
+                aggregate="mode",
+                loss="l1",
+                selection="free_space",
+            )
+            for regime, rooms, views in (("sparse", 40, 6), ("dense", 16, 24))
+            for rounds in (1, 3)
+        ),
+        DEV,
+    ),  # fmt: skip
+    # The recipe of ``mlc adapt`` in both regimes, the runs every selection score is chosen on (the first captures of
+    # ``rounds_sparse`` and ``rounds_dense``).
+    "default_recipe": (
+        tuple(
+            Capture(
+                f"{regime}, mode+L1",
+                rooms=rooms,
+                views=views,
+                epochs=6,
+                learning_rates=(3e-4,),
+                aggregate="mode",
+                loss="l1",
+            )
+            for regime, rooms, views in (("sparse", 40, 6), ("dense", 16, 24))
+        ),
+        DEV,
+    ),  # fmt: skip
     "quick": ((Capture("quick", rooms=2, views=3, epochs=1),), (0,)),
 }
 
@@ -225,7 +270,14 @@ def fine_tune_capture(capture: Capture, model, train: dict, out: Path, lr: float
     round); 360-MLC runs through the driver the flow runs (:func:`mlc.training.tuning.tune_without_labels`)."""
     if capture.method == "SSLayout360-ST":
         return [mean_teacher_train(model, train, out, MeanTeacherConfig(epochs=capture.epochs, lr=lr, seed=seed))]
-    config = SelfTrainingConfig(epochs=capture.epochs, lr=lr, seed=seed, aggregate=capture.aggregate, loss=capture.loss)
+    config = SelfTrainingConfig(
+        epochs=capture.epochs,
+        lr=lr,
+        seed=seed,
+        aggregate=capture.aggregate,
+        loss=capture.loss,
+        selection=capture.selection,
+    )
     if capture.method == "supervised":
         return [ground_truth_fine_tune(model, train, out, config)]
     result = tune_without_labels(lambda: copy.deepcopy(model), train, [Candidate("mlc", config)], out, capture.rounds)
@@ -267,6 +319,7 @@ def adapt_and_score(capture: Capture, lr: float, seed: int, root: Path) -> dict:
         "seed": seed,
         "aggregate": capture.aggregate,
         "loss": capture.loss,
+        "selection": capture.selection,
         "training_s": training_s,
         "pseudo_label_quality": quality,
         "epochs": rows,
@@ -277,7 +330,9 @@ def run_name(capture: Capture, lr: float, seed: int) -> str:
     """A run's name from what it computes (not its part's label), so parts that share a run train it once."""
     method = "" if capture.method == "360-MLC" else f"-{capture.method}"
     domain = "" if capture.domain == "target" else f"{capture.domain}-"
-    recipe = f"e{capture.epochs}-r{capture.rounds}-{capture.aggregate}-{capture.loss}{method}"
+    # The score decides what later rounds start from; one round's checkpoints are the same under any.
+    selection = f"-{capture.selection}" if capture.rounds > 1 and capture.selection != "vote_spread" else ""
+    recipe = f"e{capture.epochs}-r{capture.rounds}{selection}-{capture.aggregate}-{capture.loss}{method}"
     return f"{domain}{capture.rooms}x{capture.views}-{recipe}-lr{lr:g}-seed{seed}"
 
 
@@ -315,13 +370,27 @@ def run_part(part: str, work: Path, train: bool = True) -> list[dict]:
                     result = adapt_and_score(capture, lr, seed, work)
                     path.with_suffix(".tmp").write_text(json.dumps(result))
                     path.with_suffix(".tmp").replace(path)
-                runs.append({**json.loads(path.read_text()), "capture": capture.name, "method": capture.method})
+                # The capture names what picks: one round's checkpoints are the same whatever scores them.
+                stored = json.loads(path.read_text())
+                runs.append(
+                    {**stored, "capture": capture.name, "method": capture.method, "selection": capture.selection}
+                )
                 print(
                     f"[{time.perf_counter() - start:6.0f} s] {part}: {capture.name} lr {lr:g} seed {seed} done",
                     file=sys.stderr,
                     flush=True,
                 )
     return runs
+
+
+def store_runs(part: str, work: Path) -> None:
+    """Copy the part's stored runs (every checkpoint's scores and 2D IoU) into ``benchmarks/results/selection/runs``,
+    so that its tables can be rendered again, and other scores compared on them, without the work folder."""
+    captures, seeds = PARTS[part]
+    RUNS.mkdir(parents=True, exist_ok=True)
+    for name in (run_name(c, lr, seed) for seed in seeds for c in captures for lr in c.learning_rates):
+        if (work / "runs" / f"{name}.json").exists():
+            write_text_atomic(RUNS / f"{name}.json", (work / "runs" / f"{name}.json").read_text())
 
 
 def percent(value: float) -> str:
@@ -409,21 +478,24 @@ def gain_table(runs: list[dict], candidate: str) -> list[str]:
     return lines
 
 
-def rounds_table(runs: list[dict], candidate: str) -> list[str]:
-    """Per seed: each round's checkpoint picked by ``candidate`` (2D IoU on held-out and adapted rooms)."""
+def rounds_table(runs: list[dict]) -> list[str]:
+    """Per seed: each round's checkpoint picked by the run's own selection score (2D IoU on held-out and adapted
+    rooms)."""
     lines = [
         (
-            "| capture | seed | rounds run | held-out 2D IoU per round (%) | adapted 2D IoU per round (%) | picked"
-            " epoch per round |"
+            "| capture | picked by | seed | rounds run | held-out 2D IoU per round (%) | adapted 2D IoU per round (%)"
+            " | picked epoch per round |"
         ),
-        "|---|---:|---:|---|---|---|",
+        "|---|---|---:|---:|---|---|---|",
     ]
     for run in runs:
         numbers = sorted({row["round"] for row in run["epochs"]})
+        candidate = run["selection"]
         picks = [pick([row for row in run["epochs"] if row["round"] == k], candidate) for k in numbers]
         first = run["epochs"][0]
         lines.append(
-            f"| {run['capture']} | {run['seed']} | {len(numbers)} | {percent(first['held_out_iou_2d'])} ->"
+            f"| {run['capture']} | `{candidate}` | {run['seed']} | {len(numbers)} |"
+            f" {percent(first['held_out_iou_2d'])} ->"
             f" {' -> '.join(percent(p['held_out_iou_2d']) for p in picks)} | {percent(first['adapted_iou_2d'])} ->"
             f" {' -> '.join(percent(p['adapted_iou_2d']) for p in picks)} |"
             f" {', '.join(str(p['epoch']) for p in picks)} |"
@@ -457,14 +529,25 @@ def methods_table(runs: list[dict], candidate: str) -> list[str]:
     return lines
 
 
+def what_ran(capture: Capture) -> str:
+    """A capture's run in words: the method and its recipe, the data and the budget."""
+    if capture.method == "360-MLC":
+        method = f"360-MLC with {capture.aggregate} pseudo-labels and {capture.loss.upper()}"
+    elif capture.method == "supervised":
+        method = "fine-tuning on the labels with L1 (the supervised bound)"
+    else:
+        method = "SSLayout360-ST (mean teacher, no source data)"
+    rounds = f" x {capture.rounds} rounds picked by `{capture.selection}`" if capture.rounds > 1 else ""
+    rates = ", ".join(f"{lr:g}" for lr in capture.learning_rates)
+    return f"{method}, {capture.rooms} rooms x {capture.views} views, {capture.epochs} epochs{rounds}, lr {rates}"
+
+
 def expected_runs(part: str) -> int:
     captures, seeds = PARTS[part]
     return len(seeds) * sum(len(c.learning_rates) for c in captures)
 
 
 def render(part: str, runs: list[dict], seconds: float) -> str:
-    from mlc.selection import DEFAULT_SELECTION
-
     captures, seeds = PARTS[part]
     partial = (
         f" (PARTIAL: {len(runs)} of {expected_runs(part)} runs, seeds"
@@ -472,17 +555,13 @@ def render(part: str, runs: list[dict], seconds: float) -> str:
         if len(runs) < expected_runs(part)
         else ""
     )
-    described = "; ".join(
-        f"{c.name}: {c.rooms} rooms x {c.views} views, {c.epochs} epochs, lr"
-        f" {', '.join(f'{lr:g}' for lr in c.learning_rates)}"
-        for c in captures
-    )
+    described = "; ".join(f"{c.name}: {what_ran(c)}" for c in captures)
     return "\n".join(
         [
             f"## Selection scores and capture size: part `{part}`{partial}",
             "",
             (
-                "360-MLC Setting 2 (official defaults) from the shipped checkpoint on"
+                "From the shipped checkpoint on"
                 f" {' and '.join(sorted({c.domain for c in captures}))}-domain rooms of {HEIGHT}x{2 * HEIGHT}:"
                 f" {described};"
                 f" seeds {', '.join(map(str, seeds))}. Held-out rooms: {TEST_ROOMS} rooms x {TEST_VIEWS} views of seed"
@@ -514,12 +593,11 @@ def render(part: str, runs: list[dict], seconds: float) -> str:
                 [
                     "",
                     (
-                        f"Self-training rounds (each round re-labels with the last round's pick by"
-                        f" `{DEFAULT_SELECTION}`"
-                        " and stops when it stops improving; first value: the pre-trained model):"
+                        "Self-training rounds (each round re-labels with the last round's pick by the run's score"
+                        " and stops when that score stops improving; first value: the pre-trained model):"
                     ),
                     "",
-                    *rounds_table(runs, DEFAULT_SELECTION),
+                    *rounds_table(runs),
                 ]
                 if any(c.rounds > 1 for c in captures)
                 else []
@@ -556,6 +634,7 @@ def main() -> None:
     print(body)
     if args.write and args.part != "quick":
         write_section(f"selection_{args.part}", body)
+        store_runs(args.part, args.work)
 
 
 if __name__ == "__main__":

@@ -185,8 +185,8 @@ def adapt(
         str | None,
         typer.Option(
             help=(
-                "Label-free score that selects the epoch and learning rate: official, scale_free, density or"
-                " vote_spread (default: the benchmark's winner, see BENCHMARKS.md)."
+                "Label-free score that selects the epoch and learning rate: official, scale_free, density,"
+                " vote_spread or free_space (default: the benchmark's winner, see BENCHMARKS.md)."
             )
         ),
     ] = None,

@@ -13,6 +13,12 @@ across its views, computed from poses and predictions only. The candidates, by n
   points per cell whatever its size and its number of views, so the score does not saturate.
 - ``vote_spread``: the mean relative disagreement of the re-projected floor votes in each
   column (:func:`vote_spread`), a direct leave-nothing-out measure of multi-view disagreement.
+  Occlusion fools it: a frame's votes for walls another frame cannot see land in that frame's
+  columns as disagreement, so the exact layout of an L room scores worse than its convex hull.
+- ``free_space``: how far the frames' floor boundaries intrude into each other's seen floor
+  (:func:`free_space_intrusion`); a wall hidden behind a nearer one says nothing, so occlusion
+  costs the exact layout nothing, and floor columns a frame leaves at the horizon count as
+  failures (a coverage term).
 
 Lower is better for all of them. ``h_mlc`` (the official value) is always computed and
 reported beside the configured score.
@@ -25,7 +31,15 @@ from typing import Callable, Iterable, Mapping, TypeVar
 import numpy as np
 
 from mlc.entropy import h_mlc, h_mlc_density, h_mlc_scale_free
-from mlc.geometry import FLOOR
+from mlc.geometry import (
+    FLOOR,
+    boundaries_to_world,
+    check_boundaries,
+    check_poses,
+    invert_pose,
+    longitude_columns,
+    spherical,
+)
 from mlc.pseudo_labels import multiview_pseudo_labels
 from mlc.scenes.mvl import Room
 
@@ -54,11 +68,66 @@ def vote_spread(phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.ndarray) ->
     return float(np.mean(np.minimum(relative, MAX_RELATIVE_SPREAD)))
 
 
+# A floor boundary farther than this (in camera heights: 30 m at 1.5 m) is taken as no boundary at
+# all: a column the model left at the horizon, which a score must not reward with silence.
+MAX_FLOOR_DISTANCE = 20.0
+# Relative intrusions up to this (beyond the local step between columns) are discretisation, not
+# disagreement (chosen on the dev rooms of benchmarks.adversarial: with it, no exact layout there
+# has an intrusion).
+INTRUSION_TOLERANCE = 0.005
+
+
+def free_space_intrusion(phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.ndarray) -> float:
+    """Mean intrusion of a room's floor boundaries into the floor its other frames see.
+
+    A frame's floor boundary says that the floor is free up to it. Every other frame's floor
+    point is re-projected into the frame: below the boundary (nearer to the camera) it
+    contradicts the frame, by the relative depth ``1 - d_boundary / d_point`` of the intrusion
+    (``tan(phi_boundary) / tan(phi_point)``, free of the room's scale); behind it, it is hidden
+    and counts nothing, so the walls one frame sees and another cannot never count against the
+    exact layout. At the point's longitude the nearer of the two neighbouring columns is the
+    boundary, and an intrusion counts only beyond the largest relative step between the four
+    nearest columns plus ``INTRUSION_TOLERANCE``: between two column centres a boundary can come
+    nearer than both (a corner pointing at the camera, an occluding edge), by up to about that
+    step. A floor column farther than
+    ``MAX_FLOOR_DISTANCE`` camera heights (or at the horizon) is uncovered: its point fails all of
+    its checks, and it bounds nothing (any point seen through it intrudes fully). The score is
+    the mean over every (point, other frame) check, in ``[0, 1]``; 0 is a room the frames agree on.
+    """
+    phi_coords, cam_h = check_boundaries(phi_coords, cam_h)
+    n_frames, _, width = phi_coords.shape
+    if n_frames < 2:
+        raise ValueError(f"free-space intrusion needs at least 2 frames of a room, got {n_frames}")
+    poses = check_poses(poses, n_frames)
+    floor = phi_coords[:, FLOOR]
+    with np.errstate(invalid="ignore"):
+        covered = np.isfinite(floor) & (np.tan(floor) * MAX_FLOOR_DISTANCE > 1)  # (N, W)
+    world = boundaries_to_world(phi_coords, poses, cam_h)[:, FLOOR]  # (N, W, 3)
+    world_to_camera = invert_pose(poses)
+    # A bound of latitude 0 (the horizon) for an uncovered column: every point below it intrudes fully.
+    bound = np.tan(np.where(covered, floor, 0.0))
+    intrusion = 0.0
+    for target in range(n_frames):
+        sources = np.delete(np.arange(n_frames), target)
+        points = world[sources][covered[sources]]  # (P, 3)
+        theta, phi = spherical(points @ world_to_camera[target, :3, :3].T + world_to_camera[target, :3, 3])
+        left = np.floor(longitude_columns(theta, width)).astype(np.int64)
+        window = bound[target, (left[:, None] + np.arange(-1, 3)) % width]  # (P, 4): the point between columns 1 and 2
+        with np.errstate(invalid="ignore", divide="ignore"):
+            depth = np.where(phi > 0, 1.0 - window[:, 1:3].max(axis=1) / np.tan(phi), 0.0)
+            pairs = np.stack([window[:, :-1], window[:, 1:]])
+            steps = np.where(pairs.min(axis=0) > 0, 1.0 - pairs.min(axis=0) / pairs.max(axis=0), 0.0)
+        intrusion += float(np.sum(np.maximum(depth - steps.max(axis=1) - INTRUSION_TOLERANCE, 0.0)))
+    uncovered_checks = float(np.sum(~covered)) * (n_frames - 1)
+    return (intrusion + uncovered_checks) / (n_frames * (n_frames - 1) * width)
+
+
 SELECTION_SCORES: Mapping[str, RoomScore] = {
     "official": h_mlc,
     "scale_free": h_mlc_scale_free,
     "density": h_mlc_density,
     "vote_spread": vote_spread,
+    "free_space": free_space_intrusion,
 }
 DEFAULT_SELECTION = "vote_spread"
 

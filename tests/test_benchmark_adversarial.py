@@ -3,8 +3,8 @@
 import numpy as np
 import shapely
 
-from benchmarks.adversarial import SHAPES, WRONG, footprint, room_rows, summary, wrong_footprints
-from mlc.selection import SELECTION_SCORES
+from benchmarks.adversarial import SHAPES, WRONG, footprint, no_worse, rises, room_rows, summary, wrong_footprints
+from mlc.selection import SELECTION_SCORES, free_space_intrusion
 
 
 def test_every_room_meets_every_wrong_copy_under_every_score():
@@ -17,7 +17,7 @@ def test_every_room_meets_every_wrong_copy_under_every_score():
         assert {layout for s, layout in layouts if s == shape} == expected, shape
     assert len(rows) == len(SELECTION_SCORES) * len(layouts)
     lines = summary(rows)
-    assert len(lines) == 2 + len(SELECTION_SCORES) and all(line.count("|") == len(WRONG) + 4 for line in lines)
+    assert len(lines) == 2 + len(SELECTION_SCORES) and all(line.count("|") == len(WRONG) + 5 for line in lines)
 
 
 def test_the_wrong_copies_are_wrong_and_contain_the_cameras_room():
@@ -32,3 +32,13 @@ def test_the_wrong_copies_are_wrong_and_contain_the_cameras_room():
                 and wrong.symmetric_difference(true).area > 0.01 * true.area
                 or (name == "convex hull" and shape in ("box", "convex"))
             ), (shape, name)
+
+
+def test_the_free_space_score_is_not_fooled_by_any_wrong_copy():
+    # The gate of issue 25 on a few rooms of another seed than the benchmark's (its dev seeds 0-2, all passing).
+    for shape in SHAPES:
+        for index in range(3):
+            rows = room_rows(shape, 5, index, {"free_space": free_space_intrusion})
+            values = {row["layout"]: row["value"] for row in rows}
+            assert all(no_worse(values, wrong) for wrong in WRONG if wrong in values), (shape, index, values)
+            assert rises(values), (shape, index, values)

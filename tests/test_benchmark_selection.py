@@ -52,3 +52,24 @@ def quick_part(work: Path) -> subprocess.CompletedProcess:
 
 def table_rows(output: str) -> list[str]:
     return [line for line in output.splitlines() if line.startswith("|")]
+
+
+def test_each_round_is_picked_by_the_score_its_run_ran():
+    from benchmarks.selection import rounds_table
+
+    def checkpoint(round_: int, epoch: int, held_out: float, vote_spread: float, free_space: float) -> dict:
+        scores = {"vote_spread": vote_spread, "free_space": free_space}
+        return {
+            "round": round_,
+            "epoch": epoch,
+            "held_out_iou_2d": held_out,
+            "adapted_iou_2d": held_out,
+            "scores": scores,
+        }
+
+    epochs = [checkpoint(1, 0, 0.5, 1.0, 1.0), checkpoint(1, 1, 0.6, 0.1, 0.9), checkpoint(1, 2, 0.7, 0.5, 0.2)]
+    epochs += [checkpoint(2, 1, 0.4, 0.05, 0.8), checkpoint(2, 2, 0.65, 0.3, 0.1)]
+    runs = [{"capture": "c", "seed": 0, "selection": name, "epochs": epochs} for name in ("vote_spread", "free_space")]
+    lines = rounds_table(runs)
+    by_score = {name: line for line in lines[2:] for name in ("vote_spread", "free_space") if f"`{name}`" in line}
+    assert "50.0 -> 60.0 -> 40.0" in by_score["vote_spread"] and "50.0 -> 70.0 -> 65.0" in by_score["free_space"]

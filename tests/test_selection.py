@@ -6,7 +6,14 @@ from test_entropy import scaled
 
 from conftest import BOX, L_SHAPE, room
 from mlc.entropy import h_mlc, h_mlc_density
-from mlc.selection import SELECTION_SCORES, check_selection, selection_scores, vote_spread
+from mlc.selection import (
+    MAX_FLOOR_DISTANCE,
+    SELECTION_SCORES,
+    check_selection,
+    free_space_intrusion,
+    selection_scores,
+    vote_spread,
+)
 from mlc.training.self_training import SelfTrainingConfig
 
 
@@ -14,7 +21,7 @@ def noisy(views, sigma: float, seed: int = 0) -> np.ndarray:
     return views.phi_coords + np.random.default_rng(seed).normal(0.0, sigma, views.phi_coords.shape)
 
 
-@pytest.mark.parametrize("name", ["scale_free", "density", "vote_spread"])
+@pytest.mark.parametrize("name", ["scale_free", "density", "vote_spread", "free_space"])
 def test_the_non_official_scores_ignore_room_size_and_grow_with_noise(box_room, name):
     score = SELECTION_SCORES[name]
     base = score(*scaled(box_room, 1.0))
@@ -48,6 +55,30 @@ def test_more_views_of_an_exact_room_keep_the_density_score_in_place():
 
 def test_vote_spread_is_zero_for_exact_boundaries_of_a_convex_room(box_room):
     assert vote_spread(box_room.phi_coords, box_room.poses, box_room.cam_h) < 2e-3
+
+
+def test_free_space_counts_no_occluded_wall_against_the_exact_layout_of_an_l_room(l_room):
+    # vote_spread does: the votes for the walls a frame cannot see land in its columns.
+    assert free_space_intrusion(l_room.phi_coords, l_room.poses, l_room.cam_h) == 0.0
+    assert vote_spread(l_room.phi_coords, l_room.poses, l_room.cam_h) > 0.01
+
+
+def test_free_space_grows_with_noise_and_with_one_frame_far_off(l_room):
+    values = [free_space_intrusion(noisy(l_room, sigma), l_room.poses, l_room.cam_h) for sigma in (0.005, 0.01, 0.02)]
+    assert 0.0 < values[0] < values[1] < values[2], values
+    shifted = l_room.phi_coords.copy()
+    shifted[0, 1] *= 0.8  # frame 0 sees every wall 25% or more too far
+    assert free_space_intrusion(shifted, l_room.poses, l_room.cam_h) > values[0]
+
+
+def test_free_space_counts_floor_columns_left_at_the_horizon_as_failures(box_room):
+    phi = box_room.phi_coords.copy()
+    far = np.arctan(1 / MAX_FLOOR_DISTANCE) * 0.9
+    phi[:, 1, : phi.shape[2] // 2] = far  # half of every frame's floor beyond the range
+    value = free_space_intrusion(phi, box_room.poses, box_room.cam_h)
+    assert value >= 0.5  # at least every check of the uncovered half fails
+    with pytest.raises(ValueError, match="at least 2 frames"):
+        free_space_intrusion(phi[:1], box_room.poses[:1], box_room.cam_h[:1])
 
 
 def test_selection_scores_are_per_room_and_names_are_checked(box_room):
