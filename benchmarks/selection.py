@@ -106,7 +106,10 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
         ),
         DEV,
     ),
-    "rounds": ((Capture("3 rounds", rooms=10, views=6, epochs=4, learning_rates=(1e-4,), rounds=3),), DEV),
+    "rounds": (
+        (Capture("3 rounds", rooms=10, views=6, epochs=4, learning_rates=(1e-4,), rounds=3, selection="vote_spread"),),
+        DEV,
+    ),
     "rooms": (
         tuple(Capture(f"{n} rooms", rooms=n, views=6, epochs=6, learning_rates=(1e-4,)) for n in (10, 20, 40)),
         DEV,
@@ -183,6 +186,7 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
                     learning_rates=(3e-4,),
                     aggregate="mode",
                     loss="l1",
+                    selection="vote_spread",
                 ),
                 Capture(
                     f"{regime}, 3 rounds",
@@ -193,6 +197,7 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
                     rounds=3,
                     aggregate="mode",
                     loss="l1",
+                    selection="vote_spread",  # what these parts measured, before free_space became the default
                 ),
             ),
             DEV,
