@@ -97,6 +97,24 @@ class Capture:
     selection: str = DEFAULT_SELECTION
 
 
+REGIMES = (("sparse", 40, 6), ("dense", 16, 24))  # (name, rooms, views): a sparse and a dense capture
+
+
+def adapt_recipe(name: str, rooms: int, views: int, rounds: int = 1, selection: str = DEFAULT_SELECTION) -> Capture:
+    """The recipe of ``mlc adapt`` (mode pseudo-labels, L1, lr 3e-4): one round of 6 epochs, or rounds of 3."""
+    return Capture(
+        name,
+        rooms=rooms,
+        views=views,
+        epochs=6 if rounds == 1 else 3,
+        learning_rates=(3e-4,),
+        rounds=rounds,
+        aggregate="mode",
+        loss="l1",
+        selection=selection,
+    )
+
+
 PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
     "views": (tuple(Capture(f"{v} views", rooms=10, views=v, epochs=10) for v in (2, 4, 6, 8, 16, 32)), DEV),
     "regimes": (
@@ -174,72 +192,30 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
         ),
         DEV,
     ),
-    # Rounds at the recipe of ``mlc adapt`` and realistic sizes, beside one round of 6 epochs (the recipes' run).
+    # Rounds at the recipe of ``mlc adapt`` and realistic sizes, beside one round of 6 epochs (the recipes' run), picked
+    # by what these parts measured before free_space became the default.
     **{
         f"rounds_{regime}": (
-            (
-                Capture(
-                    f"{regime}, 1 round",
-                    rooms=rooms,
-                    views=views,
-                    epochs=6,
-                    learning_rates=(3e-4,),
-                    aggregate="mode",
-                    loss="l1",
-                    selection="vote_spread",
-                ),
-                Capture(
-                    f"{regime}, 3 rounds",
-                    rooms=rooms,
-                    views=views,
-                    epochs=3,
-                    learning_rates=(3e-4,),
-                    rounds=3,
-                    aggregate="mode",
-                    loss="l1",
-                    selection="vote_spread",  # what these parts measured, before free_space became the default
-                ),
-            ),
+            tuple(adapt_recipe(f"{regime}, {n} round{'s' * (n > 1)}", rooms, views, n, "vote_spread") for n in (1, 3)),
             DEV,
         )
-        for regime, rooms, views in (("sparse", 40, 6), ("dense", 16, 24))
+        for regime, rooms, views in REGIMES
     },
     # Rounds picked and stopped by the occlusion-aware score, beside one round (the runs of ``default_recipe``).
     "rounds_free_space": (
         tuple(
-            Capture(
-                f"{regime}, {rounds} round{'s' * (rounds > 1)}",
-                rooms=rooms,
-                views=views,
-                epochs=6 if rounds == 1 else 3,
-                learning_rates=(3e-4,),
-                rounds=rounds,
-                aggregate="mode",
-                loss="l1",
-                selection="free_space",
-            )
-            for regime, rooms, views in (("sparse", 40, 6), ("dense", 16, 24))
-            for rounds in (1, 3)
+            adapt_recipe(f"{regime}, {n} round{'s' * (n > 1)}", rooms, views, n, "free_space")
+            for regime, rooms, views in REGIMES
+            for n in (1, 3)
         ),
         DEV,
-    ),  # fmt: skip
+    ),
     # The recipe of ``mlc adapt`` in both regimes, the runs every selection score is chosen on (the first captures of
     # ``rounds_sparse`` and ``rounds_dense``).
     "default_recipe": (
-        tuple(
-            Capture(
-                f"{regime}, mode+L1",
-                rooms=rooms,
-                views=views,
-                epochs=6,
-                learning_rates=(3e-4,),
-                aggregate="mode",
-                loss="l1",
-            )
-            for regime, rooms, views in (("sparse", 40, 6), ("dense", 16, 24))
-        ),
+        tuple(adapt_recipe(f"{regime}, mode+L1", rooms, views) for regime, rooms, views in REGIMES),
         DEV,
-    ),  # fmt: skip
+    ),
     "quick": ((Capture("quick", rooms=2, views=3, epochs=1),), (0,)),
 }
 
