@@ -39,6 +39,7 @@ from mlc.geometry import (
     invert_pose,
     longitude_columns,
     spherical,
+    transform_points,
 )
 from mlc.pseudo_labels import multiview_pseudo_labels
 from mlc.scenes.mvl import Room
@@ -89,10 +90,10 @@ def free_space_intrusion(phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.nd
     boundary, and an intrusion counts only beyond the largest relative step between the four
     nearest columns plus ``INTRUSION_TOLERANCE``: between two column centres a boundary can come
     nearer than both (a corner pointing at the camera, an occluding edge), by up to about that
-    step. A floor column farther than
-    ``MAX_FLOOR_DISTANCE`` camera heights (or at the horizon) is uncovered: its point fails all of
-    its checks, and it bounds nothing (any point seen through it intrudes fully). The score is
-    the mean over every (point, other frame) check, in ``[0, 1]``; 0 is a room the frames agree on.
+    step. A floor column farther than ``MAX_FLOOR_DISTANCE`` camera heights (or at the horizon)
+    is uncovered: its point fails all of its checks, and it bounds nothing (any point seen
+    through it intrudes fully). The score is the mean over every (point, other frame) check, in
+    ``[0, 1]``; 0 is a room the frames agree on.
     """
     phi_coords, cam_h = check_boundaries(phi_coords, cam_h)
     n_frames, _, width = phi_coords.shape
@@ -110,13 +111,14 @@ def free_space_intrusion(phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.nd
     for target in range(n_frames):
         sources = np.delete(np.arange(n_frames), target)
         points = world[sources][covered[sources]]  # (P, 3)
-        theta, phi = spherical(points @ world_to_camera[target, :3, :3].T + world_to_camera[target, :3, 3])
+        theta, phi = spherical(transform_points(points, world_to_camera[target]))
         left = np.floor(longitude_columns(theta, width)).astype(np.int64)
         window = bound[target, (left[:, None] + np.arange(-1, 3)) % width]  # (P, 4): the point between columns 1 and 2
         with np.errstate(invalid="ignore", divide="ignore"):
             depth = np.where(phi > 0, 1.0 - window[:, 1:3].max(axis=1) / np.tan(phi), 0.0)
             pairs = np.stack([window[:, :-1], window[:, 1:]])
-            steps = np.where(pairs.min(axis=0) > 0, 1.0 - pairs.min(axis=0) / pairs.max(axis=0), 0.0)
+            farther, nearer = pairs.min(axis=0), pairs.max(axis=0)
+            steps = np.where(farther > 0, 1.0 - farther / nearer, 0.0)
         intrusion += float(np.sum(np.maximum(depth - steps.max(axis=1) - INTRUSION_TOLERANCE, 0.0)))
     uncovered_checks = float(np.sum(~covered)) * (n_frames - 1)
     return (intrusion + uncovered_checks) / (n_frames * (n_frames - 1) * width)
