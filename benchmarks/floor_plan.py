@@ -45,7 +45,7 @@ from mlc.models.checkpoints import SHIPPED_CHECKPOINT, load_horizonnet
 from mlc.predict import PREDICT_BATCH, predict_split
 from mlc.scenes import load_split
 from mlc.scenes.files import read_label
-from mlc.synth.generate import SynthConfig, generate_dataset, room_name, room_with_cameras
+from mlc.synth.generate import SynthConfig, generate_dataset, room_name, room_stream, room_with_cameras
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 ROOMS, VIEWS, HEIGHT, EPOCHS = 8, 6, 256, 4
@@ -58,7 +58,7 @@ def true_footprints(config: SynthConfig) -> dict[str, np.ndarray]:
     """Each generated room's footprint (x, z), drawn again from the generator's stream of that room."""
     return {
         room_name(config, k): (
-            room_with_cameras(config.domain, config.views, np.random.default_rng([config.seed, k]))[0].footprint_xz
+            room_with_cameras(config.domain, config.views, room_stream(config.domain, config.seed, k))[0].footprint_xz
         )
         for k in range(config.rooms)
     }

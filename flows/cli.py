@@ -107,7 +107,7 @@ def synth(
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Generate multi-view 360 rooms with exact poses and ground-truth layouts."""
-    from mlc.synth.generate import SynthConfig, generate_dataset
+    from mlc.synth.generate import SynthConfig, generate_dataset, refuse_repeated_rooms
 
     if domain not in ("source", "target"):
         raise typer.BadParameter("domain must be 'source' or 'target'", param_hint="--domain")
@@ -124,6 +124,7 @@ def synth(
             pose_noise_fraction=pose_noise_fraction,
             building=building,
         )
+        refuse_repeated_rooms(out_dir, config)
     except ValueError as error:
         raise typer.BadParameter(str(error)) from error
     with progress_bar(rooms * views, f"synth {domain}", "frame", as_json) as bar:

@@ -7,7 +7,7 @@ import shapely
 from mlc.geometry import FLOOR, pose_matrix, row_latitudes, yaw_rotation
 from mlc.pseudo_labels import multiview_pseudo_labels
 from mlc.scenes import load_split, read_label
-from mlc.synth.generate import SynthConfig, generate_dataset, room_name
+from mlc.synth.generate import DOMAIN_STREAMS, SynthConfig, generate_dataset, room_name, room_stream
 from mlc.synth.layout import footprint_boundaries, sample_camera_positions
 from mlc.synth.render import FLAT_COLORS, SURFACE_CEILING, SURFACE_FLOOR, render_panorama
 from mlc.synth.rooms import random_room
@@ -41,8 +41,8 @@ def test_ground_truth_is_multi_view_consistent_in_convex_rooms(tmp_path):
     scenes = load_split(tmp_path)
     convex = 0
     for k in range(config.rooms):
-        # The generator draws room k from the stream (seed, k): the same footprint again.
-        footprint = shapely.Polygon(random_room("source", np.random.default_rng([config.seed, k])).footprint_xz)
+        # The generator draws room k from its stream: the same footprint again.
+        footprint = shapely.Polygon(random_room("source", room_stream("source", config.seed, k)).footprint_xz)
         if footprint.convex_hull.area > footprint.area + 1e-9:
             continue
         convex += 1
@@ -112,6 +112,40 @@ def test_generating_into_an_existing_split_extends_its_scene_list(tmp_path):
     assert len(load_split(tmp_path).rooms) == 2
 
 
+def test_a_seed_never_gives_another_domains_rooms():
+    """Rooms of one seed in two domains are drawn from streams of their own: over many seeds no
+    target or non-convex room repeats a source room's footprint or height (with one stream, a
+    target room drawn Manhattan was the source room of its seed)."""
+    from mlc.synth.rooms import DOMAINS
+
+    def fingerprint(domain: str, seed: int, k: int) -> tuple[float, float]:
+        spec = random_room(domain, room_stream(domain, seed, k))
+        return round(shapely.Polygon(spec.footprint_xz).area, 9), round(spec.room_height, 9)
+
+    rooms = {domain: {fingerprint(domain, seed, k) for seed in range(150) for k in range(4)} for domain in DOMAINS}
+    assert all(len(drawn) == 600 for drawn in rooms.values())  # and no repeats within a domain
+    assert not rooms["source"] & rooms["target"] and not rooms["source"] & rooms["nonconvex"]
+    assert not rooms["target"] & rooms["nonconvex"]
+
+
+def test_source_rooms_are_those_of_the_shipped_checkpoints_commands():
+    """The source domain's stream is (seed, room), the stream of every source room before the domains
+    had their own: the shipped model's training rooms are what its recorded commands generate."""
+    assert DOMAIN_STREAMS["source"] == 0
+    for seed, k in ((100, 0), (100, 149), (101, 3)):
+        assert room_stream("source", seed, k).random(4).tolist() == np.random.default_rng([seed, k]).random(4).tolist()
+
+
+def test_a_split_that_would_repeat_another_splits_rooms_is_refused(tmp_path):
+    generate_dataset(tmp_path, SynthConfig(rooms=1, views=2, height=32, seed=4, split="training"))
+    with pytest.raises(ValueError, match="split 'training' .* already holds source rooms of seed 4"):
+        generate_dataset(tmp_path, SynthConfig(rooms=1, views=2, height=32, seed=4, split="testing"))
+    assert not (tmp_path / "scene_list__testing.json").exists()
+    generate_dataset(tmp_path, SynthConfig(rooms=1, views=2, height=32, seed=5, split="testing"))  # another seed
+    generate_dataset(tmp_path, SynthConfig(domain="target", rooms=1, views=2, height=32, seed=4, split="testing"))
+    assert len(load_split(tmp_path, "testing").rooms) == 2
+
+
 def test_no_seed_crashes_the_generator():
     """A footprint with no place for a camera is redrawn from the same stream: every seed gives a room."""
     from mlc.synth.generate import room_with_cameras
@@ -119,9 +153,9 @@ def test_no_seed_crashes_the_generator():
 
     redrawn = 0
     for domain in ("source", "target"):
-        for seed in range(50):
+        for seed in range(50, 100):
             for k in range(10):
-                first = random_room(domain, np.random.default_rng([seed, k]))
+                first = random_room(domain, room_stream(domain, seed, k))
                 try:
                     sample_camera_positions(
                         first.footprint_xz,
@@ -132,12 +166,12 @@ def test_no_seed_crashes_the_generator():
                 except NoCameraPlace:
                     redrawn += 1
                 for views in (2, 12):
-                    spec, positions = room_with_cameras(domain, views, np.random.default_rng([seed, k]))
+                    spec, positions = room_with_cameras(domain, views, room_stream(domain, seed, k))
                     assert positions.shape == (views, 2)
                     assert shapely.contains_xy(
                         shapely.Polygon(spec.footprint_xz), positions[:, 0], positions[:, 1]
                     ).all()
-    assert redrawn >= 3  # the seeds of the reported crash (target seeds 1, 6, 12) are among these
+    assert redrawn >= 3  # target rooms of seeds 54, 57, 61, 68, 86 and 95 need a redraw
 
 
 def test_a_thin_footprint_is_drawn_again_not_a_crash():
@@ -148,7 +182,7 @@ def test_a_thin_footprint_is_drawn_again_not_a_crash():
     for domain in DOMAINS:
         for seed in (*range(30), 100):
             for k in range(12):
-                spec = random_room(domain, np.random.default_rng([seed, k]))  # generate_dataset's room k
+                spec = random_room(domain, room_stream(domain, seed, k))  # generate_dataset's room k
                 lights = np.array([light.position[[0, 2]] for light in spec.lights])
                 assert shapely.contains_xy(shapely.Polygon(spec.footprint_xz), lights[:, 0], lights[:, 1]).all()
 

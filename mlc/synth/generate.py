@@ -1,7 +1,10 @@
 """Write a synthetic multi-view dataset in the MVL layout, with exact ground truth.
 
-Each room is drawn from its own random stream (``seed``, room index), so a dataset is
-deterministic for a seed and room k is the same whatever the number of rooms. Cameras stand at
+Each room is drawn from its own random stream (``seed``, room index, domain: :func:`room_stream`),
+so a dataset is deterministic for a seed, room k is the same whatever the number of rooms, and a
+seed never gives another domain's rooms (a model pre-trained on source rooms of a seed is never
+tested on its own footprints in the target domain). A seed gives the same rooms in every split, so
+two splits of one dataset with the same domain and seed are refused. Cameras stand at
 random positions at least 0.5 m from walls and 0.4 m from furniture, with random yaw and a
 camera height of 1.2-1.8 m. Labels are the exact boundaries of the nearest wall per column.
 ``pose_noise_m`` perturbs the *written* horizontal positions of a ``pose_noise_fraction`` of
@@ -31,6 +34,10 @@ from mlc.synth.render import render_panorama
 from mlc.synth.rooms import Domain, RoomSpec, random_room
 
 CAM_H_RANGE_M = (1.2, 1.8)
+# The last word of a room's stream. numpy pads a seed shorter than four words with zeros, so the
+# source domain's stream 0 is (seed, room) as before the domains had streams of their own: the
+# shipped checkpoint's training rooms are still the ones its recorded commands generate.
+DOMAIN_STREAMS: dict[str, int] = {"source": 0, "target": 1, "nonconvex": 2}
 
 
 @dataclass(frozen=True)
@@ -105,9 +112,36 @@ def room_with_cameras(domain: Domain, views: int, rng: np.random.Generator) -> t
     raise NoCameraPlace(f"no {domain} room with a place for {views} cameras in {REDRAWS} draws")
 
 
+def room_stream(domain: Domain, seed: int, index: int) -> np.random.Generator:
+    """The random stream of room ``index`` of ``domain`` and ``seed``: its footprint, cameras and images."""
+    if domain not in DOMAIN_STREAMS:
+        raise ValueError(f"domain must be one of {', '.join(DOMAIN_STREAMS)}, got {domain!r}")
+    return np.random.default_rng([seed, index, DOMAIN_STREAMS[domain]])
+
+
+def pose_noise_stream(domain: Domain, seed: int, index: int) -> np.random.Generator:
+    """The stream of room ``index``'s pose noise, apart from :func:`room_stream` so that noisy and exact
+    datasets of a seed show the same images."""
+    return np.random.default_rng([seed, index, DOMAIN_STREAMS[domain], 1])
+
+
 def room_name(config: SynthConfig, index: int) -> str:
     """``<scene>_<version>_room<k>``, the public datasets' naming."""
     return f"{config.domain}-{config.split}-s{config.seed}_0_room{index}"
+
+
+def refuse_repeated_rooms(out_dir: Path, config: SynthConfig) -> None:
+    """Raise ValueError when another split of ``out_dir`` holds rooms of ``config``'s domain and seed:
+    they are the rooms this call would write, and a test split that repeats the training rooms
+    measures nothing."""
+    for path in sorted(Path(out_dir).glob("scene_list__*.json")):
+        split = path.name.removeprefix("scene_list__").removesuffix(".json")
+        repeated = f"{config.domain}-{split}-s{config.seed}_0_room"
+        if split != config.split and any(name.startswith(repeated) for name in read_scene_list(out_dir, split)):
+            raise ValueError(
+                f"split {split!r} of {out_dir} already holds {config.domain} rooms of seed {config.seed}, the rooms"
+                f" split {config.split!r} would get: use another seed"
+            )
 
 
 def generate_dataset(
@@ -120,12 +154,12 @@ def generate_dataset(
     each frame with the number of frames done.
     """
     out_dir = Path(out_dir)
+    refuse_repeated_rooms(out_dir, config)
     scene_list: dict[str, list[str]] = {}
     building = BuildingLayout()
     for k in range(config.rooms):
-        rng = np.random.default_rng([config.seed, k])
-        # Pose noise has its own stream: noisy and exact datasets of a seed show the same images.
-        pose_rng = np.random.default_rng([config.seed, k, 1])
+        rng = room_stream(config.domain, config.seed, k)
+        pose_rng = pose_noise_stream(config.domain, config.seed, k)
         spec, positions = room_with_cameras(config.domain, config.views, rng)
         offset = building.place(spec.footprint_xz) if config.building else np.zeros(2)
         name = room_name(config, k)
