@@ -29,9 +29,12 @@ Named parts, each within an hour on 2 cores:
     .venv/bin/python -m benchmarks.selection --part rounds_free_space --write
     .venv/bin/python -m benchmarks.selection --part quick              # a minute, nothing written
 
-Every run's rows are kept in ``<work>/runs/*.json`` as it finishes, named by what it computes, so
-an interrupted part resumes where it stopped and parts that share a run (the 40-room sparse
-capture at lr 1e-4 is in ``regimes``, ``rooms`` and ``ablations``) train it once; checkpoints stay
+Every checkpoint's 2D IoU is kept per room too (adapted and held-out rooms, in their order), so the
+tables give 95% intervals over seeds and rooms (:mod:`benchmarks.protocol`); each run records the
+commit and command that made it. Every run's rows are kept in ``<work>/runs/*.json`` as it
+finishes, named by what it computes, so an interrupted part resumes where it stopped and parts
+that share a run (the 40-room sparse capture at lr 1e-4 is in ``regimes``, ``rooms`` and
+``ablations``) train it once; checkpoints stay
 under ``<work>/checkpoints`` (about 6 MB each), so deleting the rows scores them again without
 training. ``--write`` also copies the part's rows into ``benchmarks/results/selection/runs/`` (a few
 kB a run), which ``--stored --work benchmarks/results/selection`` renders again.
@@ -50,8 +53,8 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import spearman, write_section
-from benchmarks.protocol import benchmark_seeds, data_seed
+from benchmarks.common import git_revision, spearman, write_section
+from benchmarks.protocol import Interval, benchmark_seeds, data_seed, paired_interval
 from mlc.atomic import write_text_atomic
 from mlc.entropy import h_mlc_density
 from mlc.evaluation import evaluate_rooms, score_predictions
@@ -68,7 +71,9 @@ from mlc.training.tuning import Candidate, tune_without_labels
 
 HEIGHT = 256
 DEV = benchmark_seeds("dev", 3)  # every part chooses: the defaults came from these
-TEST_ROOMS, TEST_VIEWS = 10, 4
+# Held-out rooms per seed: a seed's mean over 30 rooms has a standard error near 2 points, and the
+# pooled interval over 3-5 seeds resolves about 1.5 (the interval table shows both as measured).
+HELD_OUT_ROOMS, HELD_OUT_VIEWS = 30, 4
 RUNS = Path(__file__).resolve().parent / "results" / "selection" / "runs"  # the runs behind BENCHMARKS.md's tables
 # The measured candidates: the library's scores and the density score at other cell sizes.
 CANDIDATES = {**SELECTION_SCORES, **{f"density_{m}": partial(h_mlc_density, points_per_cell=m) for m in (8, 128)}}
@@ -95,6 +100,7 @@ class Capture:
     domain: str = "target"
     # the score that picks each round's model and stops the rounds (every checkpoint is scored by every candidate)
     selection: str = DEFAULT_SELECTION
+    held_out_rooms: int = HELD_OUT_ROOMS  # of HELD_OUT_VIEWS views each
 
 
 REGIMES = (("sparse", 40, 6), ("dense", 16, 24))  # (name, rooms, views): a sparse and a dense capture
@@ -216,17 +222,13 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
         tuple(adapt_recipe(f"{regime}, mode+L1", rooms, views) for regime, rooms, views in REGIMES),
         DEV,
     ),
-    "quick": ((Capture("quick", rooms=2, views=3, epochs=1),), (0,)),
+    "quick": ((Capture("quick", rooms=2, views=3, epochs=1, held_out_rooms=3),), (0,)),
 }
 
 
 def rooms_of(root: Path, domain_seed: int, rooms: int, views: int, split: str, domain: str = "target") -> dict:
     """Rooms of ``domain`` generated once into ``root`` (deterministic for the seed)."""
-    data = (
-        root / f"{split}-s{domain_seed}-{rooms}x{views}"
-        if domain == "target"
-        else root / f"{domain}-{split}-s{domain_seed}-{rooms}x{views}"
-    )
+    data = root / f"{domain}-{split}-s{domain_seed}-{rooms}x{views}"
     if not (data / f"scene_list__{split}.json").exists():
         generate_dataset(
             data, SynthConfig(domain=domain, rooms=rooms, views=views, height=HEIGHT, seed=domain_seed, split=split)
@@ -268,7 +270,9 @@ def fine_tune_capture(capture: Capture, model, train: dict, out: Path, lr: float
 def adapt_and_score(capture: Capture, lr: float, seed: int, root: Path) -> dict:
     """One 360-MLC run; per checkpoint every candidate score and GT 2D IoU on adapted and held-out rooms."""
     train = rooms_of(root / "data", data_seed("adapted", seed), capture.rooms, capture.views, "train", capture.domain)
-    test = rooms_of(root / "data", data_seed("held_out", seed), TEST_ROOMS, TEST_VIEWS, "test", capture.domain)
+    test = rooms_of(
+        root / "data", data_seed("held_out", seed), capture.held_out_rooms, HELD_OUT_VIEWS, "test", capture.domain
+    )
     model = load_horizonnet(SHIPPED_CHECKPOINT).to(best_device())
     predictions = room_predictions(model, train)
     quality = pseudo_label_quality(train, predictions)
@@ -281,16 +285,23 @@ def adapt_and_score(capture: Capture, lr: float, seed: int, root: Path) -> dict:
         predicted = entry.predictions or room_predictions(
             checkpoint, train
         )  # the fine-tune's own scoring predicted them
+        adapted, held_out = score_predictions(train, predicted), evaluate_rooms(checkpoint, test)
         rows.append(
             {
                 "round": number,
                 "epoch": entry.epoch,
-                "adapted_iou_2d": score_predictions(train, predicted).iou_2d,
-                "held_out_iou_2d": evaluate_rooms(checkpoint, test).iou_2d,
+                "adapted_iou_2d": adapted.iou_2d,
+                "held_out_iou_2d": held_out.iou_2d,
+                # Per room, in the rooms' order: the intervals resample them.
+                "adapted_rooms": [room["iou_2d"] for room in adapted.per_room.values()],
+                "held_out_rooms": [room["iou_2d"] for room in held_out.per_room.values()],
                 "scores": {name: mean_score(score, train, predicted) for name, score in CANDIDATES.items()},
             }
         )
     return {
+        "commit": git_revision(),
+        "command": " ".join(["python -m benchmarks.selection", *sys.argv[1:]]),
+        "held_out_rooms": capture.held_out_rooms,
         "capture": capture.name,
         "method": capture.method,
         "domain": capture.domain,
@@ -314,7 +325,7 @@ def run_name(capture: Capture, lr: float, seed: int) -> str:
     # The score decides what later rounds start from; one round's checkpoints are the same under any.
     selection = f"-{capture.selection}" if capture.rounds > 1 and capture.selection != "vote_spread" else ""
     recipe = f"e{capture.epochs}-r{capture.rounds}{selection}-{capture.aggregate}-{capture.loss}{method}"
-    return f"{domain}{capture.rooms}x{capture.views}-{recipe}-lr{lr:g}-seed{seed}"
+    return f"{domain}{capture.rooms}x{capture.views}-{recipe}-lr{lr:g}-seed{seed}-held{capture.held_out_rooms}"
 
 
 def pick(rows: list[dict], candidate: str) -> dict:
@@ -459,6 +470,49 @@ def gain_table(runs: list[dict], candidate: str) -> list[str]:
     return lines
 
 
+def signed(interval: Interval) -> str:
+    return f"{100 * interval.mean:+.1f} [{100 * interval.low:+.1f}, {100 * interval.high:+.1f}]"
+
+
+def interval_table(runs: list[dict], candidate: str) -> list[str]:
+    """Per capture, pooled over its seeds and their rooms: the gain of ``candidate``'s pick (over the epochs and
+    learning rates of each seed) on held-out and adapted rooms, and how far it falls below the oracle checkpoint,
+    each a paired difference room by room with its 95% bootstrap interval (:mod:`benchmarks.protocol`)."""
+    lines = [
+        (
+            f"| capture | seeds | held-out gain of the `{candidate}` pick, points [95% interval] | per seed |"
+            " adapted-room gain [95% interval] | per seed | pick below the oracle [95% interval] | standard error of"
+            " one seed's held-out gain |"
+        ),
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for capture in dict.fromkeys(r["capture"] for r in runs):
+        held_out, adapted, below = {}, {}, {}
+        for seed in sorted({r["seed"] for r in runs if r["capture"] == capture}):
+            group = [r for r in runs if r["capture"] == capture and r["seed"] == seed]
+            checkpoints = [row for r in group for row in r["epochs"]]
+            chosen = min(checkpoints, key=lambda row: row["scores"][candidate])
+            oracle = max(checkpoints, key=lambda row: row["held_out_iou_2d"])
+            first = group[0]["epochs"][0]
+            held_out[seed] = (chosen["held_out_rooms"], first["held_out_rooms"])
+            adapted[seed] = (chosen["adapted_rooms"], first["adapted_rooms"])
+            below[seed] = (oracle["held_out_rooms"], chosen["held_out_rooms"])
+
+        def pooled(pairs: dict) -> Interval:
+            return paired_interval([a for a, _ in pairs.values()], [b for _, b in pairs.values()])
+
+        def seeds_of(pairs: dict) -> str:
+            return " / ".join(f"{100 * np.mean(np.subtract(a, b)):+.1f}" for a, b in pairs.values())
+
+        errors = [np.std(np.subtract(a, b), ddof=1) / np.sqrt(len(a)) for a, b in held_out.values()]
+        lines.append(
+            f"| {capture} | {', '.join(map(str, held_out))} | {signed(pooled(held_out))} | {seeds_of(held_out)} |"
+            f" {signed(pooled(adapted))} | {seeds_of(adapted)} | {signed(pooled(below))} |"
+            f" {100 * np.median(errors):.1f} (median) |"
+        )
+    return lines
+
+
 def rounds_table(runs: list[dict]) -> list[str]:
     """Per seed: each round's checkpoint picked by the run's own selection score (2D IoU on held-out and adapted
     rooms)."""
@@ -545,8 +599,9 @@ def render(part: str, runs: list[dict], seconds: float) -> str:
                 "From the shipped checkpoint on"
                 f" {' and '.join(sorted({c.domain for c in captures}))}-domain rooms of {HEIGHT}x{2 * HEIGHT}:"
                 f" {described};"
-                f" seeds {', '.join(map(str, seeds))}. Held-out rooms: {TEST_ROOMS} rooms x {TEST_VIEWS} views of seed"
-                f" 3000"
+                f" seeds {', '.join(map(str, seeds))}. Held-out rooms:"
+                f" {', '.join(sorted({str(c.held_out_rooms) for c in captures}))} rooms x {HELD_OUT_VIEWS} views"
+                " of seed 3000"
                 " + seed, of the same domain. Every checkpoint is scored by every candidate on the adapted rooms"
                 " (labels"
                 " never read for that). Spearman: rank correlation of the score with GT 2D IoU across one run's"
@@ -570,6 +625,20 @@ def render(part: str, runs: list[dict], seconds: float) -> str:
             ),
             "",
             *gain_table(runs, DEFAULT_SELECTION),
+            *(
+                [
+                    "",
+                    (
+                        "The same picks with their intervals (paired differences room by room, pooled over seeds;"
+                        " bootstrap over seeds, then rooms; the oracle is the best checkpoint by held-out mean, so"
+                        " its gap is optimistic):"
+                    ),
+                    "",
+                    *interval_table(runs, DEFAULT_SELECTION),
+                ]
+                if all("held_out_rooms" in row for r in runs for row in r["epochs"])
+                else []
+            ),
             *(
                 [
                     "",

@@ -73,3 +73,40 @@ def test_each_round_is_picked_by_the_score_its_run_ran():
     lines = rounds_table(runs)
     by_score = {name: line for line in lines[2:] for name in ("vote_spread", "free_space") if f"`{name}`" in line}
     assert "50.0 -> 60.0 -> 40.0" in by_score["vote_spread"] and "50.0 -> 70.0 -> 65.0" in by_score["free_space"]
+
+
+def test_the_interval_table_pairs_each_room_with_itself():
+    from benchmarks.selection import interval_table
+
+    def checkpoint(epoch: int, held_out: list[float], adapted: list[float], score: float) -> dict:
+        return {
+            "epoch": epoch,
+            "held_out_iou_2d": sum(held_out) / len(held_out),
+            "held_out_rooms": held_out,
+            "adapted_rooms": adapted,
+            "scores": {"free_space": score},
+        }
+
+    runs = [
+        {
+            "capture": "c",
+            "seed": seed,
+            "epochs": [
+                checkpoint(0, [0.5, 0.4, 0.6], [0.5, 0.5], 1.0),
+                checkpoint(1, [0.6, 0.5, 0.7], [0.7, 0.7], 0.1),  # the pick: +10 points in every room
+                checkpoint(2, [0.7, 0.6, 0.8], [0.8, 0.8], 0.5),  # the oracle: 10 more
+            ],
+        }
+        for seed in (0, 1)
+    ]
+    (row,) = interval_table(runs, "free_space")[2:]
+    cells = [cell.strip() for cell in row.strip("|").split("|")]
+    assert cells[:7] == [
+        "c",
+        "0, 1",
+        "+10.0 [+10.0, +10.0]",
+        "+10.0 / +10.0",
+        "+20.0 [+20.0, +20.0]",
+        "+20.0 / +20.0",
+        "+10.0 [+10.0, +10.0]",
+    ]
