@@ -27,6 +27,9 @@ Named parts, each within an hour on 2 cores:
     .venv/bin/python -m benchmarks.selection --part default_recipe --write
     # 3 rounds picked and stopped by free_space against one round, both regimes
     .venv/bin/python -m benchmarks.selection --part rounds_free_space --write
+    # mlc adapt's defaults (10 epochs) in both regimes, and the same runs cut at 6 epochs
+    .venv/bin/python -m benchmarks.selection --part default_adapt --write
+    .venv/bin/python -m benchmarks.selection --part test_default_adapt --write  # the reported numbers: test seeds
     .venv/bin/python -m benchmarks.selection --part quick              # a minute, nothing written
 
 Every checkpoint's 2D IoU is kept per room too (adapted and held-out rooms, in their order), so the
@@ -74,6 +77,7 @@ DEV = benchmark_seeds("dev", 3)  # every part chooses: the defaults came from th
 # Held-out rooms per seed: a seed's mean over 30 rooms has a standard error near 2 points, and the
 # pooled interval over 3-5 seeds resolves about 1.5 (the interval table shows both as measured).
 HELD_OUT_ROOMS, HELD_OUT_VIEWS = 30, 4
+EPOCH_BUDGET = 6  # the epochs every run before part default_adapt trained
 RUNS = Path(__file__).resolve().parent / "results" / "selection" / "runs"  # the runs behind BENCHMARKS.md's tables
 # The measured candidates: the library's scores and the density score at other cell sizes.
 CANDIDATES = {**SELECTION_SCORES, **{f"density_{m}": partial(h_mlc_density, points_per_cell=m) for m in (8, 128)}}
@@ -106,13 +110,16 @@ class Capture:
 REGIMES = (("sparse", 40, 6), ("dense", 16, 24))  # (name, rooms, views): a sparse and a dense capture
 
 
-def adapt_recipe(name: str, rooms: int, views: int, rounds: int = 1, selection: str = DEFAULT_SELECTION) -> Capture:
-    """The recipe of ``mlc adapt`` (mode pseudo-labels, L1, lr 3e-4): one round of 6 epochs, or rounds of 3."""
+def adapt_recipe(
+    name: str, rooms: int, views: int, rounds: int = 1, selection: str = DEFAULT_SELECTION, epochs: int | None = None
+) -> Capture:
+    """The recipe of ``mlc adapt`` (mode pseudo-labels, L1, lr 3e-4): by default one round of 6 epochs, or rounds
+    of 3."""
     return Capture(
         name,
         rooms=rooms,
         views=views,
-        epochs=6 if rounds == 1 else 3,
+        epochs=epochs or (6 if rounds == 1 else 3),
         learning_rates=(3e-4,),
         rounds=rounds,
         aggregate="mode",
@@ -120,6 +127,8 @@ def adapt_recipe(name: str, rooms: int, views: int, rounds: int = 1, selection: 
         selection=selection,
     )
 
+
+DEFAULT_ADAPT = tuple(adapt_recipe(f"{regime}, mode+L1", rooms, views, epochs=10) for regime, rooms, views in REGIMES)
 
 PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
     "views": (tuple(Capture(f"{v} views", rooms=10, views=v, epochs=10) for v in (2, 4, 6, 8, 16, 32)), DEV),
@@ -222,6 +231,11 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
         tuple(adapt_recipe(f"{regime}, mode+L1", rooms, views) for regime, rooms, views in REGIMES),
         DEV,
     ),
+    # ``mlc adapt`` with its defaults (10 epochs) in both regimes; its first 6 epochs are what a 6-epoch run trains
+    # (the rate decays per epoch and each epoch's data order has its own seed), so one run measures both budgets.
+    "default_adapt": (DEFAULT_ADAPT, DEV),
+    # The numbers reported against the targets: the same on 5 test seeds, run once, after dev chose the defaults.
+    "test_default_adapt": (DEFAULT_ADAPT, benchmark_seeds("test", 5)),
     "quick": ((Capture("quick", rooms=2, views=3, epochs=1, held_out_rooms=3),), (0,)),
 }
 
@@ -513,6 +527,47 @@ def interval_table(runs: list[dict], candidate: str) -> list[str]:
     return lines
 
 
+def within_epochs(runs: list[dict], budget: int) -> list[dict]:
+    """The runs as a run of ``budget`` epochs would have them: their checkpoints up to that epoch."""
+    return [
+        {
+            **run,
+            "capture": f"{run['capture']}, first {budget} epochs",
+            "epochs": [r for r in run["epochs"] if r["epoch"] <= budget],
+        }
+        for run in runs
+    ]
+
+
+def budget_table(runs: list[dict], candidate: str, budget: int) -> list[str]:
+    """Per capture: the held-out 2D IoU of ``candidate``'s pick over every epoch minus its pick over the first
+    ``budget`` epochs, room by room with its interval, and the epochs picked."""
+    lines = [
+        (
+            f"| capture | seeds | held-out: all epochs minus the first {budget}, points [95% interval] | per seed |"
+            " adapted rooms, the same | epoch picked (all epochs) |"
+        ),
+        "|---|---|---|---|---|---|",
+    ]
+    for capture in dict.fromkeys(r["capture"] for r in runs):
+        group = sorted((r for r in runs if r["capture"] == capture), key=lambda r: r["seed"])
+        full = [pick(r["epochs"], candidate) for r in group]
+        cut = [pick(r["epochs"], candidate) for r in within_epochs(group, budget)]
+        differences = {
+            key: (
+                paired_interval([a[key] for a in full], [b[key] for b in cut]),
+                [np.mean(np.subtract(a[key], b[key])) for a, b in zip(full, cut)],
+            )
+            for key in ("held_out_rooms", "adapted_rooms")
+        }
+        lines.append(
+            f"| {capture} | {', '.join(str(r['seed']) for r in group)} | {signed(differences['held_out_rooms'][0])} |"
+            f" {' / '.join(f'{100 * d:+.1f}' for d in differences['held_out_rooms'][1])} |"
+            f" {signed(differences['adapted_rooms'][0])} | {', '.join(str(row['epoch']) for row in full)} |"
+        )
+    return lines
+
+
 def rounds_table(runs: list[dict]) -> list[str]:
     """Per seed: each round's checkpoint picked by the run's own selection score (2D IoU on held-out and adapted
     rooms)."""
@@ -637,6 +692,18 @@ def render(part: str, runs: list[dict], seconds: float) -> str:
                     *interval_table(runs, DEFAULT_SELECTION),
                 ]
                 if all("held_out_rooms" in row for r in runs for row in r["epochs"])
+                else []
+            ),
+            *(
+                [
+                    "",
+                    f"The same runs cut at {EPOCH_BUDGET} epochs (their picks among the first {EPOCH_BUDGET}):",
+                    "",
+                    *interval_table(within_epochs(runs, EPOCH_BUDGET), DEFAULT_SELECTION),
+                    "",
+                    *budget_table(runs, DEFAULT_SELECTION, EPOCH_BUDGET),
+                ]
+                if part in ("default_adapt", "test_default_adapt")
                 else []
             ),
             *(

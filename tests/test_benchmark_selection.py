@@ -110,3 +110,17 @@ def test_the_interval_table_pairs_each_room_with_itself():
         "+20.0 / +20.0",
         "+10.0 [+10.0, +10.0]",
     ]
+
+
+def test_the_epoch_budget_compares_each_run_with_its_own_first_epochs():
+    from benchmarks.selection import budget_table
+
+    def checkpoint(epoch: int, iou: float, score: float) -> dict:
+        return {"epoch": epoch, "held_out_rooms": [iou, iou], "adapted_rooms": [iou], "scores": {"free_space": score}}
+
+    epochs = [checkpoint(0, 0.5, 1.0), checkpoint(1, 0.6, 0.5), checkpoint(2, 0.55, 0.6), checkpoint(3, 0.7, 0.1)]
+    runs = [{"capture": "c", "seed": seed, "epochs": epochs} for seed in (1, 0)]
+    (row,) = budget_table(runs, "free_space", 2)[2:]
+    cells = [cell.strip() for cell in row.strip("|").split("|")]
+    # Over every epoch the pick is epoch 3 (70%); within the first 2 it is epoch 1 (60%).
+    assert cells == ["c", "0, 1", "+10.0 [+10.0, +10.0]", "+10.0 / +10.0", "+10.0 [+10.0, +10.0]", "3, 3"]

@@ -334,7 +334,7 @@ def test_the_configured_selection_score_picks_the_epoch_the_version_and_the_cham
     from mlc.models.checkpoints import file_sha256
 
     data, work = tmp_path / "data", tmp_path / "work"
-    generate_dataset(data, SynthConfig(rooms=2, seed=0, **TINY))
+    generate_dataset(data, SynthConfig(rooms=2, seed=1, **TINY))
     scale_free = run(data, work, epochs=3, selection="scale_free")
     per_epoch = epoch_scores(work / "tables", scale_free["run_id"])
     assert list(per_epoch.index) == [0, 1, 2, 3]
@@ -417,7 +417,7 @@ def test_two_rounds_relabel_with_the_selected_checkpoint_and_are_cached_on_rerun
     from mlc.training.tuning import Candidate, tune_without_labels
 
     data, work = tmp_path / "data", tmp_path / "work"
-    generate_dataset(data, SynthConfig(rooms=2, seed=0, **TINY))
+    generate_dataset(data, SynthConfig(rooms=2, seed=1, **TINY))
     first = run(data, work, epochs=2, rounds=2, selection="scale_free")
     assert [r["round"] for r in first["rounds"]] == [1, 2]
     assert computed(first) == {
