@@ -107,6 +107,7 @@ def synth(
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Generate multi-view 360 rooms with exact poses and ground-truth layouts."""
+    from mlc.scenes import DataDirError
     from mlc.synth.generate import SynthConfig, generate_dataset, refuse_repeated_rooms
 
     if domain not in ("source", "target"):
@@ -124,9 +125,13 @@ def synth(
             pose_noise_fraction=pose_noise_fraction,
             building=building,
         )
-        refuse_repeated_rooms(out_dir, config)
     except ValueError as error:
         raise typer.BadParameter(str(error)) from error
+    try:  # another split of these rooms, or a scene list in out_dir that cannot be read (never overwritten)
+        refuse_repeated_rooms(out_dir, config)
+    except (ValueError, DataDirError) as error:
+        typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(code=2) from error
     with progress_bar(rooms * views, f"synth {domain}", "frame", as_json) as bar:
         scene_list = generate_dataset(out_dir, config, progress=lambda done: bar.update(done - bar.n))
     result = {

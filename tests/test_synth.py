@@ -146,6 +146,31 @@ def test_a_split_that_would_repeat_another_splits_rooms_is_refused(tmp_path):
     assert len(load_split(tmp_path, "testing").rooms) == 2
 
 
+def test_synth_into_a_folder_with_a_corrupt_scene_list_stops_before_rendering(tmp_path):
+    import subprocess
+    import sys
+
+    (tmp_path / "scene_list__validation.json").write_text("{not json")
+    mlc = str(Path(sys.executable).with_name("mlc"))
+    run = subprocess.run(
+        [mlc, "synth", str(tmp_path), "--rooms", "1", "--views", "2", "--height", "16"], capture_output=True, text=True
+    )
+    assert run.returncode == 2 and "scene_list__validation.json" in run.stderr and "Traceback" not in run.stderr
+    assert not (tmp_path / "img").exists() and (tmp_path / "scene_list__validation.json").read_text() == "{not json"
+    refused = subprocess.run(
+        [mlc, "synth", str(tmp_path / "b"), "--rooms", "1", "--views", "2", "--height", "16", "--split", "testing"],
+        capture_output=True,
+        text=True,
+    )
+    assert refused.returncode == 0
+    again = subprocess.run(
+        [mlc, "synth", str(tmp_path / "b"), "--rooms", "1", "--views", "2", "--height", "16"],
+        capture_output=True,
+        text=True,
+    )
+    assert again.returncode == 2 and "already holds source rooms of seed 0" in again.stderr
+
+
 def test_no_seed_crashes_the_generator():
     """A footprint with no place for a camera is redrawn from the same stream: every seed gives a room."""
     from mlc.synth.generate import room_with_cameras

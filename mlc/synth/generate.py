@@ -133,11 +133,12 @@ def room_name(config: SynthConfig, index: int) -> str:
 def refuse_repeated_rooms(out_dir: Path, config: SynthConfig) -> None:
     """Raise ValueError when another split of ``out_dir`` holds rooms of ``config``'s domain and seed:
     they are the rooms this call would write, and a test split that repeats the training rooms
-    measures nothing."""
+    measures nothing. A scene list that cannot be read raises DataDirError."""
     for path in sorted(Path(out_dir).glob("scene_list__*.json")):
         split = path.name.removeprefix("scene_list__").removesuffix(".json")
+        rooms = read_scene_list(out_dir, split)  # a corrupt list (DataDirError) stops the call before any frame
         repeated = f"{config.domain}-{split}-s{config.seed}_0_room"
-        if split != config.split and any(name.startswith(repeated) for name in read_scene_list(out_dir, split)):
+        if split != config.split and any(name.startswith(repeated) for name in rooms):
             raise ValueError(
                 f"split {split!r} of {out_dir} already holds {config.domain} rooms of seed {config.seed}, the rooms"
                 f" split {config.split!r} would get: use another seed"
