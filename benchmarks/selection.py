@@ -488,6 +488,31 @@ def signed(interval: Interval) -> str:
     return f"{100 * interval.mean:+.1f} [{100 * interval.low:+.1f}, {100 * interval.high:+.1f}]"
 
 
+def paired_rooms(runs: list[dict], capture: str, candidate: str) -> dict[str, dict[int, tuple[list, list]]]:
+    """Per seed of ``capture``, room by room: ``held_out`` and ``adapted`` (the pick of ``candidate`` over the seed's
+    epochs and learning rates, and the pre-trained model) and ``below`` (the oracle checkpoint and the pick)."""
+    pairs: dict[str, dict[int, tuple[list, list]]] = {"held_out": {}, "adapted": {}, "below": {}}
+    for seed in sorted({r["seed"] for r in runs if r["capture"] == capture}):
+        group = [r for r in runs if r["capture"] == capture and r["seed"] == seed]
+        checkpoints = [row for r in group for row in r["epochs"]]
+        chosen = min(checkpoints, key=lambda row: row["scores"][candidate])
+        oracle = max(checkpoints, key=lambda row: row["held_out_iou_2d"])
+        first = group[0]["epochs"][0]
+        pairs["held_out"][seed] = (chosen["held_out_rooms"], first["held_out_rooms"])
+        pairs["adapted"][seed] = (chosen["adapted_rooms"], first["adapted_rooms"])
+        pairs["below"][seed] = (oracle["held_out_rooms"], chosen["held_out_rooms"])
+    return pairs
+
+
+def pooled(pairs: dict[int, tuple[list, list]]) -> Interval:
+    """The paired difference over every seed's rooms, with its interval."""
+    return paired_interval([a for a, _ in pairs.values()], [b for _, b in pairs.values()])
+
+
+def seed_means(pairs: dict[int, tuple[list, list]]) -> list[float]:
+    return [float(np.mean(np.subtract(a, b))) for a, b in pairs.values()]
+
+
 def interval_table(runs: list[dict], candidate: str) -> list[str]:
     """Per capture, pooled over its seeds and their rooms: the gain of ``candidate``'s pick (over the epochs and
     learning rates of each seed) on held-out and adapted rooms, and how far it falls below the oracle checkpoint,
@@ -501,29 +526,57 @@ def interval_table(runs: list[dict], candidate: str) -> list[str]:
         "|---|---|---|---|---|---|---|---|",
     ]
     for capture in dict.fromkeys(r["capture"] for r in runs):
-        held_out, adapted, below = {}, {}, {}
-        for seed in sorted({r["seed"] for r in runs if r["capture"] == capture}):
-            group = [r for r in runs if r["capture"] == capture and r["seed"] == seed]
-            checkpoints = [row for r in group for row in r["epochs"]]
-            chosen = min(checkpoints, key=lambda row: row["scores"][candidate])
-            oracle = max(checkpoints, key=lambda row: row["held_out_iou_2d"])
-            first = group[0]["epochs"][0]
-            held_out[seed] = (chosen["held_out_rooms"], first["held_out_rooms"])
-            adapted[seed] = (chosen["adapted_rooms"], first["adapted_rooms"])
-            below[seed] = (oracle["held_out_rooms"], chosen["held_out_rooms"])
+        pairs = paired_rooms(runs, capture, candidate)
 
-        def pooled(pairs: dict) -> Interval:
-            return paired_interval([a for a, _ in pairs.values()], [b for _, b in pairs.values()])
+        def per_seed(key: str) -> str:
+            return " / ".join(f"{100 * m:+.1f}" for m in seed_means(pairs[key]))
 
-        def seeds_of(pairs: dict) -> str:
-            return " / ".join(f"{100 * np.mean(np.subtract(a, b)):+.1f}" for a, b in pairs.values())
-
-        errors = [np.std(np.subtract(a, b), ddof=1) / np.sqrt(len(a)) for a, b in held_out.values()]
+        errors = [np.std(np.subtract(a, b), ddof=1) / np.sqrt(len(a)) for a, b in pairs["held_out"].values()]
         lines.append(
-            f"| {capture} | {', '.join(map(str, held_out))} | {signed(pooled(held_out))} | {seeds_of(held_out)} |"
-            f" {signed(pooled(adapted))} | {seeds_of(adapted)} | {signed(pooled(below))} |"
-            f" {100 * np.median(errors):.1f} (median) |"
+            f"| {capture} | {', '.join(map(str, pairs['held_out']))} | {signed(pooled(pairs['held_out']))} |"
+            f" {per_seed('held_out')} | {signed(pooled(pairs['adapted']))} | {per_seed('adapted')} |"
+            f" {signed(pooled(pairs['below']))} | {100 * np.median(errors):.1f} (median) |"
         )
+    return lines
+
+
+# Issue 25's targets for mlc adapt's defaults on the test seeds: the held-out gain's mean and its interval's lower end
+# per regime (the first word of a capture's name), the adapted rooms' mean gain, and the pick's distance to the oracle.
+HELD_OUT_TARGETS = {"sparse": (0.15, 0.10), "dense": (0.20, 0.15)}
+ADAPTED_TARGET = 0.15
+ORACLE_WITHIN, ORACLE_SHARE, ORACLE_WORST = 0.015, 0.9, 0.03
+
+
+def targets_table(runs: list[dict], candidate: str) -> list[str]:
+    """Each target, what the runs measured, and whether it is met."""
+
+    def verdict(met: bool) -> str:
+        return "met" if met else "**MISSED**"
+
+    lines = ["| target | measured | verdict |", "|---|---|---|"]
+    gaps = []
+    for capture in dict.fromkeys(r["capture"] for r in runs):
+        pairs = paired_rooms(runs, capture, candidate)
+        mean_target, low_target = HELD_OUT_TARGETS[capture.split(",")[0]]
+        held_out, adapted = pooled(pairs["held_out"]), pooled(pairs["adapted"])
+        gaps += seed_means(pairs["below"])
+        lines += [
+            (
+                f"| {capture}: held-out gain at least {100 * mean_target:+.0f}, interval's lower end at least"
+                f" {100 * low_target:+.0f} | {signed(held_out)} |"
+                f" {verdict(held_out.mean >= mean_target and held_out.low >= low_target)} |"
+            ),
+            (
+                f"| {capture}: adapted-room gain at least {100 * ADAPTED_TARGET:+.0f} | {signed(adapted)} |"
+                f" {verdict(adapted.mean >= ADAPTED_TARGET)} |"
+            ),
+        ]
+    within = sum(gap <= ORACLE_WITHIN for gap in gaps)
+    lines.append(
+        f"| the pick within {100 * ORACLE_WITHIN:.1f} points of the oracle in {ORACLE_SHARE:.0%} of runs, never more"
+        f" than {100 * ORACLE_WORST:.0f} below | {within} of {len(gaps)} runs within, worst {100 * max(gaps):.1f}"
+        f" below | {verdict(within >= ORACLE_SHARE * len(gaps) and max(gaps) <= ORACLE_WORST)} |"
+    )
     return lines
 
 
@@ -553,17 +606,14 @@ def budget_table(runs: list[dict], candidate: str, budget: int) -> list[str]:
         group = sorted((r for r in runs if r["capture"] == capture), key=lambda r: r["seed"])
         full = [pick(r["epochs"], candidate) for r in group]
         cut = [pick(r["epochs"], candidate) for r in within_epochs(group, budget)]
-        differences = {
-            key: (
-                paired_interval([a[key] for a in full], [b[key] for b in cut]),
-                [np.mean(np.subtract(a[key], b[key])) for a, b in zip(full, cut)],
-            )
+        pairs = {
+            key: {r["seed"]: (a[key], b[key]) for r, a, b in zip(group, full, cut)}
             for key in ("held_out_rooms", "adapted_rooms")
         }
         lines.append(
-            f"| {capture} | {', '.join(str(r['seed']) for r in group)} | {signed(differences['held_out_rooms'][0])} |"
-            f" {' / '.join(f'{100 * d:+.1f}' for d in differences['held_out_rooms'][1])} |"
-            f" {signed(differences['adapted_rooms'][0])} | {', '.join(str(row['epoch']) for row in full)} |"
+            f"| {capture} | {', '.join(str(r['seed']) for r in group)} | {signed(pooled(pairs['held_out_rooms']))} |"
+            f" {' / '.join(f'{100 * d:+.1f}' for d in seed_means(pairs['held_out_rooms']))} |"
+            f" {signed(pooled(pairs['adapted_rooms']))} | {', '.join(str(row['epoch']) for row in full)} |"
         )
     return lines
 
@@ -704,6 +754,11 @@ def render(part: str, runs: list[dict], seconds: float) -> str:
                     *budget_table(runs, DEFAULT_SELECTION, EPOCH_BUDGET),
                 ]
                 if part in ("default_adapt", "test_default_adapt")
+                else []
+            ),
+            *(
+                ["", "Issue 25's targets (on the test seeds):", "", *targets_table(runs, DEFAULT_SELECTION)]
+                if part == "test_default_adapt"
                 else []
             ),
             *(

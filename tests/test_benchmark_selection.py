@@ -124,3 +124,32 @@ def test_the_epoch_budget_compares_each_run_with_its_own_first_epochs():
     cells = [cell.strip() for cell in row.strip("|").split("|")]
     # Over every epoch the pick is epoch 3 (70%); within the first 2 it is epoch 1 (60%).
     assert cells == ["c", "0, 1", "+10.0 [+10.0, +10.0]", "+10.0 / +10.0", "+10.0 [+10.0, +10.0]", "3, 3"]
+
+
+def test_the_targets_table_says_met_or_missed_from_the_rooms():
+    from benchmarks.selection import targets_table
+
+    def checkpoint(epoch: int, iou: float, score: float) -> dict:
+        rooms = [iou - 0.01, iou, iou + 0.01]
+        return {
+            "epoch": epoch,
+            "held_out_iou_2d": iou,
+            "held_out_rooms": rooms,
+            "adapted_rooms": rooms,
+            "scores": {"free_space": score},
+        }
+
+    def run(capture: str, seed: int, gain: float) -> dict:
+        # The pick (epoch 1) gains ``gain``; the oracle (epoch 2) is 2 points better on seed 1 only.
+        epochs = [checkpoint(0, 0.5, 1.0), checkpoint(1, 0.5 + gain, 0.1), checkpoint(2, 0.5 + gain + 0.02 * seed, 0.5)]
+        return {"capture": capture, "seed": seed, "epochs": epochs}
+
+    runs = [run("sparse, mode+L1", seed, 0.18) for seed in (0, 1)] + [
+        run("dense, mode+L1", seed, 0.19) for seed in (0, 1)
+    ]
+    lines = targets_table(runs, "free_space")
+    verdicts = [line.rsplit("|", 2)[1].strip() for line in lines[2:]]
+    # sparse: +18 held-out (met) and adapted (met); dense: +19 held-out (below +20: missed), adapted met;
+    # the pick is within 1.5 of the oracle in 2 of 4 runs (missed).
+    assert verdicts == ["met", "met", "**MISSED**", "met", "**MISSED**"]
+    assert "2 of 4 runs within, worst 2.0 below" in lines[-1]
