@@ -134,13 +134,8 @@ def synth(
         raise typer.Exit(code=2) from error
     with progress_bar(rooms * views, f"synth {domain}", "frame", as_json) as bar:
         scene_list = generate_dataset(out_dir, config, progress=lambda done: bar.update(done - bar.n))
-    result = {
-        "out_dir": str(out_dir),
-        "split": split,
-        "rooms": len(scene_list),
-        "frames": sum(map(len, scene_list.values())),
-    }
-    emit(result, as_json)
+    frames = sum(map(len, scene_list.values()))
+    emit({"out_dir": str(out_dir), "split": split, "rooms": len(scene_list), "frames": frames}, as_json)
 
 
 @app.command()
@@ -150,7 +145,13 @@ def adapt(
         str | None, typer.Option(help="Model to adapt: a .pth file or models:/name@alias (default: the shipped model).")
     ] = None,
     split: Annotated[str, typer.Option(help="Which scene_list__<split>.json to adapt on.")] = "training",
-    epochs: Annotated[int, typer.Option(min=0, help="Fine-tuning epochs per configuration.")] = 10,
+    epochs: Annotated[
+        int,
+        typer.Option(
+            min=0,
+            help="Fine-tuning epochs per configuration (10 measured against 6: BENCHMARKS.md, part default_adapt).",
+        ),
+    ] = 10,
     lr: Annotated[
         list[float] | None,
         typer.Option(
