@@ -74,8 +74,9 @@ from mlc.training.tuning import Candidate, tune_without_labels
 
 HEIGHT = 256
 DEV = benchmark_seeds("dev", 3)  # every part chooses: the defaults came from these
-# Held-out rooms per seed: a seed's mean over 30 rooms has a standard error near 2 points, and the
-# pooled interval over 3-5 seeds resolves about 1.5 (the interval table shows both as measured).
+# Held-out rooms per seed. Measured at 30 (parts default_adapt, test_default_adapt): one seed's held-out gain has a
+# standard error of 2.4-2.6 points and the 95% interval over 5 seeds is about 6 points wide (1.5 per seed would take
+# about 90 rooms); the interval table prints both.
 HELD_OUT_ROOMS, HELD_OUT_VIEWS = 30, 4
 EPOCH_BUDGET = 6  # the epochs every run before part default_adapt trained
 RUNS = Path(__file__).resolve().parent / "results" / "selection" / "runs"  # the runs behind BENCHMARKS.md's tables
@@ -119,7 +120,7 @@ def adapt_recipe(
         name,
         rooms=rooms,
         views=views,
-        epochs=epochs or (6 if rounds == 1 else 3),
+        epochs=(6 if rounds == 1 else 3) if epochs is None else epochs,
         learning_rates=(3e-4,),
         rounds=rounds,
         aggregate="mode",
@@ -315,7 +316,6 @@ def adapt_and_score(capture: Capture, lr: float, seed: int, root: Path) -> dict:
     return {
         "commit": git_revision(),
         "command": " ".join(["python -m benchmarks.selection", *sys.argv[1:]]),
-        "held_out_rooms": capture.held_out_rooms,
         "capture": capture.name,
         "method": capture.method,
         "domain": capture.domain,
@@ -495,7 +495,7 @@ def paired_rooms(runs: list[dict], capture: str, candidate: str) -> dict[str, di
     for seed in sorted({r["seed"] for r in runs if r["capture"] == capture}):
         group = [r for r in runs if r["capture"] == capture and r["seed"] == seed]
         checkpoints = [row for r in group for row in r["epochs"]]
-        chosen = min(checkpoints, key=lambda row: row["scores"][candidate])
+        chosen = pick(checkpoints, candidate)
         oracle = max(checkpoints, key=lambda row: row["held_out_iou_2d"])
         first = group[0]["epochs"][0]
         pairs["held_out"][seed] = (chosen["held_out_rooms"], first["held_out_rooms"])
