@@ -29,7 +29,10 @@ Named parts, each within an hour on 2 cores:
     .venv/bin/python -m benchmarks.selection --part rounds_free_space --write
     # mlc adapt's defaults (10 epochs) in both regimes, and the same runs cut at 6 epochs
     .venv/bin/python -m benchmarks.selection --part default_adapt --write
+    # mlc adapt's recipe (mode+L1) against median+WBC and ray casting+WBC at its rate and budget, both regimes
+    .venv/bin/python -m benchmarks.selection --part recipes_adapt --write
     .venv/bin/python -m benchmarks.selection --part test_default_adapt --write  # the reported numbers: test seeds
+    .venv/bin/python -m benchmarks.selection --part test_bound --write  # the supervised bound on the same test seeds
     .venv/bin/python -m benchmarks.selection --part quick              # a minute, nothing written
 
 Every checkpoint's 2D IoU is kept per room too (adapted and held-out rooms, in their order), so the
@@ -50,7 +53,7 @@ import copy
 import json
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 from pathlib import Path
 
@@ -130,6 +133,17 @@ def adapt_recipe(
 
 
 DEFAULT_ADAPT = tuple(adapt_recipe(f"{regime}, mode+L1", rooms, views, epochs=10) for regime, rooms, views in REGIMES)
+# The recipes mlc adapt's is compared with at its rate and budget: the paper's, and the ray-cast labels (which averaged
+# most on dense captures in part ``recipes``, on the earlier target rooms and 6 epochs).
+OTHER_RECIPES = (
+    ("median+WBC", {"aggregate": "median", "loss": "wbc"}),
+    ("ray casting+WBC", {"aggregate": "ray_casting", "loss": "wbc"}),
+)
+# The supervised bound at the same rate and budget: the labels with L1.
+BOUND = tuple(
+    replace(adapt_recipe(f"{regime}, supervised", rooms, views, epochs=10), method="supervised")
+    for regime, rooms, views in REGIMES
+)
 
 PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
     "views": (tuple(Capture(f"{v} views", rooms=10, views=v, epochs=10) for v in (2, 4, 6, 8, 16, 32)), DEV),
@@ -235,8 +249,21 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
     # ``mlc adapt`` with its defaults (10 epochs) in both regimes; its first 6 epochs are what a 6-epoch run trains
     # (the rate decays per epoch and each epoch's data order has its own seed), so one run measures both budgets.
     "default_adapt": (DEFAULT_ADAPT, DEV),
+    # The recipe default re-derived on dev: mlc adapt's defaults (the runs of default_adapt) beside the other recipes at
+    # the same rate and budget, in both regimes.
+    "recipes_adapt": (
+        DEFAULT_ADAPT
+        + tuple(
+            replace(adapt_recipe(f"{regime}, {name}", rooms, views, epochs=10), **change)
+            for regime, rooms, views in REGIMES
+            for name, change in OTHER_RECIPES
+        ),
+        DEV,
+    ),
     # The numbers reported against the targets: the same on 5 test seeds, run once, after dev chose the defaults.
     "test_default_adapt": (DEFAULT_ADAPT, benchmark_seeds("test", 5)),
+    # The supervised bound on the same test seeds beside the runs of test_default_adapt: the share of its gain kept.
+    "test_bound": (DEFAULT_ADAPT + BOUND, benchmark_seeds("test", 5)),
     "quick": ((Capture("quick", rooms=2, views=3, epochs=1, held_out_rooms=3),), (0,)),
 }
 
@@ -484,8 +511,13 @@ def gain_table(runs: list[dict], candidate: str) -> list[str]:
     return lines
 
 
+def points(value: float) -> str:
+    """``value`` in signed points of 2D IoU, one decimal; a value that rounds to zero prints +0.0, never -0.0."""
+    return f"{round(100 * value, 1) + 0.0:+.1f}"
+
+
 def signed(interval: Interval) -> str:
-    return f"{100 * interval.mean:+.1f} [{100 * interval.low:+.1f}, {100 * interval.high:+.1f}]"
+    return f"{points(interval.mean)} [{points(interval.low)}, {points(interval.high)}]"
 
 
 def paired_rooms(runs: list[dict], capture: str, candidate: str) -> dict[str, dict[int, tuple[list, list]]]:
@@ -529,7 +561,7 @@ def interval_table(runs: list[dict], candidate: str) -> list[str]:
         pairs = paired_rooms(runs, capture, candidate)
 
         def per_seed(key: str) -> str:
-            return " / ".join(f"{100 * m:+.1f}" for m in seed_means(pairs[key]))
+            return " / ".join(map(points, seed_means(pairs[key])))
 
         errors = [np.std(np.subtract(a, b), ddof=1) / np.sqrt(len(a)) for a, b in pairs["held_out"].values()]
         lines.append(
@@ -580,6 +612,75 @@ def targets_table(runs: list[dict], candidate: str) -> list[str]:
     return lines
 
 
+def recipe_table(runs: list[dict], candidate: str, reference: str = "mode+L1") -> list[str]:
+    """Per capture of another recipe: the held-out and adapted-room 2D IoU of its pick by ``candidate`` minus the pick
+    of the ``reference`` recipe in the same regime (the first word of a capture's name), room by room on the seeds
+    both ran, with its interval."""
+    lines = [
+        (
+            f"| capture | seeds | held-out: this recipe minus {reference}, points [95% interval] | per seed |"
+            " adapted rooms, the same | per seed |"
+        ),
+        "|---|---|---|---|---|---|",
+    ]
+    for capture in dict.fromkeys(r["capture"] for r in runs if r["method"] == "360-MLC"):
+        baseline = f"{capture.split(',')[0]}, {reference}"
+        if capture == baseline:
+            continue
+        ours, theirs = paired_rooms(runs, capture, candidate), paired_rooms(runs, baseline, candidate)
+        seeds = sorted(set(ours["held_out"]) & set(theirs["held_out"]))
+        pairs = {key: {s: (ours[key][s][0], theirs[key][s][0]) for s in seeds} for key in ("held_out", "adapted")}
+        if not seeds:
+            continue
+        lines.append(
+            f"| {capture} | {', '.join(map(str, seeds))} | {signed(pooled(pairs['held_out']))} |"
+            f" {' / '.join(map(points, seed_means(pairs['held_out'])))} |"
+            f" {signed(pooled(pairs['adapted']))} |"
+            f" {' / '.join(map(points, seed_means(pairs['adapted'])))} |"
+        )
+    return lines
+
+
+BOUND_SHARE = 0.75  # issue 25: the share of the supervised bound's mean held-out gain the champion recovers
+
+
+def bound_table(runs: list[dict], candidate: str) -> list[str]:
+    """Per regime (the first word of a capture's name): the held-out gain of 360-MLC's pick by ``candidate`` and of the
+    supervised bound at its oracle checkpoint (labels read to pick it, so the bound is optimistic and the share
+    conservative), and the share of the bound's mean gain that 360-MLC recovers, against the target."""
+    lines = [
+        (
+            f"| regime | seeds | 360-MLC held-out gain (`{candidate}` pick) [95% interval] | per seed | supervised"
+            " bound, oracle checkpoint [95% interval] | per seed | share of the bound's gain recovered | per seed |"
+            f" at least {BOUND_SHARE:.0%} |"
+        ),
+        "|---|---|---|---|---|---|---:|---|---|",
+    ]
+    mlc_captures = dict.fromkeys(r["capture"] for r in runs if r["method"] == "360-MLC")
+    for capture in mlc_captures:
+        regime = capture.split(",")[0]
+        bound = next(
+            (r["capture"] for r in runs if r["method"] == "supervised" and r["capture"].startswith(regime)), None
+        )
+        if bound is None:
+            continue
+        ours, supervised = paired_rooms(runs, capture, candidate)["held_out"], paired_rooms(runs, bound, candidate)
+        seeds = sorted(set(ours) & set(supervised["held_out"]))
+        mlc = {s: ours[s] for s in seeds}
+        # The oracle's rooms against the pre-trained model's (the first row of every run).
+        oracle = {s: (supervised["below"][s][0], supervised["held_out"][s][1]) for s in seeds}
+        mlc_gain, bound_gain = pooled(mlc), pooled(oracle)
+        share = mlc_gain.mean / bound_gain.mean
+        shares = [m / b for m, b in zip(seed_means(mlc), seed_means(oracle))]
+        lines.append(
+            f"| {regime} | {', '.join(map(str, seeds))} | {signed(mlc_gain)} |"
+            f" {' / '.join(map(points, seed_means(mlc)))} | {signed(bound_gain)} |"
+            f" {' / '.join(map(points, seed_means(oracle)))} | {share:.0%} |"
+            f" {' / '.join(f'{x:.0%}' for x in shares)} | {'met' if share >= BOUND_SHARE else '**MISSED**'} |"
+        )
+    return lines
+
+
 def within_epochs(runs: list[dict], budget: int) -> list[dict]:
     """The runs as a run of ``budget`` epochs would have them: their checkpoints up to that epoch."""
     return [
@@ -612,7 +713,7 @@ def budget_table(runs: list[dict], candidate: str, budget: int) -> list[str]:
         }
         lines.append(
             f"| {capture} | {', '.join(str(r['seed']) for r in group)} | {signed(pooled(pairs['held_out_rooms']))} |"
-            f" {' / '.join(f'{100 * d:+.1f}' for d in seed_means(pairs['held_out_rooms']))} |"
+            f" {' / '.join(map(points, seed_means(pairs['held_out_rooms'])))} |"
             f" {signed(pooled(pairs['adapted_rooms']))} | {', '.join(str(row['epoch']) for row in full)} |"
         )
     return lines
@@ -696,6 +797,7 @@ def render(part: str, runs: list[dict], seconds: float) -> str:
         else ""
     )
     described = "; ".join(f"{c.name}: {what_ran(c)}" for c in captures)
+    per_room = all("held_out_rooms" in row for r in runs for row in r["epochs"])
     return "\n".join(
         [
             f"## Selection scores and capture size: part `{part}`{partial}",
@@ -741,7 +843,7 @@ def render(part: str, runs: list[dict], seconds: float) -> str:
                     "",
                     *interval_table(runs, DEFAULT_SELECTION),
                 ]
-                if all("held_out_rooms" in row for r in runs for row in r["epochs"])
+                if per_room
                 else []
             ),
             *(
@@ -784,7 +886,27 @@ def render(part: str, runs: list[dict], seconds: float) -> str:
                     "",
                     *methods_table(runs, DEFAULT_SELECTION),
                 ]
-                if len({c.method for c in captures}) > 1
+                if set(METHODS) <= {c.method for c in captures}
+                else []
+            ),
+            *(
+                [
+                    "",
+                    "Other recipes against mlc adapt's at the same rate and budget (each at its own pick):",
+                    "",
+                    *recipe_table(runs, DEFAULT_SELECTION),
+                ]
+                if per_room and len({(c.aggregate, c.loss) for c in captures if c.method == "360-MLC"}) > 1
+                else []
+            ),
+            *(
+                [
+                    "",
+                    "The supervised bound (issue 25's target: the share of its gain that 360-MLC recovers):",
+                    "",
+                    *bound_table(runs, DEFAULT_SELECTION),
+                ]
+                if per_room and {"360-MLC", "supervised"} <= {c.method for c in captures}
                 else []
             ),
         ]

@@ -153,3 +153,59 @@ def test_the_targets_table_says_met_or_missed_from_the_rooms():
     # the pick is within 1.5 of the oracle in 2 of 4 runs (missed).
     assert verdicts == ["met", "met", "**MISSED**", "met", "**MISSED**"]
     assert "2 of 4 runs within, worst 2.0 below" in lines[-1]
+
+
+def plain_run(capture: str, seed: int, ious: list[float], method: str = "360-MLC") -> dict:
+    """A run whose epoch k has held-out and adapted 2D IoU ``ious[k]`` in its two rooms, the last epoch scoring best."""
+    epochs = [
+        {
+            "epoch": k,
+            "held_out_iou_2d": iou,
+            "held_out_rooms": [iou - 0.01, iou + 0.01],
+            "adapted_rooms": [iou, iou],
+            "scores": {"free_space": -k},
+        }
+        for k, iou in enumerate(ious)
+    ]
+    return {"capture": capture, "seed": seed, "method": method, "epochs": epochs}
+
+
+def test_the_recipe_table_pairs_each_recipe_with_the_reference_of_its_regime():
+    from benchmarks.selection import recipe_table
+
+    runs = [plain_run("sparse, mode+L1", s, [0.5, 0.6]) for s in (0, 1)]
+    runs += [plain_run("sparse, median+WBC", s, [0.5, 0.55 + 0.02 * s]) for s in (0, 1)]
+    runs += [plain_run("dense, mode+L1", 0, [0.5, 0.7]), plain_run("dense, ray casting+WBC", 0, [0.5, 0.75])]
+    lines = recipe_table(runs, "free_space")
+    rows = [[cell.strip() for cell in line.strip("|").split("|")] for line in lines[2:]]
+    assert [row[0] for row in rows] == ["sparse, median+WBC", "dense, ray casting+WBC"]
+    assert rows[0][1:2] + rows[0][3:4] + rows[0][5:] == ["0, 1", "-5.0 / -3.0", "-5.0 / -3.0"]
+    assert rows[0][2].startswith("-4.0 [") and rows[1][2:4] == ["+5.0 [+5.0, +5.0]", "+5.0"]
+
+
+def test_the_bound_table_divides_the_gain_by_the_supervised_oracle():
+    from benchmarks.selection import bound_table
+
+    # 360-MLC gains 16 points; the supervised bound's oracle (epoch 1) 20, its pick (the last epoch) only 10.
+    runs = [plain_run("sparse, mode+L1", s, [0.5, 0.6, 0.66]) for s in (0, 1)]
+    runs += [plain_run("sparse, supervised", s, [0.5, 0.7, 0.6], "supervised") for s in (0, 1)]
+    runs += [plain_run("dense, mode+L1", 0, [0.5, 0.6]), plain_run("dense, supervised", 0, [0.5, 0.9], "supervised")]
+    rows = [[cell.strip() for cell in line.strip("|").split("|")] for line in bound_table(runs, "free_space")[2:]]
+    assert rows[0] == [
+        "sparse",
+        "0, 1",
+        "+16.0 [+16.0, +16.0]",
+        "+16.0 / +16.0",
+        "+20.0 [+20.0, +20.0]",
+        "+20.0 / +20.0",
+        "80%",
+        "80% / 80%",
+        "met",
+    ]
+    assert rows[1][0] == "dense" and rows[1][6:] == ["25%", "25%", "**MISSED**"]
+
+
+def test_points_never_print_minus_zero():
+    from benchmarks.selection import points
+
+    assert [points(x) for x in (-0.0004, 0.0, 0.1234, -0.05)] == ["+0.0", "+0.0", "+12.3", "-5.0"]
