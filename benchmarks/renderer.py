@@ -28,7 +28,7 @@ def render_fps(domain: str, height: int, frames: int) -> float:
     rng = np.random.default_rng(0)
     times = []
     for i in range(frames):
-        spec, ((x, z),) = room_with_cameras(domain, 1, rng)
+        spec, ((x, z),), _ = room_with_cameras(domain, 1, rng)
         pose = pose_matrix(yaw_rotation(rng.uniform(-np.pi, np.pi)), (x, -1.5, z))
         start = time.perf_counter()
         render_panorama(spec, pose, 1.5, height, noise_seed=i)

@@ -104,15 +104,37 @@ def synth(
             )
         ),
     ] = False,
+    placement: Annotated[
+        str, typer.Option(help="scattered (each frame anywhere in the room) or walk (frames along one walk).")
+    ] = "scattered",
+    clutter: Annotated[float, typer.Option(help="Share of the wall length to line with furniture (0-1).")] = 0.0,
+    cam_h_error: Annotated[float, typer.Option(help="Relative std of the written camera heights (0.03: 3%).")] = 0.0,
+    drift: Annotated[
+        float, typer.Option(help="SLAM drift: std of each step's written displacement error, relative to the step.")
+    ] = 0.0,
+    drift_deg: Annotated[
+        float, typer.Option(help="SLAM drift of the written heading, degrees per metre walked.")
+    ] = 0.0,
+    tilt: Annotated[
+        float, typer.Option(help="Residual tilt: each image's pitch and roll up to this many degrees (poses upright).")
+    ] = 0.0,
+    preset: Annotated[
+        str | None,
+        typer.Option(
+            help="real-capture: a walk, 3% camera-height error, drift and 2 degrees of tilt (other options win)."
+        ),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Generate multi-view 360 rooms with exact poses and ground-truth layouts."""
     from mlc.scenes import DataDirError
-    from mlc.synth.generate import SynthConfig, generate_dataset, refuse_repeated_rooms
+    from mlc.synth.generate import SynthConfig, generate_dataset, refuse_repeated_rooms, with_preset
 
     if domain not in ("source", "target"):
         raise typer.BadParameter("domain must be 'source' or 'target'", param_hint="--domain")
     try:
+        conditions = {"placement": placement, "clutter": clutter, "cam_h_error": cam_h_error, "drift": drift}
+        conditions |= {"drift_deg": drift_deg, "tilt_deg": tilt}
         config = SynthConfig(
             domain=domain,
             rooms=rooms,
@@ -124,6 +146,7 @@ def synth(
             pose_scale=pose_scale,
             pose_noise_fraction=pose_noise_fraction,
             building=building,
+            **with_preset(conditions, preset),
         )
     except ValueError as error:
         raise typer.BadParameter(str(error)) from error

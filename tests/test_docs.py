@@ -233,7 +233,7 @@ def make_capture(root: Path) -> dict[str, dict]:
         (root / "capture" / capture / "panoramas").mkdir(parents=True)
     for k in (1, 2):
         rng = np.random.default_rng([3, k])
-        spec, positions = room_with_cameras("source", 6, rng)
+        spec, positions, _ = room_with_cameras("source", 6, rng)
         rooms[f"room{k}"] = [f"room{k}_{i}" for i in range(len(positions))]
         for name, (x, z) in zip(rooms[f"room{k}"], positions):
             rotation = yaw_rotation(rng.uniform(-np.pi, np.pi))

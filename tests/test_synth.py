@@ -191,7 +191,7 @@ def test_no_seed_crashes_the_generator():
                 except NoCameraPlace:
                     redrawn += 1
                 for views in (2, 12):
-                    spec, positions = room_with_cameras(domain, views, room_stream(domain, seed, k))
+                    spec, positions, _ = room_with_cameras(domain, views, room_stream(domain, seed, k))
                     assert positions.shape == (views, 2)
                     assert shapely.contains_xy(
                         shapely.Polygon(spec.footprint_xz), positions[:, 0], positions[:, 1]

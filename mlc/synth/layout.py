@@ -128,6 +128,70 @@ def sample_camera_positions(
     raise NoCameraPlace(f"no room for a camera {min_wall_distance} m from every wall in this footprint")
 
 
+WALK_STEP_M = (0.2, 0.6)  # a hand-held or helmet 360 camera's video walk, sampled to frames
+WALK_TURN_STD = 0.35  # radians per step: a heading that turns smoothly
+WALK_TURNS = (np.pi / 4, np.pi / 2, 3 * np.pi / 4, np.pi)  # tried in turn, either way, before a wall or furniture
+
+
+def walk_camera_positions(
+    footprint_xz: np.ndarray,
+    n: int,
+    rng: np.random.Generator,
+    min_wall_distance: float = 0.5,
+    obstacles: tuple[np.ndarray, ...] = (),
+    min_obstacle_distance: float = 0.4,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` top-view positions ``(n, 2)`` along one continuous walk through the footprint, and the
+    heading ``(n,)`` (radians, from +z towards +x) of the step that reached each.
+
+    Steps are 0.2-0.6 m long and the heading turns by a small random angle per step; before a wall
+    or furniture the walker turns by the smallest of 45, 90, 135 or 180 degrees that keeps the
+    step in the free space (every position as far from walls and obstacles as
+    :func:`sample_camera_positions` keeps them). Raises NoCameraPlace when there is no free space,
+    or when no turn and no shorter step can go on."""
+    polygon = shapely.Polygon(footprint_xz)
+    free = polygon.buffer(-min_wall_distance)
+    if obstacles:
+        free = free.difference(shapely.union_all([shapely.Polygon(o) for o in obstacles]).buffer(min_obstacle_distance))
+    start = sample_camera_positions(footprint_xz, 1, rng, min_wall_distance, obstacles, min_obstacle_distance)[0]
+    positions, headings = [start], [float(rng.uniform(-np.pi, np.pi))]
+    while len(positions) < n:
+        heading = headings[-1] + rng.normal(0.0, WALK_TURN_STD)
+        step = rng.uniform(*WALK_STEP_M)
+        turns = [0.0, *(sign * turn for turn in WALK_TURNS for sign in rng.permutation([-1.0, 1.0]))]
+        for length, turn in ((length, turn) for length in (step, WALK_STEP_M[0]) for turn in turns):
+            direction = heading + turn
+            candidate = positions[-1] + length * np.array([np.sin(direction), np.cos(direction)])
+            if free.covers(shapely.LineString([positions[-1], candidate])):
+                positions.append(candidate)
+                headings.append(float(np.angle(np.exp(1j * direction))))
+                break
+        else:
+            raise NoCameraPlace("a walk through this footprint met walls or furniture on every side")
+    return np.array(positions), np.array(headings)
+
+
+def occluded_floor_columns(
+    footprint_xz: np.ndarray, boxes: tuple[tuple[np.ndarray, float], ...], pose: np.ndarray, cam_h: float, width: int
+) -> np.ndarray:
+    """Which of ``width`` columns ``(W,)`` bool have their floor boundary (the nearest wall's foot,
+    the label) hidden behind one of ``boxes`` (``(footprint (K, 2), height)``, convex) from a
+    gravity-aligned camera: the line of sight to the wall's foot passes through the box."""
+    theta = column_longitudes(width)
+    directions = np.stack([np.sin(theta), np.zeros_like(theta), np.cos(theta)], axis=1) @ np.asarray(pose)[:3, :3].T
+    origin, dir_xz = np.asarray(pose)[[0, 2], 3], directions[:, [0, 2]]
+    wall = ray_polygon_distances(origin, dir_xz, footprint_xz)
+    hidden = np.zeros(width, dtype=bool)
+    for footprint, height in boxes:
+        t = ray_edge_distances(origin, dir_xz, footprint)
+        t_in = np.where(np.isfinite(t), t, np.inf).min(axis=1)
+        t_out = np.where(np.isfinite(t), t, -np.inf).max(axis=1)
+        # The sight line falls from cam_h to 0 at the wall; it is lowest inside the box where it leaves it.
+        leaves = np.minimum(t_out, wall)
+        hidden |= (t_in < wall) & (cam_h * (1.0 - leaves / wall) <= height)
+    return hidden
+
+
 def render_room_views(
     footprint_xz: np.ndarray,
     n_views: int,

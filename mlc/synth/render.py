@@ -113,19 +113,24 @@ def _in_front_of_furniture(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The pixels where a box's side or top is nearer than the room's surfaces: their distance,
     surface class, box index and (sides) the box edge hit."""
-    box_edge = np.zeros_like(element)
+    distance, surface, element, box_edge = distance.copy(), surface.copy(), element.copy(), np.zeros_like(element)
     for b, box in enumerate(spec.furniture):
         t_in, t_out, entry = _ray_convex_span(origin, dir_xz, box.footprint_xz)
+        # Only the columns whose ray meets the box can show it: a box covers a few of them.
+        columns = np.flatnonzero(np.isfinite(t_in))
+        if not len(columns):
+            continue
+        t_in, t_out, entry, near = t_in[columns], t_out[columns], entry[columns], distance[:, columns]
         drop_in = t_in[None] * tan_phi  # how far below the camera the ray is on entering
         top_drop = cam_h - box.height
-        side = (drop_in >= top_drop) & (drop_in <= cam_h) & (t_in[None] < distance)
+        side = (drop_in >= top_drop) & (drop_in <= cam_h) & (t_in[None] < near)
         with np.errstate(divide="ignore", invalid="ignore"):
-            top_distance = np.where(tan_phi > 0, top_drop / tan_phi, np.inf)
-        top = (top_drop > 0) & (drop_in < top_drop) & (top_distance <= t_out[None]) & (top_distance < distance) & ~side
-        distance = np.where(side, t_in[None], np.where(top, top_distance, distance))
-        surface = np.where(side, SURFACE_BOX_SIDE, np.where(top, SURFACE_BOX_TOP, surface))
-        element = np.where(side | top, b, element)
-        box_edge = np.where(side, entry[None], box_edge)
+            top_distance = np.where(tan_phi > 0, top_drop / tan_phi, np.inf)  # (H, 1)
+        top = (top_drop > 0) & (drop_in < top_drop) & (top_distance <= t_out[None]) & (top_distance < near) & ~side
+        distance[:, columns] = np.where(side, t_in[None], np.where(top, top_distance, near))
+        surface[:, columns] = np.where(side, SURFACE_BOX_SIDE, np.where(top, SURFACE_BOX_TOP, surface[:, columns]))
+        element[:, columns] = np.where(side | top, b, element[:, columns])
+        box_edge[:, columns] = np.where(side, entry[None], box_edge[:, columns])
     return distance, surface, element, box_edge
 
 

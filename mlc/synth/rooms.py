@@ -250,10 +250,7 @@ def _furniture(
             length = np.linalg.norm(end - start)
             if length < width + 0.3:
                 continue
-            along = (end - start) / length
-            inward = np.array([-along[1], along[0]])  # left of a counter-clockwise edge
-            p0 = start + along * rng.uniform(0.1, length - width - 0.1) + inward * 0.02
-            corners = np.array([p0, p0 + along * width, p0 + along * width + inward * depth, p0 + inward * depth])
+            corners = _against_wall(start, end, rng.uniform(0.1, length - width - 0.1), width, depth)
         else:
             centre = np.array(room.representative_point().coords[0]) + rng.uniform(-2, 2, 2)
             angle = rng.uniform(0, np.pi)
@@ -267,6 +264,59 @@ def _furniture(
         material = _material(rng, ("wood", "carpet", "plaster"), style.floor_palette + style.wall_palette, (0.1, 0.3))
         boxes.append(Box(footprint_xz=_polygon_coords(candidate), height=float(height), material=material))
     return tuple(boxes)
+
+
+def _against_wall(start: np.ndarray, end: np.ndarray, offset: float, width: float, depth: float) -> np.ndarray:
+    """The corners (4, 2) of a ``width`` x ``depth`` box standing against the wall from ``start`` to
+    ``end`` (a counter-clockwise edge), ``offset`` metres along it, 2 cm off it."""
+    along = (end - start) / np.linalg.norm(end - start)
+    inward = np.array([-along[1], along[0]])  # left of a counter-clockwise edge
+    p0 = start + along * offset + inward * 0.02
+    return np.array([p0, p0 + along * width, p0 + along * width + inward * depth, p0 + inward * depth])
+
+
+CLUTTER_WIDTH_M, CLUTTER_DEPTH_M = (0.8, 2.2), (0.4, 0.9)  # sofas, beds, sideboards, desks
+CLUTTER_HEIGHT_M, CLUTTER_TALL_M, CLUTTER_TALL_SHARE = (0.4, 1.0), (1.6, 2.1), 0.25  # and some wardrobes
+
+
+def add_clutter(spec: RoomSpec, share: float, rng: np.random.Generator) -> RoomSpec:
+    """``spec`` with boxes added against its walls until about ``share`` of the wall length is
+    lined (less where the walls are full): the sofas, beds and cabinets of furnished rooms, which
+    hide the wall's foot from every camera. The labels stay amodal (the room's walls)."""
+    if not 0 <= share <= 1:
+        raise ValueError(f"clutter must be a share of the wall length in [0, 1], got {share}")
+    footprint = spec.footprint_xz
+    edges = np.roll(footprint, -1, axis=0) - footprint
+    lengths = np.linalg.norm(edges, axis=1)
+    room = shapely.Polygon(footprint).buffer(-0.01)
+    placed = [shapely.Polygon(box.footprint_xz) for box in spec.furniture]
+    added: list[Box] = []
+    lined = 0.0
+    for _ in range(200):
+        if lined >= share * lengths.sum():
+            break
+        k = int(rng.choice(len(footprint), p=lengths / lengths.sum()))
+        width, depth = rng.uniform(*CLUTTER_WIDTH_M), rng.uniform(*CLUTTER_DEPTH_M)
+        if lengths[k] < width + 0.2:
+            continue
+        corners = _against_wall(
+            footprint[k], footprint[(k + 1) % len(footprint)], rng.uniform(0.1, lengths[k] - width - 0.1), width, depth
+        )
+        candidate = shapely.Polygon(corners)
+        if not room.contains(candidate) or any(candidate.distance(other) < 0.05 for other in placed):
+            continue
+        tall = rng.random() < CLUTTER_TALL_SHARE
+        height = min(rng.uniform(*(CLUTTER_TALL_M if tall else CLUTTER_HEIGHT_M)), spec.room_height - 0.3)
+        material = _material(
+            rng,
+            ("wood", "carpet", "plaster"),
+            STYLES["target"].floor_palette + STYLES["target"].wall_palette,
+            (0.1, 0.3),
+        )
+        placed.append(candidate)
+        added.append(Box(footprint_xz=_polygon_coords(candidate), height=float(height), material=material))
+        lined += width
+    return replace(spec, furniture=spec.furniture + tuple(added))
 
 
 def random_room(domain: Domain, rng: np.random.Generator) -> RoomSpec:
