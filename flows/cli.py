@@ -79,7 +79,13 @@ def validate(
 def synth(
     out_dir: Annotated[Path, typer.Argument(help="Folder to write the MVL layout into (created if missing).")],
     domain: Annotated[
-        str, typer.Option(help="source (Manhattan, bright) or target (non-Manhattan, cluttered, other light).")
+        str,
+        typer.Option(
+            help=(
+                "source (Manhattan, bright), target (non-Manhattan, cluttered, other light) or shifted (the next"
+                " building of a target capture: bigger rooms, another style)."
+            )
+        ),
     ] = "source",
     rooms: Annotated[int, typer.Option(min=1, help="Rooms to generate.")] = 4,
     views: Annotated[int, typer.Option(min=2, help="Frames per room (at least 2: a room is multi-view).")] = 6,
@@ -108,6 +114,9 @@ def synth(
         str, typer.Option(help="scattered (each frame anywhere in the room) or walk (frames along one walk).")
     ] = "scattered",
     clutter: Annotated[float, typer.Option(help="Share of the wall length to line with furniture (0-1).")] = 0.0,
+    doorways: Annotated[
+        int, typer.Option(min=0, help="Doorways or openings per room, the space beyond seen through them.")
+    ] = 0,
     cam_h_error: Annotated[float, typer.Option(help="Relative std of the written camera heights (0.03: 3%).")] = 0.0,
     drift: Annotated[
         float, typer.Option(help="SLAM drift: std of each step's written displacement error, relative to the step.")
@@ -121,7 +130,10 @@ def synth(
     preset: Annotated[
         str | None,
         typer.Option(
-            help="real-capture: a walk, 3% camera-height error, drift and 2 degrees of tilt (other options win)."
+            help=(
+                "real-capture: a walk, two doorways, 3% camera-height error, drift and 2 degrees of tilt (options"
+                " given beside it win)."
+            )
         ),
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
@@ -130,10 +142,11 @@ def synth(
     from mlc.scenes import DataDirError
     from mlc.synth.generate import SynthConfig, generate_dataset, refuse_repeated_rooms, with_preset
 
-    if domain not in ("source", "target"):
-        raise typer.BadParameter("domain must be 'source' or 'target'", param_hint="--domain")
+    if domain not in ("source", "target", "shifted"):
+        raise typer.BadParameter("domain must be 'source', 'target' or 'shifted'", param_hint="--domain")
     try:
-        conditions = {"placement": placement, "clutter": clutter, "cam_h_error": cam_h_error, "drift": drift}
+        conditions = {"placement": placement, "clutter": clutter, "doorways": doorways, "cam_h_error": cam_h_error}
+        conditions |= {"drift": drift}
         conditions |= {"drift_deg": drift_deg, "tilt_deg": tilt}
         config = SynthConfig(
             domain=domain,

@@ -15,6 +15,7 @@ from mlc.geometry import (
     latitude_rows,
     longitude_columns,
     pose_matrix,
+    row_latitudes,
     spherical,
     yaw_rotation,
 )
@@ -23,7 +24,7 @@ from mlc.synth import render
 from mlc.synth.capture import drifted_trajectory, tilt_panorama, tilt_rotation
 from mlc.synth.generate import PRESETS, SynthConfig, generate_dataset, room_stream, room_with_cameras, with_preset
 from mlc.synth.layout import WALK_STEP_M, footprint_boundaries, occluded_floor_columns, walk_camera_positions
-from mlc.synth.rooms import add_clutter, random_room
+from mlc.synth.rooms import Doorway, add_clutter, add_doorways, random_room
 
 L_ROOM = np.array([[0.0, 0.0], [6.0, 0.0], [6.0, 3.0], [3.0, 3.0], [3.0, 6.0], [0.0, 6.0]])
 
@@ -200,3 +201,80 @@ def test_mlc_synth_writes_a_real_capture_that_validates(tmp_path):
     assert not scenes.rejected and [len(room.frames) for room in scenes.rooms.values()] == [8]
     bad = CliRunner().invoke(app, ["synth", str(tmp_path / "x"), "--placement", "zigzag"])
     assert bad.exit_code == 2 and "placement must be one of" in bad.output
+
+
+def test_doorways_open_walls_clear_of_furniture_onto_space_outside_the_room():
+    drawn = random_room("target", np.random.default_rng(2))
+    box = np.array([[0.5, 0.02], [2.5, 0.02], [2.5, 0.6], [0.5, 0.6]])  # against the first wall
+    spec = replace(
+        drawn,
+        footprint_xz=L_ROOM,
+        walls=drawn.walls[:1] * len(L_ROOM),
+        furniture=(replace(drawn.furniture[0], footprint_xz=box),),
+    )
+    rng = np.random.default_rng(0)
+    assert add_doorways(spec, 0, rng).doorways == () and rng.random() == np.random.default_rng(0).random()
+    room = shapely.Polygon(L_ROOM)
+    for seed in range(10):
+        doorways = add_doorways(spec, 2, np.random.default_rng(seed)).doorways
+        assert len(doorways) == 2
+        for doorway in doorways:
+            start, end = L_ROOM[doorway.edge], L_ROOM[(doorway.edge + 1) % len(L_ROOM)]
+            along = (end - start) / np.linalg.norm(end - start)
+            gap = shapely.LineString([start + along * doorway.start, start + along * (doorway.start + doorway.width)])
+            assert gap.length == pytest.approx(doorway.width) and room.exterior.buffer(1e-6).contains(gap)
+            assert gap.distance(shapely.Polygon(box)) >= 0.1 - 1e-9
+            beyond = shapely.Polygon(doorway.beyond_xz)
+            assert beyond.intersection(room).area < 1e-6 and beyond.buffer(1e-6).contains(gap)
+    with pytest.raises(ValueError, match="doorways must be at least 0"):
+        add_doorways(spec, -1, rng)
+
+
+def test_through_a_doorway_the_floor_goes_on_past_the_label():
+    footprint = np.array([[-3.0, -2.0], [3.0, -2.0], [3.0, 2.0], [-3.0, 2.0]])
+    drawn = random_room("source", np.random.default_rng(0))
+    spec = replace(drawn, footprint_xz=footprint, walls=drawn.walls[:1] * 4, furniture=())
+    beyond = np.array([[-1.5, -5.0], [1.5, -5.0], [1.5, -2.0], [-1.5, -2.0]])  # behind the first wall (z = -2)
+    spec = replace(spec, doorways=(Doorway(0, 2.4, 1.2, 2.1, beyond, drawn.walls[0]),))
+    height, cam_h = 128, 1.5
+    pose = pose_matrix(yaw_rotation(0.0), (0.0, -cam_h, 0.0))
+    image = render.render_panorama(spec, pose, cam_h, height, flat=True)
+    label = footprint_boundaries(footprint, pose, cam_h, spec.room_height, 2 * height)
+    first_floor = np.all(image == render.FLAT_COLORS[render.SURFACE_FLOOR], axis=-1).argmax(axis=0)
+    label_row = np.searchsorted(row_latitudes(height), label[FLOOR], side="right")
+    # The door spans x in [-0.6, 0.6] of the wall at z = -2: longitudes pi +- atan(0.6 / 2), looking along -z.
+    theta = column_longitudes(2 * height)
+    door = np.abs(np.angle(np.exp(1j * (theta - np.pi)))) < np.arctan(0.6 / 2) - 0.02
+    wall = np.abs(np.angle(np.exp(1j * (theta - np.pi)))) > np.arctan(0.6 / 2) + 0.02
+    assert door.sum() > 5 and np.abs(first_floor[wall] - label_row[wall]).max() <= 1
+    # Through the door the floor reaches the far wall, 3 m further: its foot is nearer the horizon.
+    assert np.all(first_floor[door] < label_row[door] - 5)
+
+
+def test_doorways_change_the_images_not_the_rooms_cameras_or_labels(tmp_path):
+    base = dict(domain="target", rooms=2, views=3, height=32, seed=6)
+    generate_dataset(tmp_path / "closed", SynthConfig(**base))
+    generate_dataset(tmp_path / "open", SynthConfig(**base, doorways=2))
+    closed, opened = (load_split(tmp_path / name, "training") for name in ("closed", "open"))
+    assert not opened.rejected
+    changed = 0
+    for a, b in zip(closed.rooms.values(), opened.rooms.values()):
+        for frame_a, frame_b in zip(a.frames, b.frames):
+            assert frame_a.label_path.read_bytes() == frame_b.label_path.read_bytes()
+            assert frame_a.geometry_path.read_bytes() == frame_b.geometry_path.read_bytes()
+            changed += frame_a.image_path.read_bytes() != frame_b.image_path.read_bytes()
+    assert changed >= 3  # half the frames or more see a doorway (a small room may have no place for one)
+
+
+def test_shifted_rooms_are_bigger_and_of_another_style_than_the_target():
+    def draw(domain: str) -> list:
+        return [random_room(domain, room_stream(domain, seed, 0)) for seed in range(40)]
+
+    target, shifted = draw("target"), draw("shifted")
+    area = {
+        name: np.median([shapely.Polygon(s.footprint_xz).area for s in rooms])
+        for name, rooms in (("target", target), ("shifted", shifted))
+    }
+    assert area["shifted"] > 1.5 * area["target"]
+    assert {s.floor.kind for s in shifted} <= {"wood", "carpet"} and "tiles" in {s.floor.kind for s in target}
+    assert all(s.lights[0].color == (0.92, 0.96, 1.0) for s in shifted)

@@ -1,3 +1,4 @@
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -114,7 +115,7 @@ def test_generating_into_an_existing_split_extends_its_scene_list(tmp_path):
 
 def test_a_seed_never_gives_another_domains_rooms():
     """Rooms of one seed in two domains are drawn from streams of their own: over many seeds no
-    target or non-convex room repeats a source room's footprint or height (with one stream, a
+    room of one domain repeats another domain's footprint and height (with one stream, a
     target room drawn Manhattan was the source room of its seed)."""
     from mlc.synth.rooms import DOMAINS
 
@@ -124,8 +125,7 @@ def test_a_seed_never_gives_another_domains_rooms():
 
     rooms = {domain: {fingerprint(domain, seed, k) for seed in range(150) for k in range(4)} for domain in DOMAINS}
     assert all(len(drawn) == 600 for drawn in rooms.values())  # and no repeats within a domain
-    assert not rooms["source"] & rooms["target"] and not rooms["source"] & rooms["nonconvex"]
-    assert not rooms["target"] & rooms["nonconvex"]
+    assert all(not rooms[a] & rooms[b] for a, b in itertools.combinations(DOMAINS, 2))
 
 
 def test_source_rooms_are_those_of_the_shipped_checkpoints_commands():

@@ -17,12 +17,14 @@ Real capture conditions (issue 26), each off by default and each drawn from a st
 ``placement="walk"`` puts the frames along one continuous walk (steps of 0.2-0.6 m, a smoothly
 turning heading that the camera's yaw follows, one carrying height with a centimetre of bob:
 :func:`mlc.synth.layout.walk_camera_positions`); ``clutter`` lines that share of the walls with
-furniture (:func:`mlc.synth.rooms.add_clutter`; the labels stay amodal); ``cam_h_error`` is the
-relative error of the written camera heights; ``drift`` and ``drift_deg`` make the written
-trajectory drift as SLAM's does (:func:`mlc.synth.capture.drifted_trajectory`); ``tilt_deg``
-tilts each image by up to that pitch and roll while its pose says upright
-(:func:`mlc.synth.capture.tilt_panorama`). Images change only with the placement, the clutter and
-the tilt; labels are always the exact, upright room.
+furniture (:func:`mlc.synth.rooms.add_clutter`; the labels stay amodal); ``doorways`` opens that
+many walls onto a space beyond, seen through the opening (:func:`mlc.synth.rooms.add_doorways`;
+the label is the closed room); ``cam_h_error`` is the relative error of the written camera
+heights; ``drift`` and ``drift_deg`` make the written trajectory drift as SLAM's does
+(:func:`mlc.synth.capture.drifted_trajectory`); ``tilt_deg`` tilts each image by up to that pitch
+and roll while its pose says upright (:func:`mlc.synth.capture.tilt_panorama`). Images change
+only with the placement, the clutter, the
+doorways and the tilt; labels are always the exact, upright room.
 
 Each room is centred on the world's origin unless ``building`` is set: then the rooms of the
 call stand side by side as in one building, ``ROOMS_PER_ROW`` to a row along x and the rows
@@ -44,15 +46,15 @@ from mlc.scenes.mvl import read_scene_list, read_scene_metadata, scene_list_path
 from mlc.synth.capture import drifted_trajectory, tilt_panorama, tilt_rotation
 from mlc.synth.layout import NoCameraPlace, footprint_boundaries, sample_camera_positions, walk_camera_positions
 from mlc.synth.render import render_panorama
-from mlc.synth.rooms import Domain, RoomSpec, add_clutter, random_room
+from mlc.synth.rooms import Domain, RoomSpec, add_clutter, add_doorways, random_room
 
 CAM_H_RANGE_M = (1.2, 1.8)
 # The last word of a room's stream. numpy pads a seed shorter than four words with zeros, so the
 # source domain's stream 0 is (seed, room) as before the domains had streams of their own: the
 # shipped checkpoint's training rooms are still the ones its recorded commands generate.
-DOMAIN_STREAMS: dict[str, int] = {"source": 0, "target": 1, "nonconvex": 2}
+DOMAIN_STREAMS: dict[str, int] = {"source": 0, "target": 1, "nonconvex": 2, "shifted": 3}
 # The word after the domain in a condition's stream (the room's own stream has none).
-CONDITION_STREAMS: dict[str, int] = {"pose_noise": 1, "cam_h_error": 2, "drift": 3, "tilt": 4}
+CONDITION_STREAMS: dict[str, int] = {"pose_noise": 1, "cam_h_error": 2, "drift": 3, "tilt": 4, "doorways": 5}
 Placement = Literal["scattered", "walk"]
 PLACEMENTS: tuple[str, ...] = ("scattered", "walk")
 WALK_BOB_M = 0.01  # the carrying height's frame-to-frame wobble on a walk
@@ -74,6 +76,7 @@ class SynthConfig:
     building: bool = False
     placement: Placement = "scattered"
     clutter: float = 0.0  # share of the wall length lined with furniture
+    doorways: int = 0  # openings per room onto the space beyond (fewer where the walls leave no place)
     cam_h_error: float = 0.0  # relative std of the written camera heights
     drift: float = 0.0  # std of each step's written displacement error, relative to the step's length
     drift_deg: float = 0.0  # std of the written heading's error, in degrees per metre walked
@@ -92,6 +95,8 @@ class SynthConfig:
             raise ValueError("pose_noise_m must be >= 0, pose_scale > 0 and pose_noise_fraction in [0, 1]")
         if self.placement not in PLACEMENTS:
             raise ValueError(f"placement must be one of {', '.join(PLACEMENTS)}, got {self.placement!r}")
+        if self.doorways < 0:
+            raise ValueError(f"doorways must be at least 0, got {self.doorways}")
         if not 0 <= self.clutter <= 1:
             raise ValueError(f"clutter must be a share of the wall length in [0, 1], got {self.clutter}")
         if not 0 <= self.cam_h_error < 0.5 or self.drift < 0 or self.drift_deg < 0 or not 0 <= self.tilt_deg <= 10:
@@ -100,17 +105,26 @@ class SynthConfig:
             )
 
 
-# Realistic values of the capture conditions together (``mlc synth --preset real-capture``): a video walk,
-# camera heights fitted to the floor plane (3%), SLAM drift (2% of each step, 1 degree per metre) and
-# gravity alignment left 2 degrees off. No clutter is added: the target rooms' own furniture already
-# hides the wall's foot in about 30% of the floor-boundary columns (mlc.synth.layout.occluded_floor_columns),
-# more than the 10-25% of furnished real rooms.
+# Realistic values of the capture conditions together (``mlc synth --preset real-capture``): a video
+# walk, two doorways or openings per room onto the space beyond, camera heights fitted to the floor
+# plane (3%), SLAM drift (2% of each step, 1 degree per metre) and gravity alignment left 2 degrees
+# off. No clutter is added: the target rooms' own furniture already hides the wall's foot in about
+# 30% of the floor-boundary columns (mlc.synth.layout.occluded_floor_columns), more than the 10-25%
+# of furnished real rooms.
 PRESETS: dict[str, dict[str, float | str]] = {
-    "real-capture": {"placement": "walk", "cam_h_error": 0.03, "drift": 0.02, "drift_deg": 1.0, "tilt_deg": 2.0}
+    "real-capture": {
+        "placement": "walk",
+        "doorways": 2,
+        "cam_h_error": 0.03,
+        "drift": 0.02,
+        "drift_deg": 1.0,
+        "tilt_deg": 2.0,
+    }
 }
 CONDITIONS_OFF: dict[str, float | str] = {
     "placement": "scattered",
     "clutter": 0.0,
+    "doorways": 0,
     "cam_h_error": 0.0,
     "drift": 0.0,
     "drift_deg": 0.0,
@@ -228,6 +242,7 @@ def generate_dataset(
         spec, positions, headings = room_with_cameras(
             config.domain, config.views, rng, config.placement, config.clutter
         )
+        spec = add_doorways(spec, config.doorways, streams["doorways"])
         offset = building.place(spec.footprint_xz) if config.building else np.zeros(2)
         written_xz, yaw_errors = positions, np.zeros(len(positions))
         if config.drift > 0 or config.drift_deg > 0:

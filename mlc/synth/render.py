@@ -16,8 +16,8 @@ import numpy as np
 
 from mlc.geometry import column_longitudes, row_latitudes
 from mlc.synth.layout import ray_edge_distances, ray_polygon_hits
-from mlc.synth.rooms import RoomSpec
-from mlc.synth.textures import albedo
+from mlc.synth.rooms import Doorway, RoomSpec
+from mlc.synth.textures import Material, albedo
 
 # Surface classes of a rendered pixel. Not the boundary rows of mlc.geometry (CEILING, FLOOR = 0, 1):
 # the prefix keeps the two apart.
@@ -79,6 +79,20 @@ def render_panorama(
     distance = np.where(hits_wall, wall_distance[None], plane_distance)  # horizontal, (H, W)
     surface = np.where(hits_wall, SURFACE_WALL, np.where(tan_phi > 0, SURFACE_FLOOR, SURFACE_CEILING))
     element = np.where(hits_wall, wall_index[None], 0)  # wall, or box, index
+    for first_wall, doorway in zip(_first_walls_beyond(spec), spec.doorways):
+        distance, surface, element = _through_doorway(
+            doorway,
+            first_wall,
+            spec,
+            origin,
+            dir_xz,
+            wall_distance,
+            wall_index,
+            tan_phi,
+            cam_h,
+            plane_distance,
+            (distance, surface, element),
+        )
 
     if flat:
         image = np.zeros((height, width, 3), dtype=np.uint8)
@@ -99,6 +113,61 @@ def render_panorama(
     color, normal = _albedo_and_normals(spec, surface, element, box_edge, x, z, above_floor)
     image = _lit(spec, color, normal, np.stack([x, floor_y - above_floor, z], axis=-1))
     return _sensor(spec, image, noise_seed)
+
+
+def _first_walls_beyond(spec: RoomSpec) -> list[int]:
+    """The wall number of each doorway's first wall beyond: the room's walls come first, then each
+    space beyond's, doorway by doorway."""
+    counts = [len(spec.footprint_xz), *(len(d.beyond_xz) for d in spec.doorways)]
+    return list(np.cumsum(counts)[:-1])
+
+
+def _through_doorway(
+    doorway: Doorway,
+    first_wall: int,
+    spec: RoomSpec,
+    origin: np.ndarray,
+    dir_xz: np.ndarray,
+    wall_distance: np.ndarray,
+    wall_index: np.ndarray,
+    tan_phi: np.ndarray,
+    cam_h: float,
+    plane_distance: np.ndarray,
+    seen: tuple[np.ndarray, np.ndarray, np.ndarray],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``seen`` (distance, surface, element per pixel) where the pixels whose ray crosses the wall's
+    line inside ``doorway`` go on to the floor, ceiling or far walls of the space beyond."""
+    distance, surface, element = (array.copy() for array in seen)
+    along, _ = _edge_frames(spec.footprint_xz)
+    hits = origin + wall_distance[:, None] * dir_xz
+    u = (hits - spec.footprint_xz[doorway.edge]) @ along[doorway.edge]
+    columns = np.flatnonzero((wall_index == doorway.edge) & (u >= doorway.start) & (u <= doorway.start + doorway.width))
+    if not len(columns):
+        return distance, surface, element
+    t = ray_edge_distances(origin, dir_xz[columns], doorway.beyond_xz)
+    exits = np.where(np.isfinite(t), t, -np.inf)
+    t_out, exit_wall = exits.max(axis=1), exits.argmax(axis=1)
+    # Height above the floor where each pixel's ray crosses the wall's line: below the floor, the
+    # floor was hit first; above the doorway's top, the wall over it is what is seen.
+    crossing = cam_h - wall_distance[columns][None] * tan_phi
+    through = (crossing >= 0) & (crossing < doorway.height)
+    far_wall = plane_distance > t_out[None]
+    beyond_surface = np.where(far_wall, SURFACE_WALL, np.where(tan_phi > 0, SURFACE_FLOOR, SURFACE_CEILING))
+    distance[:, columns] = np.where(through, np.where(far_wall, t_out[None], plane_distance), distance[:, columns])
+    surface[:, columns] = np.where(through, beyond_surface, surface[:, columns])
+    element[:, columns] = np.where(through & far_wall, first_wall + exit_wall[None], element[:, columns])
+    return distance, surface, element
+
+
+def _walls(spec: RoomSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[Material]]:
+    """Every wall the renderer can show, numbered as ``element`` numbers them: the room's, then
+    each doorway's walls beyond. Their starts (M, 2), directions and normals (towards the inside
+    of their space), and materials."""
+    polygons = [spec.footprint_xz, *(d.beyond_xz for d in spec.doorways)]
+    materials = [*spec.walls, *(d.wall for d in spec.doorways for _ in d.beyond_xz)]
+    frames = [_edge_frames(polygon) for polygon in polygons]
+    starts = np.concatenate(polygons)
+    return starts, np.concatenate([f[0] for f in frames]), np.concatenate([f[1] for f in frames]), materials
 
 
 def _in_front_of_furniture(
@@ -151,12 +220,12 @@ def _albedo_and_normals(
         mask = surface == kind
         color[mask] = albedo(material, x[mask], z[mask])
         normal[mask] = (0.0, up, 0.0)
-    along, inward = _edge_frames(spec.footprint_xz)
+    starts, along, inward, materials = _walls(spec)
     for k in np.unique(element[surface == SURFACE_WALL]):
         mask = (surface == SURFACE_WALL) & (element == k)
-        start = spec.footprint_xz[k]
+        start = starts[k]
         u = (x[mask] - start[0]) * along[k, 0] + (z[mask] - start[1]) * along[k, 1]
-        color[mask] = albedo(spec.walls[k], u, above_floor[mask])
+        color[mask] = albedo(materials[k], u, above_floor[mask])
         normal[mask] = (inward[k, 0], 0.0, inward[k, 1])
     for b, box in enumerate(spec.furniture):
         top = (surface == SURFACE_BOX_TOP) & (element == b)

@@ -8,6 +8,9 @@ shift for a model trained on the source, with geometry as exact as the source's.
 rooms look like the target's but every footprint hides walls from some camera positions (L, T
 and U shapes, and two rooms joined through a wide opening), with more furniture: the rooms
 where a per-column median of the views mixes the wall a camera sees with walls behind it.
+``shifted`` rooms are the next building of a target capture, not its own style: larger (1.2-1.6
+times the footprint), more often Manhattan, pale walls, wooden floors and cool light, to hold
+out rooms from another distribution than the adapted ones.
 
 Coordinates: the footprint lives in the world's top view (x, z) in metres, counter-clockwise
 seen from above; the floor is the world plane y = 0 and y points down.
@@ -24,8 +27,8 @@ from shapely.geometry.polygon import orient
 
 from mlc.synth.textures import Material
 
-Domain = Literal["source", "target", "nonconvex"]
-DOMAINS: tuple[str, ...] = ("source", "target", "nonconvex")
+Domain = Literal["source", "target", "nonconvex", "shifted"]
+DOMAINS: tuple[str, ...] = ("source", "target", "nonconvex", "shifted")
 ROOM_HEIGHT_RANGE = (2.4, 3.4)
 MIN_WALL_LENGTH = 0.8
 LIGHT_INSET = 0.4  # metres between a wall and the lights
@@ -59,6 +62,21 @@ class Sensor:
 
 
 @dataclass(frozen=True)
+class Doorway:
+    """An opening in wall ``edge`` of a room, from ``start`` to ``start + width`` metres along it and
+    ``height`` tall, through which the space beyond (a convex footprint ``beyond_xz`` (K, 2) on the
+    wall's far side, counter-clockwise, walls of material ``wall``; the same floor, the room's
+    ceiling height) is seen."""
+
+    edge: int
+    start: float
+    width: float
+    height: float
+    beyond_xz: np.ndarray
+    wall: Material
+
+
+@dataclass(frozen=True)
 class RoomSpec:
     """Everything needed to render a room from any camera inside it."""
 
@@ -72,6 +90,7 @@ class RoomSpec:
     ambient: float
     sensor: Sensor
     seed: int
+    doorways: tuple[Doorway, ...] = ()  # openings to the next room or a corridor; the label stays this room's
 
 
 @dataclass(frozen=True)
@@ -93,6 +112,7 @@ class DomainStyle:
     noise_std: tuple[float, float]
     blur_px: tuple[float, float]
     nonconvex_only: bool = False  # every footprint from nonconvex_footprint (manhattan_fraction unused)
+    size_scale: tuple[float, float] = (1.0, 1.0)  # the footprint's scale is drawn from this range
 
 
 STYLES: dict[str, DomainStyle] = {
@@ -131,6 +151,18 @@ STYLES: dict[str, DomainStyle] = {
 }
 # The target's look, in footprints that hide walls, with more clutter.
 STYLES["nonconvex"] = replace(STYLES["target"], furniture_range=(3, 6), nonconvex_only=True)
+# Another building than the target's: bigger rooms, another palette and light, the same sensor.
+STYLES["shifted"] = replace(
+    STYLES["target"],
+    manhattan_fraction=0.6,
+    furniture_range=(2, 6),
+    wall_kinds=("plaster", "plaster", "wallpaper"),
+    floor_kinds=("wood", "carpet"),
+    wall_palette=((0.86, 0.84, 0.8), (0.78, 0.8, 0.82), (0.9, 0.86, 0.76), (0.7, 0.72, 0.74)),
+    floor_palette=((0.5, 0.36, 0.24), (0.64, 0.5, 0.36), (0.42, 0.42, 0.45)),
+    light_color=(0.92, 0.96, 1.0),
+    size_scale=(1.2, 1.6),
+)
 
 
 def _polygon_coords(polygon: shapely.Polygon) -> np.ndarray:
@@ -319,6 +351,47 @@ def add_clutter(spec: RoomSpec, share: float, rng: np.random.Generator) -> RoomS
     return replace(spec, furniture=spec.furniture + tuple(added))
 
 
+DOOR_WIDTH_M, DOOR_HEIGHT_M = (0.8, 1.8), (2.0, 2.3)  # doors and wide openings
+OPENING_SHARE = 0.3  # of the doorways: openings up to the ceiling (to a corridor or an open-plan room)
+BEYOND_DEPTH_M, BEYOND_SIDE_M = (1.5, 4.0), (0.3, 2.5)  # the space beyond: depth, and reach past each jamb
+
+
+def add_doorways(spec: RoomSpec, count: int, rng: np.random.Generator) -> RoomSpec:
+    """``spec`` with up to ``count`` doorways in walls long enough for one, clear of the furniture
+    against them, each opening onto a rectangular space beyond that does not overlap the room
+    (fewer where the walls leave no place)."""
+    if count < 0:
+        raise ValueError(f"doorways must be at least 0, got {count}")
+    footprint = spec.footprint_xz
+    room = shapely.Polygon(footprint)
+    boxes = shapely.union_all([shapely.Polygon(b.footprint_xz) for b in spec.furniture])
+    lengths = np.linalg.norm(np.roll(footprint, -1, axis=0) - footprint, axis=1)
+    doorways: list[Doorway] = []
+    taken = shapely.GeometryCollection()
+    for _ in range(30 * count):
+        if len(doorways) == count:
+            break
+        k = int(rng.choice(len(footprint), p=lengths / lengths.sum()))
+        width = rng.uniform(*DOOR_WIDTH_M)
+        if lengths[k] < width + 0.4:
+            continue
+        start = rng.uniform(0.2, lengths[k] - width - 0.2)
+        opening = rng.random() < OPENING_SHARE
+        height = spec.room_height if opening else min(rng.uniform(*DOOR_HEIGHT_M), spec.room_height - 0.1)
+        along = (footprint[(k + 1) % len(footprint)] - footprint[k]) / lengths[k]
+        outward = np.array([along[1], -along[0]])  # right of a counter-clockwise edge
+        before, after, depth = rng.uniform(*BEYOND_SIDE_M), rng.uniform(*BEYOND_SIDE_M), rng.uniform(*BEYOND_DEPTH_M)
+        near, far = footprint[k] + along * (start - before), footprint[k] + along * (start + width + after)
+        beyond = shapely.Polygon([near, far, far + outward * depth, near + outward * depth])
+        gap = shapely.LineString([footprint[k] + along * start, footprint[k] + along * (start + width)])
+        clear = gap.buffer(0.1).intersection(boxes).is_empty and (taken.is_empty or gap.distance(taken) > 0.3)
+        if clear and beyond.intersection(room).area < 1e-6 and beyond.intersection(taken).area < 1e-6:
+            wall = _material(rng, ("plaster", "wallpaper"), STYLES["target"].wall_palette, (0.15, 0.5))
+            doorways.append(Doorway(k, float(start), float(width), float(height), _polygon_coords(beyond), wall))
+            taken = shapely.union_all([taken, gap, beyond])
+    return replace(spec, doorways=tuple(doorways))
+
+
 def random_room(domain: Domain, rng: np.random.Generator) -> RoomSpec:
     """A random room of the given domain."""
     if domain not in STYLES:
@@ -331,6 +404,8 @@ def random_room(domain: Domain, rng: np.random.Generator) -> RoomSpec:
             manhattan_footprint(rng) if rng.random() < style.manhattan_fraction else non_manhattan_footprint(rng)
         )
     footprint = footprint - footprint.mean(axis=0)
+    if style.size_scale != (1.0, 1.0):  # no draw for the other domains: their rooms stay as they were
+        footprint = footprint * rng.uniform(*style.size_scale)
     room_height = float(rng.uniform(*ROOM_HEIGHT_RANGE))
     wall_material = _material(rng, style.wall_kinds, style.wall_palette, (0.15, 0.5))
     # Walls share a material; some rooms get one accent wall of another.
