@@ -107,3 +107,8 @@ def spearman(a: list[float], b: list[float]) -> float:
     """Spearman rank correlation (no ties expected); NaN for fewer than three pairs."""
     ranks_a, ranks_b = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
     return float(np.corrcoef(ranks_a, ranks_b)[0, 1]) if len(a) > 2 else float("nan")
+
+
+def points(value: float) -> str:
+    """``value`` in signed points of 2D IoU, one decimal; a value that rounds to zero prints +0.0, never -0.0."""
+    return f"{round(100 * value, 1) + 0.0:+.1f}"

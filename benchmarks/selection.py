@@ -59,7 +59,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import git_revision, spearman, write_section
+from benchmarks.common import git_revision, points, spearman, write_section
 from benchmarks.protocol import Interval, benchmark_seeds, data_seed, paired_interval
 from mlc.atomic import write_text_atomic
 from mlc.entropy import h_mlc_density
@@ -509,11 +509,6 @@ def gain_table(runs: list[dict], candidate: str) -> list[str]:
                 f" {chosen['epoch']} |"
             )
     return lines
-
-
-def points(value: float) -> str:
-    """``value`` in signed points of 2D IoU, one decimal; a value that rounds to zero prints +0.0, never -0.0."""
-    return f"{round(100 * value, 1) + 0.0:+.1f}"
 
 
 def signed(interval: Interval) -> str:

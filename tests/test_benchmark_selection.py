@@ -206,6 +206,6 @@ def test_the_bound_table_divides_the_gain_by_the_supervised_oracle():
 
 
 def test_points_never_print_minus_zero():
-    from benchmarks.selection import points
+    from benchmarks.common import points
 
     assert [points(x) for x in (-0.0004, 0.0, 0.1234, -0.05)] == ["+0.0", "+0.0", "+12.3", "-5.0"]

@@ -1,0 +1,173 @@
+"""What each real-capture condition of ``mlc synth`` costs before any adaptation (issue 26, item 2's first half).
+
+Per dev seed, the same target rooms (``data_seed("adapted", s)``) are written once per condition:
+exact and scattered (the reference), then each condition alone, then ``--preset real-capture``.
+On each: the shipped model's predictions and their multi-view pseudo-labels (median, mode, ray
+casting; fused with the *written* poses and camera heights, so pose errors count), scored with GT
+2D IoU per room. Every condition is compared with the reference room by room (the same rooms; a
+walk moves the cameras, the other conditions keep them), with a 95% bootstrap interval over
+seeds, then rooms (:mod:`benchmarks.protocol`). Per-room rows go to
+``benchmarks/results/capture_conditions_rooms.csv``.
+
+    .venv/bin/python -m benchmarks.capture_conditions --write   # 3 dev seeds, about 15 minutes on 2 cores
+    .venv/bin/python -m benchmarks.capture_conditions --quick   # one seed, 2 rooms, nothing written
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from benchmarks.common import git_revision, points, write_section
+from benchmarks.protocol import benchmark_seeds, data_seed, mean_interval, paired_interval
+from mlc.evaluation import score_predictions
+from mlc.inference import best_device, room_predictions
+from mlc.models.checkpoints import SHIPPED_CHECKPOINT, load_horizonnet
+from mlc.pseudo_labels import multiview_pseudo_labels
+from mlc.scenes import load_split
+from mlc.synth.generate import PRESETS, SynthConfig, generate_dataset
+
+RESULTS = Path(__file__).resolve().parent / "results"
+AGGREGATES = ("median", "mode", "ray_casting")
+# Each condition alone at the preset's value (clutter, which the preset leaves off, at a third of the walls), then all.
+CONDITIONS: dict[str, dict] = {
+    "exact, scattered": {},
+    "walk": {"placement": "walk"},
+    "doorways": {"doorways": PRESETS["real-capture"]["doorways"]},
+    "clutter 0.3": {"clutter": 0.3},
+    "camera-height error": {"cam_h_error": PRESETS["real-capture"]["cam_h_error"]},
+    "drift": {"drift": PRESETS["real-capture"]["drift"], "drift_deg": PRESETS["real-capture"]["drift_deg"]},
+    "tilt": {"tilt_deg": PRESETS["real-capture"]["tilt_deg"]},
+    "real-capture (all)": dict(PRESETS["real-capture"]),
+}
+REFERENCE = "exact, scattered"
+
+
+def condition_rows(root: Path, condition: str, seed: int, rooms: int, views: int, height: int, model) -> list[dict]:
+    """Per room of ``seed`` written under ``condition``: GT 2D IoU of the predictions and of each pseudo-label."""
+    data = root / f"{condition.replace(' ', '_')}-s{seed}"
+    config = SynthConfig(
+        domain="target", rooms=rooms, views=views, height=height, seed=data_seed("adapted", seed), split="train"
+    )
+    generate_dataset(data, replace(config, **CONDITIONS[condition]))
+    scenes = load_split(data, "train").rooms
+    predictions = room_predictions(model, scenes)
+    scored = {"predictions": score_predictions(scenes, predictions).per_room}
+    for aggregate in AGGREGATES:
+        labels = {
+            name: multiview_pseudo_labels(predictions[name], room.poses, room.cam_h, aggregate).phi
+            for name, room in scenes.items()
+        }
+        scored[aggregate] = score_predictions(scenes, labels).per_room
+    return [
+        {
+            "condition": condition,
+            "seed": seed,
+            # The room's index in its stream: the same room under every condition.
+            "room": name.rsplit("room", 1)[1],
+            **{what: per_room[name]["iou_2d"] for what, per_room in scored.items()},
+        }
+        for name in scenes
+    ]
+
+
+def by_seed(rows: list[dict], condition: str, what: str) -> list[list[float]]:
+    """``what`` per room of ``condition``, grouped by seed (rooms in their order)."""
+    seeds = sorted({r["seed"] for r in rows})
+    return [[r[what] for r in rows if r["condition"] == condition and r["seed"] == s] for s in seeds]
+
+
+def table(rows: list[dict]) -> list[str]:
+    """Per condition: each quantity's mean 2D IoU and its paired difference from the reference, with intervals."""
+    whats = ("predictions", *AGGREGATES)
+    lines = [
+        "| condition | "
+        + " | ".join(f"{w.replace('_', ' ')}: 2D IoU (%), minus the exact capture [95% interval]" for w in whats)
+        + " |",
+        "|---|" + "---|" * len(whats),
+    ]
+    for condition in dict.fromkeys(r["condition"] for r in rows):
+        cells = []
+        for what in whats:
+            mean = mean_interval(by_seed(rows, condition, what)).mean
+            if condition == REFERENCE:
+                cells.append(f"{100 * mean:.1f}")
+                continue
+            difference = paired_interval(by_seed(rows, condition, what), by_seed(rows, REFERENCE, what))
+            cells.append(
+                f"{100 * mean:.1f}, {points(difference.mean)} [{points(difference.low)}, {points(difference.high)}]"
+            )
+        lines.append(f"| {condition} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def labels_table(rows: list[dict]) -> list[str]:
+    """Per condition: ray casting and the mode against the median, room by room (where ray casting should pay)."""
+    lines = ["| condition | ray casting minus median, points [95% interval] | mode minus median |", "|---|---|---|"]
+    for condition in dict.fromkeys(r["condition"] for r in rows):
+        median = by_seed(rows, condition, "median")
+        cells = []
+        for what in ("ray_casting", "mode"):
+            d = paired_interval(by_seed(rows, condition, what), median)
+            cells.append(f"{points(d.mean)} [{points(d.low)}, {points(d.high)}]")
+        lines.append(f"| {condition} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="one seed, 2 rooms of 6 views; nothing written")
+    parser.add_argument("--write", action="store_true", help="update BENCHMARKS.md and the per-room CSV")
+    args = parser.parse_args()
+    seeds, rooms, views = ((0,), 2, 6) if args.quick else (benchmark_seeds("dev", 3), 6, 12)
+    height = 256
+    model = load_horizonnet(SHIPPED_CHECKPOINT).to(best_device())
+    rows: list[dict] = []
+    start = time.perf_counter()
+    with tempfile.TemporaryDirectory() as work:
+        for seed in seeds:
+            for condition in CONDITIONS:
+                rows += condition_rows(Path(work), condition, seed, rooms, views, height, model)
+                print(f"[{time.perf_counter() - start:5.0f} s] seed {seed}: {condition}", file=sys.stderr, flush=True)
+    command = "python -m benchmarks.capture_conditions" + (" --write" if args.write else "")
+    body = "\n".join(
+        [
+            "## Capture conditions: what each costs the pre-trained model and its pseudo-labels",
+            "",
+            (
+                f"The shipped checkpoint on target rooms of the dev seeds {', '.join(map(str, seeds))}"
+                f" ({rooms} rooms x {views} views per seed, {height}x{2 * height}), each written under every"
+                " condition of `mlc synth` (alone, at the value of `--preset real-capture`; clutter, which the preset"
+                " leaves off, at 0.3 of the walls), then with the preset. GT 2D IoU per room, then pooled; each"
+                " condition minus the exact scattered capture, room by room, with 95% bootstrap intervals over"
+                " seeds, then rooms. Pseudo-labels are fused with the written poses and camera heights. Per-room"
+                f" rows: `benchmarks/results/capture_conditions_rooms.csv`. Commit {git_revision()}; run time"
+                f" {(time.perf_counter() - start) / 60:.0f} min. Command: `.venv/bin/{command}`."
+            ),
+            "",
+            *table(rows),
+            "",
+            "Which pseudo-label pays under which condition (each minus the median, room by room):",
+            "",
+            *labels_table(rows),
+        ]
+    )
+    print(body)
+    if args.write and not args.quick:
+        write_section("capture_conditions", body)
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        path = RESULTS / "capture_conditions_rooms.csv"
+        with open(path.with_suffix(".tmp"), "w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+        path.with_suffix(".tmp").replace(path)
+
+
+if __name__ == "__main__":
+    main()
