@@ -1,7 +1,9 @@
 """Frames per second of the synthetic renderer and of whole-frame generation, on this machine.
 
 ``render`` is ``render_panorama`` alone; ``generate`` is what ``mlc synth`` does per frame
-(render, exact labels, JPEG encoding, atomic writes). Rooms are drawn from both domains.
+(render, exact labels, JPEG encoding, atomic writes). Rooms are drawn from both domains, and
+target rooms also under ``--preset real-capture`` (a walk, doorways, tilted images: the render
+then includes the doorways and the tilt).
 
     .venv/bin/python -m benchmarks.renderer            # print the table
     .venv/bin/python -m benchmarks.renderer --write    # and update BENCHMARKS.md
@@ -17,30 +19,41 @@ import numpy as np
 
 from benchmarks.common import write_section
 from mlc.geometry import pose_matrix, yaw_rotation
-from mlc.synth.generate import SynthConfig, generate_dataset, room_with_cameras
+from mlc.synth.capture import tilt_panorama, tilt_rotation
+from mlc.synth.generate import PRESETS, SynthConfig, generate_dataset, room_with_cameras
 from mlc.synth.render import render_panorama
+from mlc.synth.rooms import add_doorways
 
-TARGETS_FPS = {256: 4.0, 512: 1.0}
+REAL_CAPTURE = PRESETS["real-capture"]
+
+TARGETS_FPS = {256: 10.0, 512: 1.0}  # frames/s; issue 26: at least 10 at 256x512, with the real-capture conditions too
 
 
-def render_fps(domain: str, height: int, frames: int) -> float:
-    """Median frames per second of ``render_panorama`` over ``frames`` random views of random rooms."""
+def render_fps(domain: str, height: int, frames: int, real_capture: bool = False) -> float:
+    """Median frames per second of ``render_panorama`` over ``frames`` random views of random rooms (with the preset's
+    doorways and tilt when ``real_capture``)."""
     rng = np.random.default_rng(0)
     times = []
     for i in range(frames):
         spec, ((x, z),), _ = room_with_cameras(domain, 1, rng)
+        if real_capture:
+            spec = add_doorways(spec, int(REAL_CAPTURE["doorways"]), rng)
         pose = pose_matrix(yaw_rotation(rng.uniform(-np.pi, np.pi)), (x, -1.5, z))
+        tilt = tilt_rotation(*np.radians(rng.uniform(-2.0, 2.0, 2)))
         start = time.perf_counter()
-        render_panorama(spec, pose, 1.5, height, noise_seed=i)
+        image = render_panorama(spec, pose, 1.5, height, noise_seed=i)
+        if real_capture:
+            tilt_panorama(image, tilt)
         times.append(time.perf_counter() - start)
     return 1.0 / float(np.median(times))
 
 
-def generate_fps(domain: str, height: int, rooms: int, views: int) -> float:
+def generate_fps(domain: str, height: int, rooms: int, views: int, real_capture: bool = False) -> float:
     """Frames per second of ``generate_dataset`` (whole frames written to disk)."""
+    conditions = REAL_CAPTURE if real_capture else {}
     with tempfile.TemporaryDirectory() as out:
         start = time.perf_counter()
-        generate_dataset(out, SynthConfig(domain=domain, rooms=rooms, views=views, height=height, seed=0))
+        generate_dataset(out, SynthConfig(domain=domain, rooms=rooms, views=views, height=height, seed=0, **conditions))
         return rooms * views / (time.perf_counter() - start)
 
 
@@ -51,12 +64,13 @@ def main() -> None:
     args = parser.parse_args()
     rows = ["| size | domain | render (median) | generate (whole frames) | target |", "|---|---|---:|---:|---:|"]
     for height, target in TARGETS_FPS.items():
-        for domain in ("source", "target"):
-            render = render_fps(domain, height, args.frames)
-            generate = generate_fps(domain, height, rooms=max(1, args.frames // 4), views=4)
+        for domain, real_capture in (("source", False), ("target", False), ("target", True)):
+            render = render_fps(domain, height, args.frames, real_capture)
+            generate = generate_fps(domain, height, max(1, args.frames // 4), 4, real_capture)
             verdict = "met" if generate >= target else "MISSED"
+            label = f"{domain}, real-capture" if real_capture else domain
             rows.append(
-                f"| {height}x{2 * height} | {domain} | {render:.1f} frames/s | {generate:.1f} frames/s | {target:g}"
+                f"| {height}x{2 * height} | {label} | {render:.1f} frames/s | {generate:.1f} frames/s | {target:g}"
                 f" frames/s ({verdict}) |"
             )
             print(rows[-1], flush=True)
