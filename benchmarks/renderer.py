@@ -20,9 +20,9 @@ import numpy as np
 from benchmarks.common import write_section
 from mlc.geometry import pose_matrix, yaw_rotation
 from mlc.synth.capture import tilt_panorama, tilt_rotation
+from mlc.synth.furnishings import add_doorways
 from mlc.synth.generate import PRESETS, SynthConfig, generate_dataset, room_with_cameras
 from mlc.synth.render import render_panorama
-from mlc.synth.rooms import add_doorways
 
 REAL_CAPTURE = PRESETS["real-capture"]
 

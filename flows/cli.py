@@ -138,7 +138,9 @@ def synth(
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
-    """Generate multi-view 360 rooms with exact poses and ground-truth layouts."""
+    """Generate multi-view 360 rooms with exact poses and ground-truth layouts, or under real-capture conditions.
+
+    Long because typer declares the command's options in its signature, one per line."""
     from mlc.scenes import DataDirError
     from mlc.synth.generate import SynthConfig, generate_dataset, refuse_repeated_rooms, with_preset
 

@@ -22,9 +22,10 @@ from mlc.geometry import (
 from mlc.scenes import load_split
 from mlc.synth import render
 from mlc.synth.capture import drifted_trajectory, tilt_panorama, tilt_rotation
+from mlc.synth.furnishings import add_clutter, add_doorways
 from mlc.synth.generate import PRESETS, SynthConfig, generate_dataset, room_stream, room_with_cameras, with_preset
 from mlc.synth.layout import WALK_STEP_M, footprint_boundaries, occluded_floor_columns, walk_camera_positions
-from mlc.synth.rooms import Doorway, add_clutter, add_doorways, random_room
+from mlc.synth.rooms import Doorway, random_room
 
 L_ROOM = np.array([[0.0, 0.0], [6.0, 0.0], [6.0, 3.0], [3.0, 3.0], [3.0, 6.0], [0.0, 6.0]])
 

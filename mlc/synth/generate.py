@@ -17,14 +17,14 @@ Real capture conditions (issue 26), each off by default and each drawn from a st
 ``placement="walk"`` puts the frames along one continuous walk (steps of 0.2-0.6 m, a smoothly
 turning heading that the camera's yaw follows, one carrying height with a centimetre of bob:
 :func:`mlc.synth.layout.walk_camera_positions`); ``clutter`` lines that share of the walls with
-furniture (:func:`mlc.synth.rooms.add_clutter`; the labels stay amodal); ``doorways`` opens that
-many walls onto a space beyond, seen through the opening (:func:`mlc.synth.rooms.add_doorways`;
+furniture (:func:`mlc.synth.furnishings.add_clutter`; the labels stay amodal); ``doorways`` opens that
+many walls onto a space beyond, seen through the opening (:func:`mlc.synth.furnishings.add_doorways`;
 the label is the closed room); ``cam_h_error`` is the relative error of the written camera
 heights; ``drift`` and ``drift_deg`` make the written trajectory drift as SLAM's does
 (:func:`mlc.synth.capture.drifted_trajectory`); ``tilt_deg`` tilts each image by up to that pitch
 and roll while its pose says upright (:func:`mlc.synth.capture.tilt_panorama`). Images change
-only with the placement, the clutter, the
-doorways and the tilt; labels are always the exact, upright room.
+only with the placement, the clutter, the doorways and the tilt; labels are always the exact,
+upright, closed room.
 
 Each room is centred on the world's origin unless ``building`` is set: then the rooms of the
 call stand side by side as in one building, ``ROOMS_PER_ROW`` to a row along x and the rows
@@ -44,9 +44,10 @@ from mlc.geometry import pose_matrix, rotation_to_quaternion, yaw_rotation
 from mlc.scenes.files import FrameGeometry
 from mlc.scenes.mvl import read_scene_list, read_scene_metadata, scene_list_path, write_frame, write_scene_list
 from mlc.synth.capture import drifted_trajectory, tilt_panorama, tilt_rotation
+from mlc.synth.furnishings import add_clutter, add_doorways
 from mlc.synth.layout import NoCameraPlace, footprint_boundaries, sample_camera_positions, walk_camera_positions
 from mlc.synth.render import render_panorama
-from mlc.synth.rooms import Domain, RoomSpec, add_clutter, add_doorways, random_room
+from mlc.synth.rooms import Domain, RoomSpec, random_room
 
 CAM_H_RANGE_M = (1.2, 1.8)
 # The last word of a room's stream. numpy pads a seed shorter than four words with zeros, so the

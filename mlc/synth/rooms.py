@@ -165,7 +165,7 @@ STYLES["shifted"] = replace(
 )
 
 
-def _polygon_coords(polygon: shapely.Polygon) -> np.ndarray:
+def polygon_coords(polygon: shapely.Polygon) -> np.ndarray:
     """Counter-clockwise vertices (K, 2) without the closing repeat or collinear points."""
     polygon = orient(shapely.simplify(polygon, 1e-6), sign=1.0)
     return np.asarray(polygon.exterior.coords)[:-1]
@@ -197,7 +197,7 @@ def nonconvex_footprint(rng: np.random.Generator) -> np.ndarray:
                 shapely.box(first_w + wall, second_z, first_w + wall + second_w, second_z + second_d),
             ]
         )
-        coords = _polygon_coords(polygon)
+        coords = polygon_coords(polygon)
     else:
         coords = _manhattan_shape(shape, rng.uniform(4.5, 8.0), rng.uniform(4.0, 7.0), rng)
     shear = rng.uniform(0.2, 0.5) * rng.choice([-1, 1]) if rng.random() < 0.5 else 0.0
@@ -223,7 +223,7 @@ def _manhattan_shape(shape: str, width: float, depth: float, rng: np.random.Gene
         notch_w, notch_d = rng.uniform(0.25, 0.4) * width, rng.uniform(0.25, 0.4) * depth
         left = (width - notch_w) / 2
         polygon = outer.difference(shapely.box(left, depth - notch_d, left + notch_w, depth))
-    return _polygon_coords(polygon)
+    return polygon_coords(polygon)
 
 
 def non_manhattan_footprint(rng: np.random.Generator) -> np.ndarray:
@@ -233,7 +233,7 @@ def non_manhattan_footprint(rng: np.random.Generator) -> np.ndarray:
             angles = np.sort(rng.uniform(0, 2 * np.pi, rng.integers(5, 8)))
             radii = rng.uniform(2.3, 3.8) * np.stack([np.cos(angles), rng.uniform(0.7, 1.0) * np.sin(angles)], axis=1)
             hull = shapely.MultiPoint(radii).convex_hull
-            coords = _polygon_coords(hull)
+            coords = polygon_coords(hull)
             # Points bunched on one side of the ellipse give a sliver with no room for the lights.
             roomy = not hull.buffer(-LIGHT_INSET).is_empty
             if len(coords) >= 5 and _shortest_wall(coords) >= MIN_WALL_LENGTH and roomy:
@@ -252,7 +252,9 @@ def _shortest_wall(coords: np.ndarray) -> float:
     return float(np.linalg.norm(np.roll(coords, -1, axis=0) - coords, axis=1).min())
 
 
-def _material(rng: np.random.Generator, kinds: tuple[str, ...], palette: tuple, scale: tuple[float, float]) -> Material:
+def random_material(
+    rng: np.random.Generator, kinds: tuple[str, ...], palette: tuple, scale: tuple[float, float]
+) -> Material:
     base = np.asarray(palette[rng.integers(len(palette))])
     accent = np.clip(base * rng.uniform(0.55, 0.85) + rng.uniform(-0.05, 0.05, 3), 0, 1)
     return Material(
@@ -282,7 +284,7 @@ def _furniture(
             length = np.linalg.norm(end - start)
             if length < width + 0.3:
                 continue
-            corners = _against_wall(start, end, rng.uniform(0.1, length - width - 0.1), width, depth)
+            corners = against_wall(start, end, rng.uniform(0.1, length - width - 0.1), width, depth)
         else:
             centre = np.array(room.representative_point().coords[0]) + rng.uniform(-2, 2, 2)
             angle = rng.uniform(0, np.pi)
@@ -293,103 +295,20 @@ def _furniture(
         if not room.contains(candidate) or any(candidate.distance(other) < 0.05 for other in placed):
             continue
         placed.append(candidate)
-        material = _material(rng, ("wood", "carpet", "plaster"), style.floor_palette + style.wall_palette, (0.1, 0.3))
-        boxes.append(Box(footprint_xz=_polygon_coords(candidate), height=float(height), material=material))
+        material = random_material(
+            rng, ("wood", "carpet", "plaster"), style.floor_palette + style.wall_palette, (0.1, 0.3)
+        )
+        boxes.append(Box(footprint_xz=polygon_coords(candidate), height=float(height), material=material))
     return tuple(boxes)
 
 
-def _against_wall(start: np.ndarray, end: np.ndarray, offset: float, width: float, depth: float) -> np.ndarray:
+def against_wall(start: np.ndarray, end: np.ndarray, offset: float, width: float, depth: float) -> np.ndarray:
     """The corners (4, 2) of a ``width`` x ``depth`` box standing against the wall from ``start`` to
     ``end`` (a counter-clockwise edge), ``offset`` metres along it, 2 cm off it."""
     along = (end - start) / np.linalg.norm(end - start)
     inward = np.array([-along[1], along[0]])  # left of a counter-clockwise edge
     p0 = start + along * offset + inward * 0.02
     return np.array([p0, p0 + along * width, p0 + along * width + inward * depth, p0 + inward * depth])
-
-
-CLUTTER_WIDTH_M, CLUTTER_DEPTH_M = (0.8, 2.2), (0.4, 0.9)  # sofas, beds, sideboards, desks
-CLUTTER_HEIGHT_M, CLUTTER_TALL_M, CLUTTER_TALL_SHARE = (0.4, 1.0), (1.6, 2.1), 0.25  # and some wardrobes
-
-
-def add_clutter(spec: RoomSpec, share: float, rng: np.random.Generator) -> RoomSpec:
-    """``spec`` with boxes added against its walls until about ``share`` of the wall length is
-    lined (less where the walls are full): the sofas, beds and cabinets of furnished rooms, which
-    hide the wall's foot from every camera. The labels stay amodal (the room's walls)."""
-    if not 0 <= share <= 1:
-        raise ValueError(f"clutter must be a share of the wall length in [0, 1], got {share}")
-    footprint = spec.footprint_xz
-    edges = np.roll(footprint, -1, axis=0) - footprint
-    lengths = np.linalg.norm(edges, axis=1)
-    room = shapely.Polygon(footprint).buffer(-0.01)
-    placed = [shapely.Polygon(box.footprint_xz) for box in spec.furniture]
-    added: list[Box] = []
-    lined = 0.0
-    for _ in range(200):
-        if lined >= share * lengths.sum():
-            break
-        k = int(rng.choice(len(footprint), p=lengths / lengths.sum()))
-        width, depth = rng.uniform(*CLUTTER_WIDTH_M), rng.uniform(*CLUTTER_DEPTH_M)
-        if lengths[k] < width + 0.2:
-            continue
-        corners = _against_wall(
-            footprint[k], footprint[(k + 1) % len(footprint)], rng.uniform(0.1, lengths[k] - width - 0.1), width, depth
-        )
-        candidate = shapely.Polygon(corners)
-        if not room.contains(candidate) or any(candidate.distance(other) < 0.05 for other in placed):
-            continue
-        tall = rng.random() < CLUTTER_TALL_SHARE
-        height = min(rng.uniform(*(CLUTTER_TALL_M if tall else CLUTTER_HEIGHT_M)), spec.room_height - 0.3)
-        material = _material(
-            rng,
-            ("wood", "carpet", "plaster"),
-            STYLES["target"].floor_palette + STYLES["target"].wall_palette,
-            (0.1, 0.3),
-        )
-        placed.append(candidate)
-        added.append(Box(footprint_xz=_polygon_coords(candidate), height=float(height), material=material))
-        lined += width
-    return replace(spec, furniture=spec.furniture + tuple(added))
-
-
-DOOR_WIDTH_M, DOOR_HEIGHT_M = (0.8, 1.8), (2.0, 2.3)  # doors and wide openings
-OPENING_SHARE = 0.3  # of the doorways: openings up to the ceiling (to a corridor or an open-plan room)
-BEYOND_DEPTH_M, BEYOND_SIDE_M = (1.5, 4.0), (0.3, 2.5)  # the space beyond: depth, and reach past each jamb
-
-
-def add_doorways(spec: RoomSpec, count: int, rng: np.random.Generator) -> RoomSpec:
-    """``spec`` with up to ``count`` doorways in walls long enough for one, clear of the furniture
-    against them, each opening onto a rectangular space beyond that does not overlap the room
-    (fewer where the walls leave no place)."""
-    if count < 0:
-        raise ValueError(f"doorways must be at least 0, got {count}")
-    footprint = spec.footprint_xz
-    room = shapely.Polygon(footprint)
-    boxes = shapely.union_all([shapely.Polygon(b.footprint_xz) for b in spec.furniture])
-    lengths = np.linalg.norm(np.roll(footprint, -1, axis=0) - footprint, axis=1)
-    doorways: list[Doorway] = []
-    taken = shapely.GeometryCollection()
-    for _ in range(30 * count):
-        if len(doorways) == count:
-            break
-        k = int(rng.choice(len(footprint), p=lengths / lengths.sum()))
-        width = rng.uniform(*DOOR_WIDTH_M)
-        if lengths[k] < width + 0.4:
-            continue
-        start = rng.uniform(0.2, lengths[k] - width - 0.2)
-        opening = rng.random() < OPENING_SHARE
-        height = spec.room_height if opening else min(rng.uniform(*DOOR_HEIGHT_M), spec.room_height - 0.1)
-        along = (footprint[(k + 1) % len(footprint)] - footprint[k]) / lengths[k]
-        outward = np.array([along[1], -along[0]])  # right of a counter-clockwise edge
-        before, after, depth = rng.uniform(*BEYOND_SIDE_M), rng.uniform(*BEYOND_SIDE_M), rng.uniform(*BEYOND_DEPTH_M)
-        near, far = footprint[k] + along * (start - before), footprint[k] + along * (start + width + after)
-        beyond = shapely.Polygon([near, far, far + outward * depth, near + outward * depth])
-        gap = shapely.LineString([footprint[k] + along * start, footprint[k] + along * (start + width)])
-        clear = gap.buffer(0.1).intersection(boxes).is_empty and (taken.is_empty or gap.distance(taken) > 0.3)
-        if clear and beyond.intersection(room).area < 1e-6 and beyond.intersection(taken).area < 1e-6:
-            wall = _material(rng, ("plaster", "wallpaper"), STYLES["target"].wall_palette, (0.15, 0.5))
-            doorways.append(Doorway(k, float(start), float(width), float(height), _polygon_coords(beyond), wall))
-            taken = shapely.union_all([taken, gap, beyond])
-    return replace(spec, doorways=tuple(doorways))
 
 
 def random_room(domain: Domain, rng: np.random.Generator) -> RoomSpec:
@@ -407,13 +326,13 @@ def random_room(domain: Domain, rng: np.random.Generator) -> RoomSpec:
     if style.size_scale != (1.0, 1.0):  # no draw for the other domains: their rooms stay as they were
         footprint = footprint * rng.uniform(*style.size_scale)
     room_height = float(rng.uniform(*ROOM_HEIGHT_RANGE))
-    wall_material = _material(rng, style.wall_kinds, style.wall_palette, (0.15, 0.5))
+    wall_material = random_material(rng, style.wall_kinds, style.wall_palette, (0.15, 0.5))
     # Walls share a material; some rooms get one accent wall of another.
     walls = [wall_material] * len(footprint)
     if rng.random() < 0.3:
-        walls[rng.integers(len(walls))] = _material(rng, style.wall_kinds, style.wall_palette, (0.15, 0.5))
-    floor = _material(rng, style.floor_kinds, style.floor_palette, (0.12, 0.45))
-    ceiling = _material(rng, style.ceiling_kinds, ((0.93, 0.93, 0.92), (0.85, 0.83, 0.8)), (0.5, 1.5))
+        walls[rng.integers(len(walls))] = random_material(rng, style.wall_kinds, style.wall_palette, (0.15, 0.5))
+    floor = random_material(rng, style.floor_kinds, style.floor_palette, (0.12, 0.45))
+    ceiling = random_material(rng, style.ceiling_kinds, ((0.93, 0.93, 0.92), (0.85, 0.83, 0.8)), (0.5, 1.5))
     furniture = _furniture(
         rng, footprint, int(rng.integers(style.furniture_range[0], style.furniture_range[1] + 1)), room_height, style
     )
