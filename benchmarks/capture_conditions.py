@@ -25,10 +25,9 @@ from pathlib import Path
 
 from benchmarks.common import git_revision, points, write_section
 from benchmarks.protocol import benchmark_seeds, data_seed, mean_interval, paired_interval
-from mlc.evaluation import score_predictions
+from mlc.evaluation import score_predictions, score_pseudo_labels
 from mlc.inference import best_device, room_predictions
 from mlc.models.checkpoints import SHIPPED_CHECKPOINT, load_horizonnet
-from mlc.pseudo_labels import multiview_pseudo_labels
 from mlc.scenes import load_split
 from mlc.synth.generate import PRESETS, SynthConfig, generate_dataset
 
@@ -59,11 +58,7 @@ def condition_rows(root: Path, condition: str, seed: int, rooms: int, views: int
     predictions = room_predictions(model, scenes)
     scored = {"predictions": score_predictions(scenes, predictions).per_room}
     for aggregate in AGGREGATES:
-        labels = {
-            name: multiview_pseudo_labels(predictions[name], room.poses, room.cam_h, aggregate).phi
-            for name, room in scenes.items()
-        }
-        scored[aggregate] = score_predictions(scenes, labels).per_room
+        scored[aggregate] = score_pseudo_labels(scenes, predictions, aggregate).per_room
     return [
         {
             "condition": condition,

@@ -63,10 +63,10 @@ from benchmarks.common import git_revision, points, spearman, write_section
 from benchmarks.protocol import Interval, benchmark_seeds, data_seed, paired_interval
 from mlc.atomic import write_text_atomic
 from mlc.entropy import h_mlc_density
-from mlc.evaluation import evaluate_rooms, score_predictions
+from mlc.evaluation import evaluate_rooms, score_predictions, score_pseudo_labels
 from mlc.inference import best_device, room_predictions
 from mlc.models.checkpoints import SHIPPED_CHECKPOINT, load_horizonnet
-from mlc.pseudo_labels import AGGREGATES, multiview_pseudo_labels
+from mlc.pseudo_labels import AGGREGATES
 from mlc.scenes import load_split
 from mlc.selection import DEFAULT_SELECTION, SELECTION_SCORES, lowest_score, mean_score
 from mlc.synth.generate import SynthConfig, generate_dataset
@@ -282,11 +282,7 @@ def pseudo_label_quality(rooms: dict, predictions: dict) -> dict[str, float]:
     """GT 2D IoU of the pre-trained predictions and of their pseudo-labels per aggregate, on the adapted rooms."""
     quality = {"predictions": score_predictions(rooms, predictions).iou_2d}
     for aggregate in AGGREGATES:
-        labels = {
-            name: multiview_pseudo_labels(predictions[name], room.poses, room.cam_h, aggregate).phi
-            for name, room in rooms.items()
-        }
-        quality[aggregate] = score_predictions(rooms, labels).iou_2d
+        quality[aggregate] = score_pseudo_labels(rooms, predictions, aggregate).iou_2d
     return quality
 
 

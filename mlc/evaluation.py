@@ -11,6 +11,7 @@ from mlc.entropy import h_mlc
 from mlc.inference import room_predictions
 from mlc.metrics import GT_METRICS, layout_scores
 from mlc.models.horizonnet import HorizonNet
+from mlc.pseudo_labels import multiview_pseudo_labels
 from mlc.scenes.files import read_label
 from mlc.scenes.mvl import Room
 
@@ -62,6 +63,16 @@ def score_predictions(rooms: dict[str, Room], predictions: dict[str, np.ndarray]
         invalid_predictions=invalid,
         per_room=per_room,
     )
+
+
+def score_pseudo_labels(rooms: dict[str, Room], predictions: dict[str, np.ndarray], aggregate: str) -> Evaluation:
+    """Score the multi-view pseudo-labels (``aggregate``) that ``predictions`` give, fused with each room's
+    written poses and camera heights, against the rooms' labels."""
+    labels = {
+        name: multiview_pseudo_labels(predictions[name], room.poses, room.cam_h, aggregate).phi
+        for name, room in rooms.items()
+    }
+    return score_predictions(rooms, labels)
 
 
 def _mean(metrics: list[dict]) -> dict[str, float]:
