@@ -33,6 +33,8 @@ Named parts, each within an hour on 2 cores:
     .venv/bin/python -m benchmarks.selection --part recipes_adapt --write
     .venv/bin/python -m benchmarks.selection --part test_default_adapt --write  # the reported numbers: test seeds
     .venv/bin/python -m benchmarks.selection --part test_bound --write  # the supervised bound on the same test seeds
+    # mlc adapt on 20 x 24 rooms captured exactly and under --preset real-capture, held out on shifted rooms
+    .venv/bin/python -m benchmarks.selection --part real_capture --write
     .venv/bin/python -m benchmarks.selection --part quick              # a minute, nothing written
 
 Every checkpoint's 2D IoU is kept per room too (adapted and held-out rooms, in their order), so the
@@ -59,6 +61,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.capture_conditions import CONDITIONS, REFERENCE
 from benchmarks.common import git_revision, points, spearman, write_section
 from benchmarks.protocol import Interval, benchmark_seeds, data_seed, paired_interval
 from mlc.atomic import write_text_atomic
@@ -109,6 +112,9 @@ class Capture:
     # the score that picks each round's model and stops the rounds (every checkpoint is scored by every candidate)
     selection: str = DEFAULT_SELECTION
     held_out_rooms: int = HELD_OUT_ROOMS  # of HELD_OUT_VIEWS views each
+    # Of the adapted rooms: a capture condition of benchmarks.capture_conditions (the held-out rooms stay exact).
+    conditions: str = REFERENCE
+    held_out_domain: str | None = None  # the held-out rooms' domain when not the adapted rooms' ("shifted")
 
 
 REGIMES = (("sparse", 40, 6), ("dense", 16, 24))  # (name, rooms, views): a sparse and a dense capture
@@ -264,17 +270,37 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
     "test_default_adapt": (DEFAULT_ADAPT, benchmark_seeds("test", 5)),
     # The supervised bound on the same test seeds beside the runs of test_default_adapt: the share of its gain kept.
     "test_bound": (DEFAULT_ADAPT + BOUND, benchmark_seeds("test", 5)),
+    # Issue 26: mlc adapt's defaults on 20 rooms of 24 views captured exactly and under --preset real-capture, held
+    # out on exact rooms of the shifted domain (the next building, another style).
+    "real_capture": (
+        tuple(
+            replace(
+                adapt_recipe(f"{name}, mode+L1", 20, 24, epochs=10), conditions=conditions, held_out_domain="shifted"
+            )
+            for name, conditions in (("exact", REFERENCE), ("real-capture", "real-capture (all)"))
+        ),
+        DEV,
+    ),
     "quick": ((Capture("quick", rooms=2, views=3, epochs=1, held_out_rooms=3),), (0,)),
 }
 
 
-def rooms_of(root: Path, domain_seed: int, rooms: int, views: int, split: str, domain: str = "target") -> dict:
-    """Rooms of ``domain`` generated once into ``root`` (deterministic for the seed)."""
-    data = root / f"{domain}-{split}-s{domain_seed}-{rooms}x{views}"
+def rooms_of(
+    root: Path,
+    domain_seed: int,
+    rooms: int,
+    views: int,
+    split: str,
+    domain: str = "target",
+    conditions: str = REFERENCE,
+) -> dict:
+    """Rooms of ``domain`` under ``conditions`` (a name of ``CONDITIONS``) generated once into ``root`` (deterministic
+    for the seed)."""
+    suffix = "" if conditions == REFERENCE else "-" + conditions.split(" ")[0]
+    data = root / f"{domain}-{split}-s{domain_seed}-{rooms}x{views}{suffix}"
     if not (data / f"scene_list__{split}.json").exists():
-        generate_dataset(
-            data, SynthConfig(domain=domain, rooms=rooms, views=views, height=HEIGHT, seed=domain_seed, split=split)
-        )
+        config = SynthConfig(domain=domain, rooms=rooms, views=views, height=HEIGHT, seed=domain_seed, split=split)
+        generate_dataset(data, replace(config, **CONDITIONS[conditions]))
     return load_split(data, split).rooms
 
 
@@ -307,9 +333,18 @@ def fine_tune_capture(capture: Capture, model, train: dict, out: Path, lr: float
 
 def adapt_and_score(capture: Capture, lr: float, seed: int, root: Path) -> dict:
     """One 360-MLC run; per checkpoint every candidate score and GT 2D IoU on adapted and held-out rooms."""
-    train = rooms_of(root / "data", data_seed("adapted", seed), capture.rooms, capture.views, "train", capture.domain)
+    train = rooms_of(
+        root / "data",
+        data_seed("adapted", seed),
+        capture.rooms,
+        capture.views,
+        "train",
+        capture.domain,
+        capture.conditions,
+    )
+    held_out_domain = capture.held_out_domain or capture.domain
     test = rooms_of(
-        root / "data", data_seed("held_out", seed), capture.held_out_rooms, HELD_OUT_VIEWS, "test", capture.domain
+        root / "data", data_seed("held_out", seed), capture.held_out_rooms, HELD_OUT_VIEWS, "test", held_out_domain
     )
     model = load_horizonnet(SHIPPED_CHECKPOINT).to(best_device())
     predictions = room_predictions(model, train)
@@ -362,7 +397,9 @@ def run_name(capture: Capture, lr: float, seed: int) -> str:
     # The score decides what later rounds start from; one round's checkpoints are the same under any.
     selection = f"-{capture.selection}" if capture.rounds > 1 and capture.selection != "vote_spread" else ""
     recipe = f"e{capture.epochs}-r{capture.rounds}{selection}-{capture.aggregate}-{capture.loss}{method}"
-    return f"{domain}{capture.rooms}x{capture.views}-{recipe}-lr{lr:g}-seed{seed}-held{capture.held_out_rooms}"
+    conditions = "" if capture.conditions == REFERENCE else "-" + capture.conditions.split(" ")[0]
+    held_out = f"{capture.held_out_rooms}" + (f"-{capture.held_out_domain}" if capture.held_out_domain else "")
+    return f"{domain}{capture.rooms}x{capture.views}{conditions}-{recipe}-lr{lr:g}-seed{seed}-held{held_out}"
 
 
 def pick(rows: list[dict], candidate: str) -> dict:
@@ -771,7 +808,12 @@ def what_ran(capture: Capture) -> str:
         method = "SSLayout360-ST (mean teacher, no source data)"
     rounds = f" x {capture.rounds} rounds picked by `{capture.selection}`" if capture.rounds > 1 else ""
     rates = ", ".join(f"{lr:g}" for lr in capture.learning_rates)
-    return f"{method}, {capture.rooms} rooms x {capture.views} views, {capture.epochs} epochs{rounds}, lr {rates}"
+    captured = "" if capture.conditions == REFERENCE else f" captured {capture.conditions}"
+    held_out = f", held out on {capture.held_out_domain} rooms" if capture.held_out_domain else ""
+    return (
+        f"{method}, {capture.rooms} rooms x {capture.views} views{captured}, {capture.epochs} epochs{rounds}, lr"
+        f" {rates}{held_out}"
+    )
 
 
 def expected_runs(part: str) -> int:
@@ -800,10 +842,9 @@ def render(part: str, runs: list[dict], seconds: float) -> str:
                 f" seeds {', '.join(map(str, seeds))}. Held-out rooms:"
                 f" {', '.join(sorted({str(c.held_out_rooms) for c in captures}))} rooms x {HELD_OUT_VIEWS} views"
                 " of seed 3000"
-                " + seed, of the same domain. Every checkpoint is scored by every candidate on the adapted rooms"
-                " (labels"
-                " never read for that). Spearman: rank correlation of the score with GT 2D IoU across one run's"
-                " checkpoints (negative is right). Fine-tuning time summed over the runs"
+                " + seed, of the same domain unless said. Every checkpoint is scored by every candidate on the"
+                " adapted rooms (labels never read for that). Spearman: rank correlation of the score with GT 2D"
+                " IoU across one run's checkpoints (negative is right). Fine-tuning time summed over the runs"
                 f" {sum(r['training_s'] for r in runs) / 60:.0f} min (scoring every checkpoint comes on top; this"
                 f" invocation {seconds / 60:.0f} min). Command: `.venv/bin/python -m benchmarks.selection --part {part}"
                 " --write`."
