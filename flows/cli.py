@@ -79,7 +79,13 @@ def validate(
 def synth(
     out_dir: Annotated[Path, typer.Argument(help="Folder to write the MVL layout into (created if missing).")],
     domain: Annotated[
-        str, typer.Option(help="source (Manhattan, bright) or target (non-Manhattan, cluttered, other light).")
+        str,
+        typer.Option(
+            help=(
+                "source (Manhattan, bright), target (non-Manhattan, cluttered, other light) or shifted (the next"
+                " building of a target capture: bigger rooms, another style)."
+            )
+        ),
     ] = "source",
     rooms: Annotated[int, typer.Option(min=1, help="Rooms to generate.")] = 4,
     views: Annotated[int, typer.Option(min=2, help="Frames per room (at least 2: a room is multi-view).")] = 6,
@@ -104,15 +110,46 @@ def synth(
             )
         ),
     ] = False,
+    placement: Annotated[
+        str, typer.Option(help="scattered (each frame anywhere in the room) or walk (frames along one walk).")
+    ] = "scattered",
+    clutter: Annotated[float, typer.Option(help="Share of the wall length to line with furniture (0-1).")] = 0.0,
+    doorways: Annotated[
+        int, typer.Option(min=0, help="Doorways or openings per room, the space beyond seen through them.")
+    ] = 0,
+    cam_h_error: Annotated[float, typer.Option(help="Relative std of the written camera heights (0.03: 3%).")] = 0.0,
+    drift: Annotated[
+        float, typer.Option(help="SLAM drift: std of each step's written displacement error, relative to the step.")
+    ] = 0.0,
+    drift_deg: Annotated[
+        float, typer.Option(help="SLAM drift of the written heading, degrees per metre walked.")
+    ] = 0.0,
+    tilt: Annotated[
+        float, typer.Option(help="Residual tilt: each image's pitch and roll up to this many degrees (poses upright).")
+    ] = 0.0,
+    preset: Annotated[
+        str | None,
+        typer.Option(
+            help=(
+                "real-capture: a walk, two doorways, 3% camera-height error, drift and 2 degrees of tilt (options"
+                " given beside it win)."
+            )
+        ),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
-    """Generate multi-view 360 rooms with exact poses and ground-truth layouts."""
-    from mlc.scenes import DataDirError
-    from mlc.synth.generate import SynthConfig, generate_dataset, refuse_repeated_rooms
+    """Generate multi-view 360 rooms with exact poses and ground-truth layouts, or under real-capture conditions.
 
-    if domain not in ("source", "target"):
-        raise typer.BadParameter("domain must be 'source' or 'target'", param_hint="--domain")
+    Long because typer declares the command's options in its signature, one per line."""
+    from mlc.scenes import DataDirError
+    from mlc.synth.generate import SynthConfig, generate_dataset, refuse_repeated_rooms, with_preset
+
+    if domain not in ("source", "target", "shifted"):
+        raise typer.BadParameter("domain must be 'source', 'target' or 'shifted'", param_hint="--domain")
     try:
+        conditions = {"placement": placement, "clutter": clutter, "doorways": doorways, "cam_h_error": cam_h_error}
+        conditions |= {"drift": drift}
+        conditions |= {"drift_deg": drift_deg, "tilt_deg": tilt}
         config = SynthConfig(
             domain=domain,
             rooms=rooms,
@@ -124,6 +161,7 @@ def synth(
             pose_scale=pose_scale,
             pose_noise_fraction=pose_noise_fraction,
             building=building,
+            **with_preset(conditions, preset),
         )
     except ValueError as error:
         raise typer.BadParameter(str(error)) from error

@@ -8,6 +8,9 @@ shift for a model trained on the source, with geometry as exact as the source's.
 rooms look like the target's but every footprint hides walls from some camera positions (L, T
 and U shapes, and two rooms joined through a wide opening), with more furniture: the rooms
 where a per-column median of the views mixes the wall a camera sees with walls behind it.
+``shifted`` rooms are the next building of a target capture, not its own style: larger (1.2-1.6
+times the footprint), more often Manhattan, pale walls, wooden floors and cool light, to hold
+out rooms from another distribution than the adapted ones.
 
 Coordinates: the footprint lives in the world's top view (x, z) in metres, counter-clockwise
 seen from above; the floor is the world plane y = 0 and y points down.
@@ -24,8 +27,8 @@ from shapely.geometry.polygon import orient
 
 from mlc.synth.textures import Material
 
-Domain = Literal["source", "target", "nonconvex"]
-DOMAINS: tuple[str, ...] = ("source", "target", "nonconvex")
+Domain = Literal["source", "target", "nonconvex", "shifted"]
+DOMAINS: tuple[str, ...] = ("source", "target", "nonconvex", "shifted")
 ROOM_HEIGHT_RANGE = (2.4, 3.4)
 MIN_WALL_LENGTH = 0.8
 LIGHT_INSET = 0.4  # metres between a wall and the lights
@@ -59,6 +62,21 @@ class Sensor:
 
 
 @dataclass(frozen=True)
+class Doorway:
+    """An opening in wall ``edge`` of a room, from ``start`` to ``start + width`` metres along it and
+    ``height`` tall, through which the space beyond (a convex footprint ``beyond_xz`` (K, 2) on the
+    wall's far side, counter-clockwise, walls of material ``wall``; the same floor, the room's
+    ceiling height) is seen."""
+
+    edge: int
+    start: float
+    width: float
+    height: float
+    beyond_xz: np.ndarray
+    wall: Material
+
+
+@dataclass(frozen=True)
 class RoomSpec:
     """Everything needed to render a room from any camera inside it."""
 
@@ -72,6 +90,7 @@ class RoomSpec:
     ambient: float
     sensor: Sensor
     seed: int
+    doorways: tuple[Doorway, ...] = ()  # openings to the next room or a corridor; the label stays this room's
 
 
 @dataclass(frozen=True)
@@ -93,6 +112,7 @@ class DomainStyle:
     noise_std: tuple[float, float]
     blur_px: tuple[float, float]
     nonconvex_only: bool = False  # every footprint from nonconvex_footprint (manhattan_fraction unused)
+    size_scale: tuple[float, float] = (1.0, 1.0)  # the footprint's scale is drawn from this range
 
 
 STYLES: dict[str, DomainStyle] = {
@@ -131,9 +151,21 @@ STYLES: dict[str, DomainStyle] = {
 }
 # The target's look, in footprints that hide walls, with more clutter.
 STYLES["nonconvex"] = replace(STYLES["target"], furniture_range=(3, 6), nonconvex_only=True)
+# Another building than the target's: bigger rooms, another palette and light, the same sensor.
+STYLES["shifted"] = replace(
+    STYLES["target"],
+    manhattan_fraction=0.6,
+    furniture_range=(2, 6),
+    wall_kinds=("plaster", "plaster", "wallpaper"),
+    floor_kinds=("wood", "carpet"),
+    wall_palette=((0.86, 0.84, 0.8), (0.78, 0.8, 0.82), (0.9, 0.86, 0.76), (0.7, 0.72, 0.74)),
+    floor_palette=((0.5, 0.36, 0.24), (0.64, 0.5, 0.36), (0.42, 0.42, 0.45)),
+    light_color=(0.92, 0.96, 1.0),
+    size_scale=(1.2, 1.6),
+)
 
 
-def _polygon_coords(polygon: shapely.Polygon) -> np.ndarray:
+def polygon_coords(polygon: shapely.Polygon) -> np.ndarray:
     """Counter-clockwise vertices (K, 2) without the closing repeat or collinear points."""
     polygon = orient(shapely.simplify(polygon, 1e-6), sign=1.0)
     return np.asarray(polygon.exterior.coords)[:-1]
@@ -165,7 +197,7 @@ def nonconvex_footprint(rng: np.random.Generator) -> np.ndarray:
                 shapely.box(first_w + wall, second_z, first_w + wall + second_w, second_z + second_d),
             ]
         )
-        coords = _polygon_coords(polygon)
+        coords = polygon_coords(polygon)
     else:
         coords = _manhattan_shape(shape, rng.uniform(4.5, 8.0), rng.uniform(4.0, 7.0), rng)
     shear = rng.uniform(0.2, 0.5) * rng.choice([-1, 1]) if rng.random() < 0.5 else 0.0
@@ -191,7 +223,7 @@ def _manhattan_shape(shape: str, width: float, depth: float, rng: np.random.Gene
         notch_w, notch_d = rng.uniform(0.25, 0.4) * width, rng.uniform(0.25, 0.4) * depth
         left = (width - notch_w) / 2
         polygon = outer.difference(shapely.box(left, depth - notch_d, left + notch_w, depth))
-    return _polygon_coords(polygon)
+    return polygon_coords(polygon)
 
 
 def non_manhattan_footprint(rng: np.random.Generator) -> np.ndarray:
@@ -201,7 +233,7 @@ def non_manhattan_footprint(rng: np.random.Generator) -> np.ndarray:
             angles = np.sort(rng.uniform(0, 2 * np.pi, rng.integers(5, 8)))
             radii = rng.uniform(2.3, 3.8) * np.stack([np.cos(angles), rng.uniform(0.7, 1.0) * np.sin(angles)], axis=1)
             hull = shapely.MultiPoint(radii).convex_hull
-            coords = _polygon_coords(hull)
+            coords = polygon_coords(hull)
             # Points bunched on one side of the ellipse give a sliver with no room for the lights.
             roomy = not hull.buffer(-LIGHT_INSET).is_empty
             if len(coords) >= 5 and _shortest_wall(coords) >= MIN_WALL_LENGTH and roomy:
@@ -220,7 +252,9 @@ def _shortest_wall(coords: np.ndarray) -> float:
     return float(np.linalg.norm(np.roll(coords, -1, axis=0) - coords, axis=1).min())
 
 
-def _material(rng: np.random.Generator, kinds: tuple[str, ...], palette: tuple, scale: tuple[float, float]) -> Material:
+def random_material(
+    rng: np.random.Generator, kinds: tuple[str, ...], palette: tuple, scale: tuple[float, float]
+) -> Material:
     base = np.asarray(palette[rng.integers(len(palette))])
     accent = np.clip(base * rng.uniform(0.55, 0.85) + rng.uniform(-0.05, 0.05, 3), 0, 1)
     return Material(
@@ -250,10 +284,7 @@ def _furniture(
             length = np.linalg.norm(end - start)
             if length < width + 0.3:
                 continue
-            along = (end - start) / length
-            inward = np.array([-along[1], along[0]])  # left of a counter-clockwise edge
-            p0 = start + along * rng.uniform(0.1, length - width - 0.1) + inward * 0.02
-            corners = np.array([p0, p0 + along * width, p0 + along * width + inward * depth, p0 + inward * depth])
+            corners = against_wall(start, end, rng.uniform(0.1, length - width - 0.1), width, depth)
         else:
             centre = np.array(room.representative_point().coords[0]) + rng.uniform(-2, 2, 2)
             angle = rng.uniform(0, np.pi)
@@ -264,9 +295,20 @@ def _furniture(
         if not room.contains(candidate) or any(candidate.distance(other) < 0.05 for other in placed):
             continue
         placed.append(candidate)
-        material = _material(rng, ("wood", "carpet", "plaster"), style.floor_palette + style.wall_palette, (0.1, 0.3))
-        boxes.append(Box(footprint_xz=_polygon_coords(candidate), height=float(height), material=material))
+        material = random_material(
+            rng, ("wood", "carpet", "plaster"), style.floor_palette + style.wall_palette, (0.1, 0.3)
+        )
+        boxes.append(Box(footprint_xz=polygon_coords(candidate), height=float(height), material=material))
     return tuple(boxes)
+
+
+def against_wall(start: np.ndarray, end: np.ndarray, offset: float, width: float, depth: float) -> np.ndarray:
+    """The corners (4, 2) of a ``width`` x ``depth`` box standing against the wall from ``start`` to
+    ``end`` (a counter-clockwise edge), ``offset`` metres along it, 2 cm off it."""
+    along = (end - start) / np.linalg.norm(end - start)
+    inward = np.array([-along[1], along[0]])  # left of a counter-clockwise edge
+    p0 = start + along * offset + inward * 0.02
+    return np.array([p0, p0 + along * width, p0 + along * width + inward * depth, p0 + inward * depth])
 
 
 def random_room(domain: Domain, rng: np.random.Generator) -> RoomSpec:
@@ -281,14 +323,16 @@ def random_room(domain: Domain, rng: np.random.Generator) -> RoomSpec:
             manhattan_footprint(rng) if rng.random() < style.manhattan_fraction else non_manhattan_footprint(rng)
         )
     footprint = footprint - footprint.mean(axis=0)
+    if style.size_scale != (1.0, 1.0):  # no draw for the other domains: their rooms stay as they were
+        footprint = footprint * rng.uniform(*style.size_scale)
     room_height = float(rng.uniform(*ROOM_HEIGHT_RANGE))
-    wall_material = _material(rng, style.wall_kinds, style.wall_palette, (0.15, 0.5))
+    wall_material = random_material(rng, style.wall_kinds, style.wall_palette, (0.15, 0.5))
     # Walls share a material; some rooms get one accent wall of another.
     walls = [wall_material] * len(footprint)
     if rng.random() < 0.3:
-        walls[rng.integers(len(walls))] = _material(rng, style.wall_kinds, style.wall_palette, (0.15, 0.5))
-    floor = _material(rng, style.floor_kinds, style.floor_palette, (0.12, 0.45))
-    ceiling = _material(rng, style.ceiling_kinds, ((0.93, 0.93, 0.92), (0.85, 0.83, 0.8)), (0.5, 1.5))
+        walls[rng.integers(len(walls))] = random_material(rng, style.wall_kinds, style.wall_palette, (0.15, 0.5))
+    floor = random_material(rng, style.floor_kinds, style.floor_palette, (0.12, 0.45))
+    ceiling = random_material(rng, style.ceiling_kinds, ((0.93, 0.93, 0.92), (0.85, 0.83, 0.8)), (0.5, 1.5))
     furniture = _furniture(
         rng, footprint, int(rng.integers(style.furniture_range[0], style.furniture_range[1] + 1)), room_height, style
     )
