@@ -9,7 +9,7 @@ walk moves the cameras, the other conditions keep them), with a 95% bootstrap in
 seeds, then rooms (:mod:`benchmarks.protocol`). Per-room rows go to
 ``benchmarks/results/capture_conditions_rooms.csv``.
 
-    .venv/bin/python -m benchmarks.capture_conditions --write   # 3 dev seeds, about 15 minutes on 2 cores
+    .venv/bin/python -m benchmarks.capture_conditions --write   # 3 dev seeds, about 5 minutes on 2 cores
     .venv/bin/python -m benchmarks.capture_conditions --quick   # one seed, 2 rooms, nothing written
 """
 
