@@ -285,6 +285,11 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
 }
 
 
+def condition_suffix(conditions: str) -> str:
+    """What names a capture condition in folder and run names: nothing for the exact capture, else its first word."""
+    return "" if conditions == REFERENCE else "-" + conditions.split(" ")[0]
+
+
 def rooms_of(
     root: Path,
     domain_seed: int,
@@ -296,8 +301,7 @@ def rooms_of(
 ) -> dict:
     """Rooms of ``domain`` under ``conditions`` (a name of ``CONDITIONS``) generated once into ``root`` (deterministic
     for the seed)."""
-    suffix = "" if conditions == REFERENCE else "-" + conditions.split(" ")[0]
-    data = root / f"{domain}-{split}-s{domain_seed}-{rooms}x{views}{suffix}"
+    data = root / f"{domain}-{split}-s{domain_seed}-{rooms}x{views}{condition_suffix(conditions)}"
     if not (data / f"scene_list__{split}.json").exists():
         config = SynthConfig(domain=domain, rooms=rooms, views=views, height=HEIGHT, seed=domain_seed, split=split)
         generate_dataset(data, replace(config, **CONDITIONS[conditions]))
@@ -397,7 +401,7 @@ def run_name(capture: Capture, lr: float, seed: int) -> str:
     # The score decides what later rounds start from; one round's checkpoints are the same under any.
     selection = f"-{capture.selection}" if capture.rounds > 1 and capture.selection != "vote_spread" else ""
     recipe = f"e{capture.epochs}-r{capture.rounds}{selection}-{capture.aggregate}-{capture.loss}{method}"
-    conditions = "" if capture.conditions == REFERENCE else "-" + capture.conditions.split(" ")[0]
+    conditions = condition_suffix(capture.conditions)
     held_out = f"{capture.held_out_rooms}" + (f"-{capture.held_out_domain}" if capture.held_out_domain else "")
     return f"{domain}{capture.rooms}x{capture.views}{conditions}-{recipe}-lr{lr:g}-seed{seed}-held{held_out}"
 

@@ -34,7 +34,7 @@ floor plan. Only the written translations move; images and labels are the same.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Callable, Literal
 
@@ -122,15 +122,9 @@ PRESETS: dict[str, dict[str, float | str]] = {
         "tilt_deg": 2.0,
     }
 }
-CONDITIONS_OFF: dict[str, float | str] = {
-    "placement": "scattered",
-    "clutter": 0.0,
-    "doorways": 0,
-    "cam_h_error": 0.0,
-    "drift": 0.0,
-    "drift_deg": 0.0,
-    "tilt_deg": 0.0,
-}
+CONDITION_FIELDS = ("placement", "clutter", "doorways", "cam_h_error", "drift", "drift_deg", "tilt_deg")
+# Each condition's off value: its SynthConfig default.
+CONDITIONS_OFF: dict[str, float | str] = {f.name: f.default for f in fields(SynthConfig) if f.name in CONDITION_FIELDS}
 
 
 def with_preset(conditions: dict[str, float | str], preset: str | None) -> dict[str, float | str]:
