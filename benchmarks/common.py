@@ -112,3 +112,8 @@ def spearman(a: list[float], b: list[float]) -> float:
 def points(value: float) -> str:
     """``value`` in signed points of 2D IoU, one decimal; a value that rounds to zero prints +0.0, never -0.0."""
     return f"{round(100 * value, 1) + 0.0:+.1f}"
+
+
+def verdict(met: bool) -> str:
+    """A target's verdict in a BENCHMARKS.md table."""
+    return "met" if met else "**MISSED**"

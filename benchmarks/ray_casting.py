@@ -1,10 +1,12 @@
 """Ray-cast pseudo-labels (``aggregate="ray_casting"``) against the median: speed, and quality on real predictions.
 
 Part ``speed``: rooms of ``n`` frames with model-like noise on exact boundaries (2e-2 rad, as
-``benchmarks/pseudo_labels.py``), an L-shaped footprint so that occlusion is present. Target
-(issue "Geometry-aware pseudo-labels"): at most 2 s for a 40-frame room at W = 1024 with 15
-cycles on 2 cores. Also the pseudo-labels' accuracy on the same rooms (share of columns within
-2e-3 rad of the truth on the exact boundaries; median absolute error on the noisy ones).
+``benchmarks/pseudo_labels.py``), an L-shaped footprint so that occlusion is present. Targets
+for a 40-frame room at W = 1024 with 15 cycles on 2 cores: at most 2 s (issue "Geometry-aware
+pseudo-labels") and at most 10 times the median's time (issue 26). Also the pseudo-labels'
+accuracy on the same rooms (share of columns within 2e-3 rad of the truth on the exact
+boundaries; median absolute error on the noisy ones), and issue 26's exactness target over
+L rooms of 10 views at W = 512: at least 97% of the columns within 2e-3 rad, and above the median.
 
 Part ``quality``: the shipped model's predictions on rendered target-domain rooms (256 x 512) of
 two sets, the standard ``target`` domain and the ``nonconvex`` one (L, T, U shapes and two rooms
@@ -31,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import median_seconds, write_section
+from benchmarks.common import median_seconds, verdict, write_section
 from mlc.evaluation import score_predictions
 from mlc.geometry import FLOOR, boundaries_to_world, reproject
 from mlc.inference import room_predictions
@@ -76,19 +78,42 @@ def speed(repeats: int) -> str:
             a: np.nanmedian(np.abs(multiview_pseudo_labels(noisy, room.poses, room.cam_h, a).phi - room.phi_coords))
             for a in seconds
         }
-        target = ("met" if seconds["ray_casting"] <= 2.0 else "**missed**") if (frames, width) == (40, 1024) else ""
+        ratio = seconds["ray_casting"] / seconds["median"]
+        target = (
+            f"2 s {verdict(seconds['ray_casting'] <= 2.0)}, 10x {verdict(ratio <= 10.0)}"
+            if (frames, width) == (40, 1024)
+            else ""
+        )
         lines.append(
             f"| {frames} x {width} | {seconds['median']:.3f} | {seconds['ray_casting']:.3f} |"
-            f" {seconds['ray_casting'] / seconds['median']:.1f}x | {target} | {exact['median']:.1%} /"
+            f" {ratio:.1f}x | {target} | {exact['median']:.1%} /"
             f" {exact['ray_casting']:.1%} | {error['median']:.4f} / {error['ray_casting']:.4f} |"
         )
         print(lines[-1], file=sys.stderr, flush=True)
+    cast, median = sparse_l_rooms_exactness()
+    exact_target = verdict(cast >= 0.97 and cast > median)
     return section(
         "speed",
         f"Median of {repeats} runs after a warm-up (numba compiled and cached), L-shaped room (6 x 6 m), noise"
-        f" {NOISE_RAD} rad on the exact boundaries.",
+        f" {NOISE_RAD} rad on the exact boundaries. Exact input in {EXACT_ROOMS} L rooms of 10 views at W = 512"
+        f" (camera draws 0-{EXACT_ROOMS - 1}): {cast:.1%} of the ray-cast columns within 2e-3 rad against the"
+        f" median's {median:.1%} (target at least 97% and above the median: {exact_target}).",
         lines,
     )
+
+
+EXACT_ROOMS = 8
+
+
+def sparse_l_rooms_exactness() -> tuple[float, float]:
+    """Mean share of columns within 2e-3 rad of exact input, ray casting and median, over L rooms of 10 views."""
+    shares: dict[str, list[float]] = {"ray_casting": [], "median": []}
+    for draw in range(EXACT_ROOMS):
+        room = render_room_views(L_SHAPE, 10, 512, np.random.default_rng(draw))
+        for aggregate, share in shares.items():
+            labels = multiview_pseudo_labels(room.phi_coords, room.poses, room.cam_h, aggregate).phi
+            share.append(float(np.mean(np.abs(labels - room.phi_coords) < 2e-3)))
+    return float(np.mean(shares["ray_casting"])), float(np.mean(shares["median"]))
 
 
 def occluded_columns(truth: np.ndarray, poses: np.ndarray, cam_h: np.ndarray, margin: float = 0.05) -> np.ndarray:

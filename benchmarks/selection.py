@@ -62,7 +62,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.capture_conditions import CONDITIONS, REFERENCE
-from benchmarks.common import git_revision, points, spearman, write_section
+from benchmarks.common import git_revision, points, spearman, verdict, write_section
 from benchmarks.protocol import Interval, benchmark_seeds, data_seed, paired_interval
 from mlc.atomic import write_text_atomic
 from mlc.entropy import h_mlc_density
@@ -613,10 +613,6 @@ ORACLE_WITHIN, ORACLE_SHARE, ORACLE_WORST = 0.015, 0.9, 0.03
 
 def targets_table(runs: list[dict], candidate: str) -> list[str]:
     """Each target, what the runs measured, and whether it is met."""
-
-    def verdict(met: bool) -> str:
-        return "met" if met else "**MISSED**"
-
     lines = ["| target | measured | verdict |", "|---|---|---|"]
     gaps = []
     for capture in dict.fromkeys(r["capture"] for r in runs):

@@ -11,9 +11,13 @@ keeps the closest surface along each ray instead.
    (``RayCastingConfig.start``), which measured better than starting from the raw predictions.
 2. Each cycle casts one ray per image column (the column centres of :mod:`mlc.geometry`) from
    every camera. A point is a *member* of a ray when its perpendicular distance to the ray is
-   under ``ray_half_width`` and its depth along it is in ``(min_depth, max_depth)``. Each ray
-   with members casts one point, at the median member depth; the union over all cameras
-   replaces X. Points along a wall seen by several cameras pull together; isolated ones die out.
+   under ``ray_half_width`` and its depth along it is in ``(min_depth, max_depth)``. A member's
+   depth is where the wall through it (the direction of its frame's boundary at that column)
+   crosses the ray, not its projection on the ray (the published depth), which sits in front of
+   or behind the wall wherever the ray meets it obliquely: on exact input the crossing is exact
+   (BENCHMARKS.md "Ray-cast pseudo-labels: speed"). Each ray with members casts one point, at the
+   median member depth; the union over all cameras replaces X. Points along a wall seen by
+   several cameras pull together; isolated ones die out.
 3. Per frame, each column's ray is cast into the final X and the depth of the **closest
    surface** is the floor boundary: occluded walls behind it are ignored. (The published code
    takes the minimum member depth; we take the median of the nearest run of depths with a few
@@ -45,9 +49,12 @@ from mlc.geometry import CEILING, FLOOR, boundaries_to_world, centred_world_to_c
 from mlc.threads import start_numba_threads
 
 _MEDIAN, _CLOSEST = 0, 1
-# Working memory per point and target while projecting (float32 camera coordinates and angles).
-_BYTES_PER_POINT = 24
+# Working memory per point and target while projecting (float32 camera coordinates, angles, tangents).
+_BYTES_PER_POINT = 48
 _MEMORY_BUDGET = 32 * 2**20
+# Below this sine of the angle between a ray and a member's wall, the crossing is ill-conditioned
+# (a member 1 cm beside the ray moves it by more than 1 cm / this): its projection is used instead.
+_MIN_CROSSING = 0.2
 CAMERA_HEIGHT_M = 1.5  # the camera height the published thresholds (in metres) are read at
 
 
@@ -60,8 +67,8 @@ class RayCastingConfig:
     min_depth: float = 0.1 / CAMERA_HEIGHT_M
     max_depth: float = 20.0 / CAMERA_HEIGHT_M
     # The closest surface on a ray: its members up to the first gap in depth this wide. (The
-    # published code takes the minimum member depth, which sits in front of the wall wherever the
-    # ray meets it obliquely: its corridor holds a stretch of wall.)
+    # published code takes the minimum member depth: with projected depths, in front of the wall
+    # wherever the ray meets it obliquely.)
     surface_gap: float = 0.05
     # ... and a surface is at least this many points: with a model's scattered boundaries, a lone
     # point in front of the wall would otherwise pull the label inwards (measured in BENCHMARKS.md).
@@ -109,10 +116,10 @@ def ray_cast_boundaries(
 
     points = _floor_points(phi_coords[:, FLOOR], poses, cam_h)
     for _ in range(config.cycles):
-        depth, _, count = caster.cast(points, _MEDIAN)
+        depth, _, count = caster.cast(*points, _MEDIAN)
         points = _floor_points(_floor_latitudes(np.where(count > 0, depth, np.nan), cam_h), poses, cam_h)
-    depth, _, support = caster.cast(points, _CLOSEST)
-    _, raw_spread, raw_count = caster.cast(_floor_points(spread_from[:, FLOOR], poses, cam_h), _MEDIAN)
+    depth, _, support = caster.cast(*points, _CLOSEST)
+    _, raw_spread, raw_count = caster.cast(*_floor_points(spread_from[:, FLOOR], poses, cam_h), _MEDIAN)
 
     cast = support > 0
     depth = np.where(cast, depth, np.nan)
@@ -136,12 +143,33 @@ def _floor_latitudes(depth: np.ndarray, cam_h: np.ndarray) -> np.ndarray:
     return np.arctan2(cam_h[:, None], depth)
 
 
-def _floor_points(phi_floor: np.ndarray, poses: np.ndarray, cam_h: np.ndarray) -> np.ndarray:
-    """The finite world points ``(P, 3)`` of floor boundaries ``(N, W)`` (on the floor plane)."""
+def _floor_points(phi_floor: np.ndarray, poses: np.ndarray, cam_h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The finite world points ``(P, 3)`` of floor boundaries ``(N, W)`` (on the floor plane) and the
+    direction of the wall through each, ``(P, 3)`` unit vectors (NaN where unknown, see
+    :func:`_wall_directions`)."""
     boundaries = np.stack([np.full_like(phi_floor, np.nan), phi_floor], axis=1)
     with np.errstate(invalid="ignore"):
-        world = boundaries_to_world(boundaries, poses, cam_h)[:, FLOOR].reshape(-1, 3)
-    return world[np.isfinite(world).all(axis=1)]
+        world = boundaries_to_world(boundaries, poses, cam_h)[:, FLOOR]
+    directions = _wall_directions(world)
+    finite = np.isfinite(world).all(axis=-1)
+    return world[finite], directions[finite]
+
+
+def _wall_directions(world: np.ndarray, corner_cos: float = 0.995) -> np.ndarray:
+    """Per frame and column of world floor points ``(N, W, 3)``: the unit direction of the wall
+    through the point, from its neighbours in the same frame (the panorama wraps around).
+
+    NaN where a neighbour is missing or where the two one-sided directions differ by more than
+    ``acos(corner_cos)`` (about 6 degrees): a corner, where no single wall passes through the point."""
+    ahead = np.roll(world, -1, axis=1) - world
+    behind = world - np.roll(world, 1, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ahead /= np.linalg.norm(ahead, axis=-1, keepdims=True)
+        behind /= np.linalg.norm(behind, axis=-1, keepdims=True)
+        straight = np.sum(ahead * behind, axis=-1) > corner_cos  # False where NaN
+        direction = ahead + behind
+        direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
+    return np.where(straight[..., None], direction, np.nan)
 
 
 def _room_height(phi_coords: np.ndarray, cam_h: np.ndarray, near: float) -> float:
@@ -173,9 +201,12 @@ class _RayCaster:
             config.surface_members,
         )
 
-    def cast(self, points: np.ndarray, reduce: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def cast(
+        self, points: np.ndarray, directions: np.ndarray, reduce: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per camera and column: the median (or closest-surface) member depth, the members' population
-        std of depth and their count, each ``(N, W)``; depth and std are 0 where no member."""
+        std of depth and their count, each ``(N, W)``; depth and std are 0 where no member.
+        ``directions``: the wall direction through each point (NaN: unknown), see :func:`_one_camera`."""
         n = len(self.rotations)
         depth = np.zeros((n, self.width))
         spread = np.zeros((n, self.width))
@@ -183,6 +214,7 @@ class _RayCaster:
         if len(points) == 0:
             return depth, spread, count
         centred_t = np.ascontiguousarray((points - self.centre).T, dtype=np.float32)  # (3, P)
+        directions_t = np.ascontiguousarray(directions.T, dtype=np.float32)
         chunk = max(1, _MEMORY_BUDGET // (len(points) * _BYTES_PER_POINT))
         for start in range(0, n, chunk):
             targets = slice(start, min(start + chunk, n))
@@ -191,8 +223,13 @@ class _RayCaster:
             x, z = cam[:, 0], cam[:, 2]
             angle = np.arctan2(x, z)  # the column longitude convention of mlc.geometry
             distance = np.sqrt(x * x + z * z)
+            wall = np.matmul(self.rotations[targets], directions_t)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                # The angle from each point's bearing to its wall (NaN: unknown), as sine and cosine.
+                wall_sin = (x * wall[:, 2] - z * wall[:, 0]) / distance
+                wall_cos = (x * wall[:, 0] + z * wall[:, 2]) / distance
             depth[targets], spread[targets], count[targets] = _ray_members(
-                angle, distance, self.width, *self.thresholds, reduce
+                angle, distance, wall_sin, wall_cos, self.width, *self.thresholds, reduce
             )
         return depth, spread, count
 
@@ -201,6 +238,8 @@ class _RayCaster:
 def _ray_members(
     angle: np.ndarray,
     distance: np.ndarray,
+    wall_sin: np.ndarray,
+    wall_cos: np.ndarray,
     width: int,
     half_width: float,
     min_depth: float,
@@ -212,7 +251,8 @@ def _ray_members(
     """Per target and column ray: reduced member depth (median, or the closest surface), population std and count.
 
     ``angle``, ``distance``: (T, P) longitude and horizontal distance of every point seen from
-    every target camera; in parallel over targets (see :func:`_one_camera`).
+    every target camera, ``wall_sin``, ``wall_cos``: the angle from its bearing to its wall; in
+    parallel over targets (see :func:`_one_camera`).
     """
     n_targets = angle.shape[0]
     value = np.zeros((n_targets, width))
@@ -222,6 +262,8 @@ def _ray_members(
         _one_camera(
             angle[target],
             distance[target],
+            wall_sin[target],
+            wall_cos[target],
             width,
             half_width,
             min_depth,
@@ -240,6 +282,8 @@ def _ray_members(
 def _one_camera(
     angle: np.ndarray,
     distance: np.ndarray,
+    wall_sin: np.ndarray,
+    wall_cos: np.ndarray,
     width: int,
     half_width: float,
     min_depth: float,
@@ -256,19 +300,45 @@ def _one_camera(
     Ray ``k`` leaves at the longitude of column ``k``'s centre; a point is on it when
     ``distance * |sin(delta)| < half_width`` and ``distance * cos(delta)`` is in
     ``(min_depth, max_depth)``, ``delta`` the angle between them: only the few columns within
-    ``asin(half_width / distance)`` of the point need testing. Two passes (count, then fill)
-    make each ray's member depths one contiguous segment.
+    ``asin(half_width / distance)`` of the point need testing. A member's depth is where its own
+    wall (the line through it at angle ``beta`` from its bearing: ``wall_sin``, ``wall_cos``)
+    crosses the ray, ``distance * sin(beta) / sin(beta - delta)``, so points beside the ray
+    on an oblique wall all give the depth where the ray meets that wall; its projection on the ray,
+    ``distance * cos(delta)``, where the wall is unknown or meets the ray too obliquely. Two passes
+    (count, then fill) make each ray's member depths one contiguous segment.
     """
     step = 2.0 * np.pi / width
     starts = np.zeros(width + 1, dtype=np.int64)
     _visit_members(
-        angle, distance, width, step, half_width, min_depth, max_depth, starts, np.zeros(0, dtype=np.int64), np.zeros(0)
+        angle,
+        distance,
+        wall_sin,
+        wall_cos,
+        width,
+        step,
+        half_width,
+        min_depth,
+        max_depth,
+        starts,
+        np.zeros(0, dtype=np.int64),
+        np.zeros(0),
     )
     for k in range(width):
         starts[k + 1] += starts[k]
     depths = np.empty(starts[width])
     _visit_members(
-        angle, distance, width, step, half_width, min_depth, max_depth, starts, starts[:width].copy(), depths
+        angle,
+        distance,
+        wall_sin,
+        wall_cos,
+        width,
+        step,
+        half_width,
+        min_depth,
+        max_depth,
+        starts,
+        starts[:width].copy(),
+        depths,
     )
     for k in range(width):
         lo, hi = starts[k], starts[k + 1]
@@ -302,6 +372,8 @@ def _closest_surface(depths: np.ndarray, gap: float, members: int) -> float:  # 
 def _visit_members(
     angle: np.ndarray,
     distance: np.ndarray,
+    wall_sin: np.ndarray,
+    wall_cos: np.ndarray,
     width: int,
     step: float,
     half_width: float,
@@ -328,6 +400,9 @@ def _visit_members(
             column = k % width
             if counting:
                 starts[column + 1] += 1
-            else:
-                depths[fill[column]] = along
-                fill[column] += 1
+                continue
+            crossing = wall_sin[p] * np.cos(delta) - wall_cos[p] * np.sin(delta)  # sin(beta - delta); NaN: unknown
+            if abs(crossing) > _MIN_CROSSING:
+                along = rho * wall_sin[p] / crossing
+            depths[fill[column]] = along
+            fill[column] += 1

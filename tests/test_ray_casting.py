@@ -3,9 +3,11 @@
 import numpy as np
 import pytest
 
+from conftest import L_SHAPE
 from mlc.geometry import CEILING, FLOOR
 from mlc.pseudo_labels import multiview_pseudo_labels
 from mlc.ray_casting import RayCastingConfig, ray_cast_boundaries
+from mlc.synth.layout import render_room_views
 
 
 def test_in_a_convex_room_ray_casting_and_the_median_agree(box_room):
@@ -23,14 +25,27 @@ def test_in_an_l_shaped_room_the_closest_surface_wins_where_the_median_is_dragge
     dragged = np.abs(median.phi - truth)[:, FLOOR] > 0.01  # votes of hidden walls pulled the median off
     assert 0.02 < dragged.mean() < 0.2
     error = np.abs(cast.phi - truth)
-    # Measured: 96% of the floor columns within 2e-3 rad (the issue's target is 98%: missed, the
-    # 15 consensus cycles move points that exact input would not need moved; 99.7% with none),
-    # and 76% of the columns where the median is off by more than 0.01 rad.
-    assert np.mean(error[:, FLOOR] < 2e-3) >= 0.96 and np.mean(error[:, CEILING] < 2e-3) >= 0.96
-    assert np.mean(error[:, FLOOR][dragged] < 2e-3) >= 0.7
+    # Measured: 99.3% of the floor and ceiling columns within 2e-3 rad (the median 95.0%) and 94% of
+    # those where the median is off by more than 0.01 rad; 99.8% with no consensus cycle.
+    assert np.mean(error[:, FLOOR] < 2e-3) >= 0.99 and np.mean(error[:, CEILING] < 2e-3) >= 0.99
+    assert np.mean(error[:, FLOOR][dragged] < 2e-3) >= 0.9
     assert np.median(error[:, FLOOR][dragged]) < 0.1 * np.median(np.abs(median.phi - truth)[:, FLOOR][dragged])
     no_cycles = ray_cast_boundaries(l_room.phi_coords, l_room.poses, l_room.cam_h, RayCastingConfig(cycles=0))[0]
     assert np.mean(np.abs(no_cycles - truth)[:, FLOOR] < 2e-3) >= 0.99
+
+
+def test_exact_input_gives_exact_labels_in_sparse_l_rooms():
+    """Issue 26's exactness target: over L rooms of 10 views at W = 512, at least 97% of the columns
+    within 2e-3 rad, and more than the median's. Votes beside an oblique wall cross the ray where
+    that wall does; their projection on the ray (the published depth) left 8.5% of them off."""
+    exact, median_exact = [], []
+    for seed in range(4):
+        room = render_room_views(L_SHAPE, 10, 512, np.random.default_rng(seed))
+        for aggregate, scores in (("ray_casting", exact), ("median", median_exact)):
+            labels = multiview_pseudo_labels(room.phi_coords, room.poses, room.cam_h, aggregate)
+            scores.append(np.mean(np.abs(labels.phi - room.phi_coords) < 2e-3))
+    assert np.mean(exact) >= 0.97 and np.mean(exact) > np.mean(median_exact)
+    assert min(exact) >= 0.94
 
 
 def test_thresholds_follow_the_room_scale(l_room):
