@@ -153,16 +153,16 @@ def invert_pose(pose: np.ndarray) -> np.ndarray:
     return inverse
 
 
-def centred_world_to_camera(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def centred_world_to_camera(poses: np.ndarray, dtype: type = np.float32) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """World-to-camera transforms about the cameras' centroid, for projecting many points in float32.
 
-    Returns ``(centre (3,), rotations (N, 3, 3) float32, translations (N, 3) float32)``: a world
-    point ``p`` is ``rotations @ (p - centre) + translations`` in each camera, so large world
-    coordinates cost no precision."""
+    Returns ``(centre (3,), rotations (N, 3, 3), translations (N, 3))``, the last two in ``dtype``:
+    a world point ``p`` is ``rotations @ (p - centre) + translations`` in each camera, so large
+    world coordinates cost no precision."""
     centre = poses[:, :3, 3].mean(axis=0)
     world_to_cam = invert_pose(poses)
     rotations = world_to_cam[:, :3, :3]
-    return centre, rotations.astype(np.float32), (rotations @ centre + world_to_cam[:, :3, 3]).astype(np.float32)
+    return centre, rotations.astype(dtype), (rotations @ centre + world_to_cam[:, :3, 3]).astype(dtype)
 
 
 def transform_points(points: np.ndarray, pose: np.ndarray) -> np.ndarray:

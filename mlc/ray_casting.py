@@ -45,13 +45,18 @@ from typing import Literal
 import numba
 import numpy as np
 
-from mlc.geometry import CEILING, FLOOR, boundaries_to_world, centred_world_to_camera, check_boundaries, check_poses
+from mlc.geometry import (
+    CEILING,
+    FLOOR,
+    boundaries_to_world,
+    centred_world_to_camera,
+    check_boundaries,
+    check_poses,
+    column_longitudes,
+)
 from mlc.threads import start_numba_threads
 
 _MEDIAN, _CLOSEST = 0, 1
-# Working memory per point and target while projecting (float32 camera coordinates, angles, tangents).
-_BYTES_PER_POINT = 48
-_MEMORY_BUDGET = 32 * 2**20
 # Below this sine of the angle between a ray and a member's wall, the crossing is ill-conditioned
 # (a member 1 cm beside the ray moves it by more than 1 cm / this): its projection is used instead.
 _MIN_CROSSING = 0.2
@@ -191,8 +196,10 @@ class _RayCaster:
     """Casts every camera's column rays into a top-view point set (distances scaled by ``unit``)."""
 
     def __init__(self, poses: np.ndarray, width: int, config: RayCastingConfig, unit: float) -> None:
-        self.centre, self.rotations, self.translations = centred_world_to_camera(poses)
+        self.centre, self.rotations, self.translations = centred_world_to_camera(poses, np.float64)
         self.width = width
+        longitudes = column_longitudes(width)
+        self.rays = np.stack([np.sin(longitudes), np.cos(longitudes)], axis=1)  # (W, 2): x, z of each column's ray
         self.thresholds = (
             config.ray_half_width * unit,
             config.min_depth * unit,
@@ -207,40 +214,27 @@ class _RayCaster:
         """Per camera and column: the median (or closest-surface) member depth, the members' population
         std of depth and their count, each ``(N, W)``; depth and std are 0 where no member.
         ``directions``: the wall direction through each point (NaN: unknown), see :func:`_one_camera`."""
-        n = len(self.rotations)
-        depth = np.zeros((n, self.width))
-        spread = np.zeros((n, self.width))
-        count = np.zeros((n, self.width), dtype=np.int32)
         if len(points) == 0:
-            return depth, spread, count
-        centred_t = np.ascontiguousarray((points - self.centre).T, dtype=np.float32)  # (3, P)
-        directions_t = np.ascontiguousarray(directions.T, dtype=np.float32)
-        chunk = max(1, _MEMORY_BUDGET // (len(points) * _BYTES_PER_POINT))
-        for start in range(0, n, chunk):
-            targets = slice(start, min(start + chunk, n))
-            cam = np.matmul(self.rotations[targets], centred_t)
-            cam += self.translations[targets][:, :, None]
-            x, z = cam[:, 0], cam[:, 2]
-            angle = np.arctan2(x, z)  # the column longitude convention of mlc.geometry
-            distance = np.sqrt(x * x + z * z)
-            wall = np.matmul(self.rotations[targets], directions_t)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                # The angle from each point's bearing to its wall (NaN: unknown), as sine and cosine.
-                wall_sin = (x * wall[:, 2] - z * wall[:, 0]) / distance
-                wall_cos = (x * wall[:, 0] + z * wall[:, 2]) / distance
-            depth[targets], spread[targets], count[targets] = _ray_members(
-                angle, distance, wall_sin, wall_cos, self.width, *self.thresholds, reduce
-            )
-        return depth, spread, count
+            n = len(self.rotations)
+            return np.zeros((n, self.width)), np.zeros((n, self.width)), np.zeros((n, self.width), dtype=np.int32)
+        return _ray_members(
+            np.ascontiguousarray(points - self.centre),
+            np.ascontiguousarray(directions),
+            self.rotations,
+            self.translations,
+            self.rays,
+            *self.thresholds,
+            reduce,
+        )
 
 
 @numba.njit(parallel=True, cache=True)
 def _ray_members(
-    angle: np.ndarray,
-    distance: np.ndarray,
-    wall_sin: np.ndarray,
-    wall_cos: np.ndarray,
-    width: int,
+    points: np.ndarray,
+    directions: np.ndarray,
+    rotations: np.ndarray,
+    translations: np.ndarray,
+    rays: np.ndarray,
     half_width: float,
     min_depth: float,
     max_depth: float,
@@ -250,21 +244,21 @@ def _ray_members(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover - compiled
     """Per target and column ray: reduced member depth (median, or the closest surface), population std and count.
 
-    ``angle``, ``distance``: (T, P) longitude and horizontal distance of every point seen from
-    every target camera, ``wall_sin``, ``wall_cos``: the angle from its bearing to its wall; in
-    parallel over targets (see :func:`_one_camera`).
+    ``points``: (P, 3) world points about the cameras' centroid, ``directions``: (P, 3) their
+    walls' directions; ``rotations``, ``translations``: (T, 3, 3) and (T, 3) world-to-camera about
+    the centroid; ``rays``: (W, 2) each column's ray direction (x, z). In parallel over targets
+    (see :func:`_one_camera`).
     """
-    n_targets = angle.shape[0]
+    n_targets = rotations.shape[0]
+    width = rays.shape[0]
     value = np.zeros((n_targets, width))
     std = np.zeros((n_targets, width))
     count = np.zeros((n_targets, width), dtype=np.int32)
     for target in numba.prange(n_targets):
+        seen = _in_camera(points, directions, rotations[target], translations[target], width, half_width, min_depth)
         _one_camera(
-            angle[target],
-            distance[target],
-            wall_sin[target],
-            wall_cos[target],
-            width,
+            seen,
+            rays,
             half_width,
             min_depth,
             max_depth,
@@ -279,12 +273,47 @@ def _ray_members(
 
 
 @numba.njit(cache=True)
-def _one_camera(
-    angle: np.ndarray,
-    distance: np.ndarray,
-    wall_sin: np.ndarray,
-    wall_cos: np.ndarray,
+def _in_camera(
+    points: np.ndarray,
+    directions: np.ndarray,
+    rotation: np.ndarray,
+    translation: np.ndarray,
     width: int,
+    half_width: float,
+    min_depth: float,
+) -> np.ndarray:  # pragma: no cover - compiled
+    """Every point seen from one camera, ``(P, 6)``: its x and z, its wall's direction (x, z), and the
+    first and last (unwrapped) column whose ray can have it as a member: those within
+    ``asin(half_width / distance)`` of its longitude; none (first > last) for points no nearer than
+    ``min_depth`` (no depth along a ray exceeds the distance) or NaN."""
+    step = 2.0 * np.pi / width
+    seen = np.empty((len(points), 6))
+    for p in range(len(points)):
+        x = rotation[0, 0] * points[p, 0] + rotation[0, 1] * points[p, 1] + rotation[0, 2] * points[p, 2]
+        z = rotation[2, 0] * points[p, 0] + rotation[2, 1] * points[p, 1] + rotation[2, 2] * points[p, 2]
+        x += translation[0]
+        z += translation[2]
+        seen[p, 0], seen[p, 1] = x, z
+        seen[p, 2] = (
+            rotation[0, 0] * directions[p, 0] + rotation[0, 1] * directions[p, 1] + rotation[0, 2] * directions[p, 2]
+        )
+        seen[p, 3] = (
+            rotation[2, 0] * directions[p, 0] + rotation[2, 1] * directions[p, 1] + rotation[2, 2] * directions[p, 2]
+        )
+        distance = np.sqrt(x * x + z * z)
+        if not distance > min_depth:
+            seen[p, 4], seen[p, 5] = 1.0, 0.0
+            continue
+        half = np.arcsin(min(half_width / distance, 1.0)) / step
+        centre = np.arctan2(x, z) / step + width / 2.0 - 0.5  # the column convention of mlc.geometry
+        seen[p, 4], seen[p, 5] = np.ceil(centre - half), np.floor(centre + half)
+    return seen
+
+
+@numba.njit(cache=True)
+def _one_camera(
+    seen: np.ndarray,
+    rays: np.ndarray,
     half_width: float,
     min_depth: float,
     max_depth: float,
@@ -297,49 +326,21 @@ def _one_camera(
 ) -> None:  # pragma: no cover - compiled
     """One camera's rays, written into ``value``, ``std`` and ``count`` (each ``(W,)``).
 
-    Ray ``k`` leaves at the longitude of column ``k``'s centre; a point is on it when
-    ``distance * |sin(delta)| < half_width`` and ``distance * cos(delta)`` is in
-    ``(min_depth, max_depth)``, ``delta`` the angle between them: only the few columns within
-    ``asin(half_width / distance)`` of the point need testing. A member's depth is where its own
-    wall (the line through it at angle ``beta`` from its bearing: ``wall_sin``, ``wall_cos``)
-    crosses the ray, ``distance * sin(beta) / sin(beta - delta)``, so points beside the ray
-    on an oblique wall all give the depth where the ray meets that wall; its projection on the ray,
-    ``distance * cos(delta)``, where the wall is unknown or meets the ray too obliquely. Two passes
-    (count, then fill) make each ray's member depths one contiguous segment.
+    ``seen``: the points in this camera (see :func:`_in_camera`). Ray ``k`` leaves along
+    ``rays[k]``; a point is on it when its distance from the ray is under ``half_width`` and its
+    projection on the ray is in ``(min_depth, max_depth)``. A member's depth is where its own wall
+    crosses the ray, so points beside the ray on an oblique wall all give the depth where the ray
+    meets that wall; its projection on the ray where the wall is unknown or meets the ray too
+    obliquely. Two passes (count, then fill) make each ray's member depths one contiguous segment.
     """
-    step = 2.0 * np.pi / width
+    width = rays.shape[0]
     starts = np.zeros(width + 1, dtype=np.int64)
-    _visit_members(
-        angle,
-        distance,
-        wall_sin,
-        wall_cos,
-        width,
-        step,
-        half_width,
-        min_depth,
-        max_depth,
-        starts,
-        np.zeros(0, dtype=np.int64),
-        np.zeros(0),
-    )
+    thresholds = (half_width, min_depth, max_depth)
+    _visit_members(seen, rays, thresholds, starts, np.zeros(0, dtype=np.int64), np.zeros(0))
     for k in range(width):
         starts[k + 1] += starts[k]
     depths = np.empty(starts[width])
-    _visit_members(
-        angle,
-        distance,
-        wall_sin,
-        wall_cos,
-        width,
-        step,
-        half_width,
-        min_depth,
-        max_depth,
-        starts,
-        starts[:width].copy(),
-        depths,
-    )
+    _visit_members(seen, rays, thresholds, starts, starts[:width].copy(), depths)
     for k in range(width):
         lo, hi = starts[k], starts[k + 1]
         count[k] = hi - lo
@@ -370,39 +371,32 @@ def _closest_surface(depths: np.ndarray, gap: float, members: int) -> float:  # 
 
 @numba.njit(cache=True)
 def _visit_members(
-    angle: np.ndarray,
-    distance: np.ndarray,
-    wall_sin: np.ndarray,
-    wall_cos: np.ndarray,
-    width: int,
-    step: float,
-    half_width: float,
-    min_depth: float,
-    max_depth: float,
+    seen: np.ndarray,
+    rays: np.ndarray,
+    thresholds: tuple[float, float, float],
     starts: np.ndarray,
     fill: np.ndarray,
     depths: np.ndarray,
 ) -> None:  # pragma: no cover - compiled
     """Every (point, ray) membership: counted into ``starts[k + 1]`` when ``fill`` is empty, else
-    its depth written at ``depths[fill[k]]`` (``fill``: each ray's next free slot)."""
+    its depth written at ``depths[fill[k]]`` (``fill``: each ray's next free slot).
+    ``thresholds``: half width, minimum and maximum depth."""
+    half_width, min_depth, max_depth = thresholds
     counting = len(fill) == 0
-    for p in range(len(angle)):
-        rho = distance[p]
-        if not rho > min_depth:  # also NaN; no depth along any ray exceeds the distance
-            continue
-        half = np.arcsin(min(half_width / rho, 1.0))
-        centre = angle[p] / step + width / 2.0 - 0.5  # fractional column index
-        for k in range(int(np.ceil(centre - half / step)), int(np.floor(centre + half / step)) + 1):
-            delta = (centre - k) * step
-            along = rho * np.cos(delta)
-            if rho * abs(np.sin(delta)) >= half_width or not min_depth < along < max_depth:
-                continue
+    width = rays.shape[0]
+    for p in range(len(seen)):
+        x, z, wall_x, wall_z = seen[p, 0], seen[p, 1], seen[p, 2], seen[p, 3]
+        for k in range(int(seen[p, 4]), int(seen[p, 5]) + 1):
             column = k % width
+            ray_x, ray_z = rays[column, 0], rays[column, 1]
+            along = x * ray_x + z * ray_z
+            if abs(x * ray_z - z * ray_x) >= half_width or not min_depth < along < max_depth:
+                continue
             if counting:
                 starts[column + 1] += 1
                 continue
-            crossing = wall_sin[p] * np.cos(delta) - wall_cos[p] * np.sin(delta)  # sin(beta - delta); NaN: unknown
+            crossing = ray_x * wall_z - ray_z * wall_x  # sin of the ray-wall angle; NaN: unknown wall
             if abs(crossing) > _MIN_CROSSING:
-                along = rho * wall_sin[p] / crossing
+                along = (x * wall_z - z * wall_x) / crossing
             depths[fill[column]] = along
             fill[column] += 1
