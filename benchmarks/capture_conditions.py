@@ -45,17 +45,26 @@ CONDITIONS: dict[str, dict] = {
     "real-capture (all)": dict(PRESETS["real-capture"]),
 }
 REFERENCE = "exact, scattered"
+ROOMS, VIEWS, HEIGHT = 6, 12, 256  # per dev seed
 
 
-def condition_rows(root: Path, condition: str, seed: int, rooms: int, views: int, height: int, model) -> list[dict]:
-    """Per room of ``seed`` written under ``condition``: GT 2D IoU of the predictions and of each pseudo-label."""
+def condition_rooms(
+    root: Path, condition: str, seed: int, model, rooms: int = ROOMS, views: int = VIEWS, height: int = HEIGHT
+) -> tuple[dict, dict]:
+    """The target rooms of benchmark seed ``seed`` written under ``condition`` (into ``root``), and the
+    model's predictions of their frames."""
     data = root / f"{condition.replace(' ', '_')}-s{seed}"
     config = SynthConfig(
         domain="target", rooms=rooms, views=views, height=height, seed=data_seed("adapted", seed), split="train"
     )
     generate_dataset(data, replace(config, **CONDITIONS[condition]))
     scenes = load_split(data, "train").rooms
-    predictions = room_predictions(model, scenes)
+    return scenes, room_predictions(model, scenes)
+
+
+def condition_rows(root: Path, condition: str, seed: int, rooms: int, views: int, height: int, model) -> list[dict]:
+    """Per room of ``seed`` written under ``condition``: GT 2D IoU of the predictions and of each pseudo-label."""
+    scenes, predictions = condition_rooms(root, condition, seed, model, rooms, views, height)
     scored = {"predictions": score_predictions(scenes, predictions).per_room}
     for aggregate in AGGREGATES:
         scored[aggregate] = score_pseudo_labels(scenes, predictions, aggregate).per_room
@@ -119,8 +128,8 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="one seed, 2 rooms of 6 views; nothing written")
     parser.add_argument("--write", action="store_true", help="update BENCHMARKS.md and the per-room CSV")
     args = parser.parse_args()
-    seeds, rooms, views = ((0,), 2, 6) if args.quick else (benchmark_seeds("dev", 3), 6, 12)
-    height = 256
+    seeds, rooms, views = ((0,), 2, 6) if args.quick else (benchmark_seeds("dev", 3), ROOMS, VIEWS)
+    height = HEIGHT
     model = load_horizonnet(SHIPPED_CHECKPOINT).to(best_device())
     rows: list[dict] = []
     start = time.perf_counter()

@@ -23,6 +23,12 @@ than 0.01 rad), beside ray casting minus median on the model's predictions of pa
     .venv/bin/python -m benchmarks.ray_casting --part speed --write     # a minute
     .venv/bin/python -m benchmarks.ray_casting --part quality --write   # a few minutes
     .venv/bin/python -m benchmarks.ray_casting --part cycles --write    # a few minutes
+    .venv/bin/python -m benchmarks.ray_casting --part member_depth --write  # about 5 minutes
+
+Part ``member_depth``: a member's depth where its own wall crosses the ray (the default) against
+its projection on the ray (the published depth), on the dev rooms of
+:mod:`benchmarks.capture_conditions` (3 seeds, 6 rooms x 12 views), exact and under the costliest
+conditions; GT 2D IoU per room, paired with the median's and with each other.
 """
 
 from __future__ import annotations
@@ -33,8 +39,10 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import median_seconds, verdict, write_section
-from mlc.evaluation import score_predictions
+from benchmarks.capture_conditions import HEIGHT, ROOMS, VIEWS, condition_rooms
+from benchmarks.common import median_seconds, points, verdict, write_section
+from benchmarks.protocol import benchmark_seeds, mean_interval, paired_interval
+from mlc.evaluation import score_predictions, score_pseudo_labels
 from mlc.geometry import FLOOR, boundaries_to_world, reproject
 from mlc.inference import room_predictions
 from mlc.models.checkpoints import SHIPPED_CHECKPOINT, load_horizonnet
@@ -105,13 +113,14 @@ def speed(repeats: int) -> str:
 EXACT_ROOMS = 8
 
 
-def sparse_l_rooms_exactness() -> tuple[float, float]:
-    """Mean share of columns within 2e-3 rad of exact input, ray casting and median, over L rooms of 10 views."""
+def sparse_l_rooms_exactness(config: RayCastingConfig = RayCastingConfig()) -> tuple[float, float]:
+    """Mean share of columns within 2e-3 rad of exact input, ray casting (``config``) and median, over L rooms
+    of 10 views."""
     shares: dict[str, list[float]] = {"ray_casting": [], "median": []}
     for draw in range(EXACT_ROOMS):
         room = render_room_views(L_SHAPE, 10, 512, np.random.default_rng(draw))
         for aggregate, share in shares.items():
-            labels = multiview_pseudo_labels(room.phi_coords, room.poses, room.cam_h, aggregate).phi
+            labels = multiview_pseudo_labels(room.phi_coords, room.poses, room.cam_h, aggregate, ray_casting=config).phi
             share.append(float(np.mean(np.abs(labels - room.phi_coords) < 2e-3)))
     return float(np.mean(shares["ray_casting"])), float(np.mean(shares["median"]))
 
@@ -234,7 +243,65 @@ def cycles(work: Path, rooms: int, views: int) -> str:
     )
 
 
-TITLES = {"speed": "speed", "quality": "quality on the model's predictions", "cycles": "consensus cycles"}
+DEPTH_CONDITIONS = ("exact, scattered", "doorways", "walk", "real-capture (all)")
+PROJECTION = RayCastingConfig(member_depth="projection")
+DEPTH_LABELS = {  # what is compared: an aggregate and its ray-casting settings
+    "median": ("median", RayCastingConfig()),
+    "projection": ("ray_casting", PROJECTION),
+    "crossing": ("ray_casting", RayCastingConfig()),
+}
+
+
+def member_depth(work: Path) -> str:
+    model = load_horizonnet(SHIPPED_CHECKPOINT)
+    seeds = benchmark_seeds("dev", 3)
+    scores: dict[str, dict[str, list[list[float]]]] = {c: {} for c in DEPTH_CONDITIONS}
+    for seed in seeds:
+        for condition in DEPTH_CONDITIONS:
+            scenes, predictions = condition_rooms(work, condition, seed, model)
+            for what, (aggregate, config) in DEPTH_LABELS.items():
+                per_room = score_pseudo_labels(scenes, predictions, aggregate, config).per_room
+                scores[condition].setdefault(what, []).append([m["iou_2d"] for m in per_room.values()])
+            print(f"seed {seed}: {condition}", file=sys.stderr, flush=True)
+
+    def difference(a: list[list[float]], b: list[list[float]]) -> str:
+        d = paired_interval(a, b)
+        return f"{points(d.mean)} [{points(d.low)}, {points(d.high)}]"
+
+    lines = [
+        "| condition | median (%) | projection: 2D IoU (%), minus median | crossing (the default): 2D IoU (%), minus"
+        " median | crossing minus projection |",
+        "|---|---:|---|---|---|",
+    ]
+    for condition, s in scores.items():
+        mean = {what: 100 * mean_interval(rooms).mean for what, rooms in s.items()}
+        lines.append(
+            f"| {condition} | {mean['median']:.1f}"
+            f" | {mean['projection']:.1f}, {difference(s['projection'], s['median'])}"
+            f" | {mean['crossing']:.1f}, {difference(s['crossing'], s['median'])}"
+            f" | {difference(s['crossing'], s['projection'])} |"
+        )
+    crossing, median = sparse_l_rooms_exactness()
+    projection, _ = sparse_l_rooms_exactness(PROJECTION)
+    return section(
+        "member_depth",
+        "Ray casting (the defaults of `mlc.ray_casting`, 15 cycles) with each member's depth where its own wall"
+        " crosses the ray (the default) or its projection on the ray (the published depth). The shipped model's"
+        f" predictions on the target rooms of dev seeds {', '.join(map(str, seeds))} ({ROOMS} rooms x {VIEWS} views,"
+        f" {HEIGHT}x{2 * HEIGHT}) of `benchmarks.capture_conditions`, exact and under its costliest conditions; GT 2D"
+        " IoU per room, paired room by room, 95% bootstrap intervals over seeds, then rooms. Exact input in"
+        f" {EXACT_ROOMS} L rooms of 10 views at W = 512: {crossing:.1%} of the columns within 2e-3 rad with the"
+        f" crossing, {projection:.1%} with the projection, {median:.1%} for the median.",
+        lines,
+    )
+
+
+TITLES = {
+    "speed": "speed",
+    "quality": "quality on the model's predictions",
+    "cycles": "consensus cycles",
+    "member_depth": "member depth",
+}
 
 
 def section(part: str, description: str, lines: list[str]) -> str:
@@ -245,18 +312,19 @@ def section(part: str, description: str, lines: list[str]) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--part", choices=("speed", "quality", "cycles"), default="speed")
+    parser.add_argument("--part", choices=tuple(TITLES), default="speed")
     parser.add_argument("--write", action="store_true")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--work", type=Path, default=Path(".mlc/ray_casting"))
     parser.add_argument("--rooms", type=int, default=10)
     parser.add_argument("--views", type=int, default=6)
     args = parser.parse_args()
-    body = (
-        speed(args.repeats)
-        if args.part == "speed"
-        else {"quality": quality, "cycles": cycles}[args.part](args.work, args.rooms, args.views)
-    )
+    if args.part == "speed":
+        body = speed(args.repeats)
+    elif args.part == "member_depth":
+        body = member_depth(args.work)
+    else:
+        body = {"quality": quality, "cycles": cycles}[args.part](args.work, args.rooms, args.views)
     print(body)
     if args.write:
         write_section(f"ray_casting_{args.part}", body)

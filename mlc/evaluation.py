@@ -12,6 +12,7 @@ from mlc.inference import room_predictions
 from mlc.metrics import GT_METRICS, layout_scores
 from mlc.models.horizonnet import HorizonNet
 from mlc.pseudo_labels import multiview_pseudo_labels
+from mlc.ray_casting import RayCastingConfig
 from mlc.scenes.files import read_label
 from mlc.scenes.mvl import Room
 
@@ -65,11 +66,16 @@ def score_predictions(rooms: dict[str, Room], predictions: dict[str, np.ndarray]
     )
 
 
-def score_pseudo_labels(rooms: dict[str, Room], predictions: dict[str, np.ndarray], aggregate: str) -> Evaluation:
-    """Score the multi-view pseudo-labels (``aggregate``) that ``predictions`` give, fused with each room's
-    written poses and camera heights, against the rooms' labels."""
+def score_pseudo_labels(
+    rooms: dict[str, Room],
+    predictions: dict[str, np.ndarray],
+    aggregate: str,
+    ray_casting: RayCastingConfig = RayCastingConfig(),
+) -> Evaluation:
+    """Score the multi-view pseudo-labels (``aggregate``; ``ray_casting`` its settings) that ``predictions``
+    give, fused with each room's written poses and camera heights, against the rooms' labels."""
     labels = {
-        name: multiview_pseudo_labels(predictions[name], room.poses, room.cam_h, aggregate).phi
+        name: multiview_pseudo_labels(predictions[name], room.poses, room.cam_h, aggregate, ray_casting=ray_casting).phi
         for name, room in rooms.items()
     }
     return score_predictions(rooms, labels)

@@ -81,6 +81,9 @@ class RayCastingConfig:
     # What the consensus starts from: the per-column median pseudo-labels (better on the shipped
     # model's predictions in BENCHMARKS.md "Ray-cast pseudo-labels: quality") or the predictions.
     start: Literal["median", "predictions"] = "median"
+    # A member's depth: where its own wall crosses the ray, or its projection on the ray (the
+    # published depth; BENCHMARKS.md "Ray-cast pseudo-labels: member depth").
+    member_depth: Literal["crossing", "projection"] = "crossing"
     ceiling_near: float = 2.0  # columns whose floor point is this close (camera heights) give the ceiling height
 
     def __post_init__(self) -> None:
@@ -90,6 +93,8 @@ class RayCastingConfig:
             raise ValueError("ray_half_width must be positive and min_depth < max_depth")
         if self.start not in ("median", "predictions"):
             raise ValueError(f"start must be 'median' or 'predictions', got {self.start!r}")
+        if self.member_depth not in ("crossing", "projection"):
+            raise ValueError(f"member_depth must be 'crossing' or 'projection', got {self.member_depth!r}")
         if self.surface_members < 1:
             raise ValueError(f"surface_members must be >= 1, got {self.surface_members}")
 
@@ -206,6 +211,7 @@ class _RayCaster:
             config.max_depth * unit,
             config.surface_gap * unit,
             config.surface_members,
+            _MIN_CROSSING if config.member_depth == "crossing" else np.inf,
         )
 
     def cast(
@@ -240,6 +246,7 @@ def _ray_members(
     max_depth: float,
     surface_gap: float,
     surface_members: int,
+    min_crossing: float,
     reduce: int,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover - compiled
     """Per target and column ray: reduced member depth (median, or the closest surface), population std and count.
@@ -264,6 +271,7 @@ def _ray_members(
             max_depth,
             surface_gap,
             surface_members,
+            min_crossing,
             reduce,
             value[target],
             std[target],
@@ -319,6 +327,7 @@ def _one_camera(
     max_depth: float,
     surface_gap: float,
     surface_members: int,
+    min_crossing: float,
     reduce: int,
     value: np.ndarray,
     std: np.ndarray,
@@ -330,12 +339,13 @@ def _one_camera(
     ``rays[k]``; a point is on it when its distance from the ray is under ``half_width`` and its
     projection on the ray is in ``(min_depth, max_depth)``. A member's depth is where its own wall
     crosses the ray, so points beside the ray on an oblique wall all give the depth where the ray
-    meets that wall; its projection on the ray where the wall is unknown or meets the ray too
-    obliquely. Two passes (count, then fill) make each ray's member depths one contiguous segment.
+    meets that wall; its projection on the ray where the wall is unknown or meets the ray at an
+    angle whose sine is under ``min_crossing`` (infinite: always the projection). Two passes (count,
+    then fill) make each ray's member depths one contiguous segment.
     """
     width = rays.shape[0]
     starts = np.zeros(width + 1, dtype=np.int64)
-    thresholds = (half_width, min_depth, max_depth)
+    thresholds = (half_width, min_depth, max_depth, min_crossing)
     _visit_members(seen, rays, thresholds, starts, np.zeros(0, dtype=np.int64), np.zeros(0))
     for k in range(width):
         starts[k + 1] += starts[k]
@@ -373,15 +383,15 @@ def _closest_surface(depths: np.ndarray, gap: float, members: int) -> float:  # 
 def _visit_members(
     seen: np.ndarray,
     rays: np.ndarray,
-    thresholds: tuple[float, float, float],
+    thresholds: tuple[float, float, float, float],
     starts: np.ndarray,
     fill: np.ndarray,
     depths: np.ndarray,
 ) -> None:  # pragma: no cover - compiled
     """Every (point, ray) membership: counted into ``starts[k + 1]`` when ``fill`` is empty, else
     its depth written at ``depths[fill[k]]`` (``fill``: each ray's next free slot).
-    ``thresholds``: half width, minimum and maximum depth."""
-    half_width, min_depth, max_depth = thresholds
+    ``thresholds``: half width, minimum and maximum depth, minimum sine of a crossing."""
+    half_width, min_depth, max_depth, min_crossing = thresholds
     counting = len(fill) == 0
     width = rays.shape[0]
     for p in range(len(seen)):
@@ -396,7 +406,7 @@ def _visit_members(
                 starts[column + 1] += 1
                 continue
             crossing = ray_x * wall_z - ray_z * wall_x  # sin of the ray-wall angle; NaN: unknown wall
-            if abs(crossing) > _MIN_CROSSING:
+            if abs(crossing) > min_crossing:
                 along = (x * wall_z - z * wall_x) / crossing
             depths[fill[column]] = along
             fill[column] += 1

@@ -48,6 +48,22 @@ def test_exact_input_gives_exact_labels_in_sparse_l_rooms():
     assert min(exact) >= 0.94
 
 
+def test_the_published_projection_depth_stays_available_and_is_less_exact(l_room):
+    truth = l_room.phi_coords
+    shares = {
+        depth: np.mean(
+            np.abs(
+                ray_cast_boundaries(truth, l_room.poses, l_room.cam_h, RayCastingConfig(member_depth=depth))[0] - truth
+            )
+            < 2e-3
+        )
+        for depth in ("crossing", "projection")
+    }
+    assert shares["projection"] < shares["crossing"] - 0.01
+    with pytest.raises(ValueError, match="member_depth"):
+        RayCastingConfig(member_depth="minimum")
+
+
 def test_thresholds_follow_the_room_scale(l_room):
     """Distances are in camera heights: up-to-scale poses (translations and cam_h x 3.7) give the same labels."""
     poses = l_room.poses.copy()
