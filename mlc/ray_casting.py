@@ -205,14 +205,15 @@ class _RayCaster:
         self.width = width
         longitudes = column_longitudes(width)
         self.rays = np.stack([np.sin(longitudes), np.cos(longitudes)], axis=1)  # (W, 2): x, z of each column's ray
-        self.thresholds = (
+        # Who is a member of a ray (see _one_camera) ...
+        self.limits = (
             config.ray_half_width * unit,
             config.min_depth * unit,
             config.max_depth * unit,
-            config.surface_gap * unit,
-            config.surface_members,
             _MIN_CROSSING if config.member_depth == "crossing" else np.inf,
         )
+        # ... and what its closest surface is (see _closest_surface).
+        self.surface = (config.surface_gap * unit, config.surface_members)
 
     def cast(
         self, points: np.ndarray, directions: np.ndarray, reduce: int
@@ -223,60 +224,37 @@ class _RayCaster:
         if len(points) == 0:
             n = len(self.rotations)
             return np.zeros((n, self.width)), np.zeros((n, self.width)), np.zeros((n, self.width), dtype=np.int32)
-        return _ray_members(
-            np.ascontiguousarray(points - self.centre),
-            np.ascontiguousarray(directions),
-            self.rotations,
-            self.translations,
-            self.rays,
-            *self.thresholds,
-            reduce,
-        )
+        centred = np.ascontiguousarray(points - self.centre)
+        directions = np.ascontiguousarray(directions)
+        targets = (self.rotations, self.translations)
+        return _ray_members(centred, directions, targets, self.rays, self.limits, self.surface, reduce)
 
 
 @numba.njit(parallel=True, cache=True)
 def _ray_members(
     points: np.ndarray,
     directions: np.ndarray,
-    rotations: np.ndarray,
-    translations: np.ndarray,
+    targets: tuple[np.ndarray, np.ndarray],
     rays: np.ndarray,
-    half_width: float,
-    min_depth: float,
-    max_depth: float,
-    surface_gap: float,
-    surface_members: int,
-    min_crossing: float,
+    limits: tuple[float, float, float, float],
+    surface: tuple[float, int],
     reduce: int,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover - compiled
     """Per target and column ray: reduced member depth (median, or the closest surface), population std and count.
 
     ``points``: (P, 3) world points about the cameras' centroid, ``directions``: (P, 3) their
-    walls' directions; ``rotations``, ``translations``: (T, 3, 3) and (T, 3) world-to-camera about
-    the centroid; ``rays``: (W, 2) each column's ray direction (x, z). In parallel over targets
-    (see :func:`_one_camera`).
+    walls' directions; ``targets``: (T, 3, 3) rotations and (T, 3) translations, world-to-camera
+    about the centroid; ``rays``: (W, 2) each column's ray direction (x, z). In parallel over
+    targets (see :func:`_one_camera`).
     """
-    n_targets = rotations.shape[0]
-    width = rays.shape[0]
+    rotations, translations = targets
+    n_targets, width = rotations.shape[0], rays.shape[0]
     value = np.zeros((n_targets, width))
     std = np.zeros((n_targets, width))
     count = np.zeros((n_targets, width), dtype=np.int32)
     for target in numba.prange(n_targets):
-        seen = _in_camera(points, directions, rotations[target], translations[target], width, half_width, min_depth)
-        _one_camera(
-            seen,
-            rays,
-            half_width,
-            min_depth,
-            max_depth,
-            surface_gap,
-            surface_members,
-            min_crossing,
-            reduce,
-            value[target],
-            std[target],
-            count[target],
-        )
+        seen = _in_camera(points, directions, rotations[target], translations[target], width, limits)
+        _one_camera(seen, rays, limits, surface, reduce, value[target], std[target], count[target])
     return value, std, count
 
 
@@ -287,27 +265,20 @@ def _in_camera(
     rotation: np.ndarray,
     translation: np.ndarray,
     width: int,
-    half_width: float,
-    min_depth: float,
+    limits: tuple[float, float, float, float],
 ) -> np.ndarray:  # pragma: no cover - compiled
     """Every point seen from one camera, ``(P, 6)``: its x and z, its wall's direction (x, z), and the
     first and last (unwrapped) column whose ray can have it as a member: those within
     ``asin(half_width / distance)`` of its longitude; none (first > last) for points no nearer than
     ``min_depth`` (no depth along a ray exceeds the distance) or NaN."""
+    half_width, min_depth = limits[0], limits[1]
     step = 2.0 * np.pi / width
     seen = np.empty((len(points), 6))
     for p in range(len(points)):
-        x = rotation[0, 0] * points[p, 0] + rotation[0, 1] * points[p, 1] + rotation[0, 2] * points[p, 2]
-        z = rotation[2, 0] * points[p, 0] + rotation[2, 1] * points[p, 1] + rotation[2, 2] * points[p, 2]
-        x += translation[0]
-        z += translation[2]
+        x = _row_dot(rotation, 0, points[p]) + translation[0]
+        z = _row_dot(rotation, 2, points[p]) + translation[2]
         seen[p, 0], seen[p, 1] = x, z
-        seen[p, 2] = (
-            rotation[0, 0] * directions[p, 0] + rotation[0, 1] * directions[p, 1] + rotation[0, 2] * directions[p, 2]
-        )
-        seen[p, 3] = (
-            rotation[2, 0] * directions[p, 0] + rotation[2, 1] * directions[p, 1] + rotation[2, 2] * directions[p, 2]
-        )
+        seen[p, 2], seen[p, 3] = _row_dot(rotation, 0, directions[p]), _row_dot(rotation, 2, directions[p])
         distance = np.sqrt(x * x + z * z)
         if not distance > min_depth:
             seen[p, 4], seen[p, 5] = 1.0, 0.0
@@ -318,16 +289,17 @@ def _in_camera(
     return seen
 
 
+@numba.njit(cache=True, inline="always")
+def _row_dot(matrix: np.ndarray, row: int, vector: np.ndarray) -> float:  # pragma: no cover - compiled
+    return matrix[row, 0] * vector[0] + matrix[row, 1] * vector[1] + matrix[row, 2] * vector[2]
+
+
 @numba.njit(cache=True)
 def _one_camera(
     seen: np.ndarray,
     rays: np.ndarray,
-    half_width: float,
-    min_depth: float,
-    max_depth: float,
-    surface_gap: float,
-    surface_members: int,
-    min_crossing: float,
+    limits: tuple[float, float, float, float],
+    surface: tuple[float, int],
     reduce: int,
     value: np.ndarray,
     std: np.ndarray,
@@ -336,21 +308,21 @@ def _one_camera(
     """One camera's rays, written into ``value``, ``std`` and ``count`` (each ``(W,)``).
 
     ``seen``: the points in this camera (see :func:`_in_camera`). Ray ``k`` leaves along
-    ``rays[k]``; a point is on it when its distance from the ray is under ``half_width`` and its
-    projection on the ray is in ``(min_depth, max_depth)``. A member's depth is where its own wall
-    crosses the ray, so points beside the ray on an oblique wall all give the depth where the ray
-    meets that wall; its projection on the ray where the wall is unknown or meets the ray at an
-    angle whose sine is under ``min_crossing`` (infinite: always the projection). Two passes (count,
-    then fill) make each ray's member depths one contiguous segment.
+    ``rays[k]``; with ``limits = (half_width, min_depth, max_depth, min_crossing)``, a point is on
+    it when its distance from the ray is under ``half_width`` and its projection on the ray is in
+    ``(min_depth, max_depth)``. A member's depth is where its own wall crosses the ray, so points
+    beside the ray on an oblique wall all give the depth where the ray meets that wall; its
+    projection on the ray where the wall is unknown or meets the ray at an angle whose sine is
+    under ``min_crossing`` (infinite: always the projection). Two passes (count, then fill) make
+    each ray's member depths one contiguous segment.
     """
     width = rays.shape[0]
     starts = np.zeros(width + 1, dtype=np.int64)
-    thresholds = (half_width, min_depth, max_depth, min_crossing)
-    _visit_members(seen, rays, thresholds, starts, np.zeros(0, dtype=np.int64), np.zeros(0))
+    _visit_members(seen, rays, limits, starts, np.zeros(0, dtype=np.int64), np.zeros(0))
     for k in range(width):
         starts[k + 1] += starts[k]
     depths = np.empty(starts[width])
-    _visit_members(seen, rays, thresholds, starts, starts[:width].copy(), depths)
+    _visit_members(seen, rays, limits, starts, starts[:width].copy(), depths)
     for k in range(width):
         lo, hi = starts[k], starts[k + 1]
         count[k] = hi - lo
@@ -359,7 +331,7 @@ def _one_camera(
         segment = depths[lo:hi]
         mean = segment.mean()
         std[k] = np.sqrt(((segment - mean) ** 2).mean())
-        value[k] = _closest_surface(segment, surface_gap, surface_members) if reduce == _CLOSEST else np.median(segment)
+        value[k] = _closest_surface(segment, *surface) if reduce == _CLOSEST else np.median(segment)
 
 
 @numba.njit(cache=True)
@@ -383,15 +355,15 @@ def _closest_surface(depths: np.ndarray, gap: float, members: int) -> float:  # 
 def _visit_members(
     seen: np.ndarray,
     rays: np.ndarray,
-    thresholds: tuple[float, float, float, float],
+    limits: tuple[float, float, float, float],
     starts: np.ndarray,
     fill: np.ndarray,
     depths: np.ndarray,
 ) -> None:  # pragma: no cover - compiled
     """Every (point, ray) membership: counted into ``starts[k + 1]`` when ``fill`` is empty, else
     its depth written at ``depths[fill[k]]`` (``fill``: each ray's next free slot).
-    ``thresholds``: half width, minimum and maximum depth, minimum sine of a crossing."""
-    half_width, min_depth, max_depth, min_crossing = thresholds
+    ``limits``: see :func:`_one_camera`."""
+    half_width, min_depth, max_depth, min_crossing = limits
     counting = len(fill) == 0
     width = rays.shape[0]
     for p in range(len(seen)):
