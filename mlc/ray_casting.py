@@ -15,9 +15,9 @@ keeps the closest surface along each ray instead.
    depth is where the wall through it (the direction of its frame's boundary at that column)
    crosses the ray, not its projection on the ray (the published depth), which sits in front of
    or behind the wall wherever the ray meets it obliquely: on exact input the crossing is exact
-   (BENCHMARKS.md "Ray-cast pseudo-labels: speed"). Each ray with members casts one point, at the
-   median member depth; the union over all cameras replaces X. Points along a wall seen by
-   several cameras pull together; isolated ones die out.
+   (BENCHMARKS.md "Ray-cast pseudo-labels: member depth"). Each ray with members casts one
+   point, at the median member depth; the union over all cameras replaces X. Points along a wall
+   seen by several cameras pull together; isolated ones die out.
 3. Per frame, each column's ray is cast into the final X and the depth of the **closest
    surface** is the floor boundary: occluded walls behind it are ignored. (The published code
    takes the minimum member depth; we take the median of the nearest run of depths with a few
