@@ -154,7 +154,8 @@ def invert_pose(pose: np.ndarray) -> np.ndarray:
 
 
 def centred_world_to_camera(poses: np.ndarray, dtype: type = np.float32) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """World-to-camera transforms about the cameras' centroid, for projecting many points in float32.
+    """World-to-camera transforms about the cameras' centroid, for projecting many points in float32
+    (numpy's SIMD kernels) or, with ``dtype=np.float64``, in a compiled kernel.
 
     Returns ``(centre (3,), rotations (N, 3, 3), translations (N, 3))``, the last two in ``dtype``:
     a world point ``p`` is ``rotations @ (p - centre) + translations`` in each camera, so large
