@@ -14,7 +14,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from mlc.geometry import bearings, column_longitudes, latitude_rows, longitude_columns, row_latitudes, spherical
+from mlc.geometry import column_longitudes, latitude_rows, longitude_columns, row_latitudes
 
 
 def tilt_rotation(pitch_rad: float, roll_rad: float) -> np.ndarray:
@@ -31,10 +31,14 @@ def tilt_panorama(image: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     :func:`tilt_rotation`) would have taken it: each output pixel's bearing, rotated into the upright
     camera, is sampled from ``image`` (bilinear, wrapping at the seam)."""
     height, width = image.shape[:2]
-    tilted = bearings(column_longitudes(width)[None, :], row_latitudes(height)[:, None])  # (H, W, 3)
-    theta, phi = spherical(tilted @ np.asarray(rotation).T)
-    columns = longitude_columns(theta, width).astype(np.float32)
-    rows = latitude_rows(phi, height).astype(np.float32)
+    theta, phi = column_longitudes(width), row_latitudes(height)[:, None]
+    # The rotated bearing of pixel (phi, theta) is cos(phi) times the rotated horizontal direction
+    # of its column plus sin(phi) times the rotated y axis: outer products, no (H, W, 3) arrays.
+    rotation = np.asarray(rotation, dtype=np.float64)
+    horizontal = rotation[:, [0, 2]] @ np.stack([np.sin(theta), np.cos(theta)])  # (3, W)
+    x, y, z = (np.cos(phi) * horizontal[i] + np.sin(phi) * rotation[i, 1] for i in range(3))
+    columns = longitude_columns(np.arctan2(x, z), width).astype(np.float32)
+    rows = latitude_rows(np.arcsin(np.clip(y, -1.0, 1.0)), height).astype(np.float32)
     # One column of the other edge on each side, so that bilinear sampling wraps at the seam.
     padded = np.concatenate([image[:, -1:], image, image[:, :1]], axis=1)
     return cv2.remap(padded, columns + 1.0, rows, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)

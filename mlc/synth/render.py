@@ -7,11 +7,20 @@ and the nearest wall at the column's wall distance, whichever comes first. Furni
 intersected per column the same way (side faces and the top face). The visible floor-wall
 boundary is therefore exactly the ground-truth label of :func:`footprint_boundaries` (nearest
 wall, furniture ignored), which the tests check pixel by pixel on a flat-shaded rendering.
+
+Shading groups the pixels by the patch they show (one material on one plane) with one sort, so
+that each material is evaluated on a slice rather than under a mask of the whole image, and the
+lights are summed in one compiled pass (numba): together with the compiled noise of
+:mod:`mlc.synth.textures`, about twice the frames per second of masks and numpy temporaries, with
+the same pixels (BENCHMARKS.md "Synthetic renderer").
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
+import numba
 import numpy as np
 
 from mlc.geometry import column_longitudes, row_latitudes
@@ -110,8 +119,9 @@ def render_panorama(
     drop = distance * tan_phi  # below the camera
     floor_y = pose[1, 3] + cam_h
     above_floor = cam_h - drop
-    color, normal = _albedo_and_normals(spec, surface, element, box_edge, x, z, above_floor)
-    image = _lit(spec, color, normal, np.stack([x, floor_y - above_floor, z], axis=-1))
+    patches, index = _patches(spec, surface, element, box_edge)
+    color = _albedo(patches, index, x, z, above_floor)
+    image = _lit(spec, color, patches, index, (x, floor_y - above_floor, z))
     return _sensor(spec, image, noise_seed)
 
 
@@ -203,58 +213,120 @@ def _in_front_of_furniture(
     return distance, surface, element, box_edge
 
 
-def _albedo_and_normals(
-    spec: RoomSpec,
-    surface: np.ndarray,
-    element: np.ndarray,
-    box_edge: np.ndarray,
-    x: np.ndarray,
-    z: np.ndarray,
-    above_floor: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Per pixel, the material's colour at the visible point and the surface normal (towards the camera's side)."""
-    height, width = surface.shape
-    color = np.zeros((height, width, 3))
-    normal = np.zeros((height, width, 3))
-    for kind, material, up in ((SURFACE_FLOOR, spec.floor, -1.0), (SURFACE_CEILING, spec.ceiling, 1.0)):
-        mask = surface == kind
-        color[mask] = albedo(material, x[mask], z[mask])
-        normal[mask] = (0.0, up, 0.0)
+@dataclass(frozen=True)
+class _Patch:
+    """One material on one plane: what a group of pixels shows. On a vertical plane (a wall or a box
+    side) the texture's ``u`` runs along ``along`` from ``start`` and ``v`` is the height above the
+    floor; on a horizontal one (``start`` None) they are world x and z."""
+
+    material: Material
+    normal: tuple[float, float, float]  # towards the camera's side
+    start: np.ndarray | None = None
+    along: np.ndarray | None = None
+    shade: float = 1.0
+
+
+def _patches(
+    spec: RoomSpec, surface: np.ndarray, element: np.ndarray, box_edge: np.ndarray
+) -> tuple[list[_Patch], np.ndarray]:
+    """Every patch the room can show, and each pixel's patch number: floor, ceiling, the walls in
+    ``element``'s numbering, then each box's top and sides."""
     starts, along, inward, materials = _walls(spec)
-    for k in np.unique(element[surface == SURFACE_WALL]):
-        mask = (surface == SURFACE_WALL) & (element == k)
-        start = starts[k]
-        u = (x[mask] - start[0]) * along[k, 0] + (z[mask] - start[1]) * along[k, 1]
-        color[mask] = albedo(materials[k], u, above_floor[mask])
-        normal[mask] = (inward[k, 0], 0.0, inward[k, 1])
-    for b, box in enumerate(spec.furniture):
-        top = (surface == SURFACE_BOX_TOP) & (element == b)
-        color[top] = albedo(box.material, x[top], z[top])
-        normal[top] = (0.0, -1.0, 0.0)
+    patches = [_Patch(spec.floor, (0.0, -1.0, 0.0)), _Patch(spec.ceiling, (0.0, 1.0, 0.0))]
+    patches += [
+        _Patch(materials[k], (inward[k, 0], 0.0, inward[k, 1]), starts[k], along[k]) for k in range(len(materials))
+    ]
+    first_patch_of_box = []
+    for box in spec.furniture:
+        first_patch_of_box.append(len(patches))
+        patches.append(_Patch(box.material, (0.0, -1.0, 0.0)))
         box_along, box_inward = _edge_frames(box.footprint_xz)
-        for k in range(len(box.footprint_xz)):
-            mask = (surface == SURFACE_BOX_SIDE) & (element == b) & (box_edge == k)
-            if mask.any():
-                start = box.footprint_xz[k]
-                u = (x[mask] - start[0]) * box_along[k, 0] + (z[mask] - start[1]) * box_along[k, 1]
-                # Slightly darker than the top: furniture sides catch less light.
-                color[mask] = 0.85 * albedo(box.material, u, above_floor[mask])
-                normal[mask] = (-box_inward[k, 0], 0.0, -box_inward[k, 1])
-    return color, normal
+        # Slightly darker than the top: furniture sides catch less light.
+        patches += [
+            _Patch(box.material, (-box_inward[k, 0], 0.0, -box_inward[k, 1]), box.footprint_xz[k], box_along[k], 0.85)
+            for k in range(len(box.footprint_xz))
+        ]
+    index = np.where(surface == SURFACE_CEILING, 1, 0).astype(np.int16)
+    walls, tops, sides = surface == SURFACE_WALL, surface == SURFACE_BOX_TOP, surface == SURFACE_BOX_SIDE
+    first = np.asarray(first_patch_of_box, dtype=np.int16)
+    index[walls] = 2 + element[walls]
+    index[tops] = first[element[tops]]
+    index[sides] = first[element[sides]] + 1 + box_edge[sides]
+    return patches, index
 
 
-def _lit(spec: RoomSpec, color: np.ndarray, normal: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Ambient plus Lambertian lights with distance falloff, times the exposure."""
-    height, width = color.shape[:2]
-    shading = np.full((height, width), spec.ambient)[..., None] * np.ones(3)
-    for light in spec.lights:
-        to_light = light.position - points
-        dist = np.linalg.norm(to_light, axis=-1)
-        lambert = np.clip((normal * to_light).sum(axis=-1) / np.maximum(dist, 1e-6), 0.0, None)
-        shading += (light.intensity * lambert / (1.0 + (dist / LIGHT_FALLOFF_M) ** 2))[..., None] * np.asarray(
-            light.color
-        )
-    return color * shading * spec.sensor.exposure
+def _albedo(
+    patches: list[_Patch], index: np.ndarray, x: np.ndarray, z: np.ndarray, above_floor: np.ndarray
+) -> np.ndarray:
+    """Per pixel (H, W, 3), the colour of its patch's material at the visible point."""
+    # The pixels sorted by patch once (a radix sort: the numbers are int16), so that each patch is
+    # a slice rather than a mask over the whole image.
+    order = np.argsort(index.ravel(), kind="stable")
+    ends = np.cumsum(np.bincount(index.ravel(), minlength=len(patches)))
+    x, z, above_floor = (values.ravel()[order] for values in (x, z, above_floor))
+    by_patch = np.empty((index.size, 3))  # every pixel is in one patch
+    for patch, begin, end in zip(patches, [0, *ends[:-1]], ends):
+        if begin == end:
+            continue
+        if patch.start is None:
+            u, v = x[begin:end], z[begin:end]
+        else:
+            u = (x[begin:end] - patch.start[0]) * patch.along[0] + (z[begin:end] - patch.start[1]) * patch.along[1]
+            v = above_floor[begin:end]
+        by_patch[begin:end] = patch.shade * albedo(patch.material, u, v)
+    color = np.empty_like(by_patch)
+    color[order] = by_patch
+    return color.reshape(index.shape + (3,))
+
+
+def _lit(
+    spec: RoomSpec,
+    color: np.ndarray,
+    patches: list[_Patch],
+    index: np.ndarray,
+    points: tuple[np.ndarray, np.ndarray, np.ndarray],
+) -> np.ndarray:
+    """Ambient plus Lambertian lights with distance falloff, times the exposure. ``index``: each
+    pixel's patch (whose normal it has), ``points``: the visible points' world x, y and z (H, W)."""
+    lights = np.array([[*light.position, light.intensity, *light.color] for light in spec.lights]).reshape(-1, 7)
+    normals = np.array([patch.normal for patch in patches])
+    return _shaded(color, normals, index, *points, lights, spec.ambient, spec.sensor.exposure)
+
+
+@numba.njit(cache=True)
+def _shaded(
+    color: np.ndarray,
+    normals: np.ndarray,
+    index: np.ndarray,
+    xs: np.ndarray,
+    ys: np.ndarray,
+    zs: np.ndarray,
+    lights: np.ndarray,
+    ambient: float,
+    exposure: float,
+) -> np.ndarray:  # pragma: no cover - compiled
+    """``color`` (H, W, 3) lit by ``lights`` (L, 7: position, intensity, RGB colour): compiled, one
+    pass over the pixels, where numpy took 6 times as long through its temporaries."""
+    height, width = color.shape[0], color.shape[1]
+    image = np.empty_like(color)
+    for row in range(height):
+        for column in range(width):
+            x, y, z = xs[row, column], ys[row, column], zs[row, column]
+            normal = normals[index[row, column]]
+            red = green = blue = ambient  # scalars: a small array per pixel would cost more than the light
+            for light in range(lights.shape[0]):
+                dx, dy, dz = lights[light, 0] - x, lights[light, 1] - y, lights[light, 2] - z
+                squared = dx * dx + dy * dy + dz * dz
+                facing = normal[0] * dx + normal[1] * dy + normal[2] * dz
+                lambert = max(facing / max(np.sqrt(squared), 1e-6), 0.0)
+                weight = lights[light, 3] * lambert / (1.0 + squared / LIGHT_FALLOFF_M**2)
+                red += weight * lights[light, 4]
+                green += weight * lights[light, 5]
+                blue += weight * lights[light, 6]
+            image[row, column, 0] = color[row, column, 0] * red * exposure
+            image[row, column, 1] = color[row, column, 1] * green * exposure
+            image[row, column, 2] = color[row, column, 2] * blue * exposure
+    return image
 
 
 def _sensor(spec: RoomSpec, image: np.ndarray, noise_seed: int) -> np.ndarray:
