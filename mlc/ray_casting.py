@@ -42,21 +42,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-import numba
 import numpy as np
 
-from mlc.geometry import (
-    CEILING,
-    FLOOR,
-    boundaries_to_world,
-    centred_world_to_camera,
-    check_boundaries,
-    check_poses,
-    column_longitudes,
-)
+from mlc.geometry import CEILING, FLOOR, centred_world_to_camera, check_boundaries, check_poses, column_longitudes
+from mlc.ray_kernels import CLOSEST, MEDIAN, floor_points, ray_members
 from mlc.threads import start_numba_threads
 
-_MEDIAN, _CLOSEST = 0, 1
 # Below this sine of the angle between a ray and a member's wall, the crossing is ill-conditioned
 # (a member 1 cm beside the ray moves it by more than 1 cm / this): its projection is used instead.
 _MIN_CROSSING = 0.2
@@ -124,12 +115,13 @@ def ray_cast_boundaries(
     start_numba_threads()
     caster = _RayCaster(poses, width, config, float(np.median(cam_h)))
 
-    points = _floor_points(phi_coords[:, FLOOR], poses, cam_h)
+    points = caster.floor_points(_floor_depths(phi_coords[:, FLOOR], cam_h), cam_h)
     for _ in range(config.cycles):
-        depth, _, count = caster.cast(*points, _MEDIAN)
-        points = _floor_points(_floor_latitudes(np.where(count > 0, depth, np.nan), cam_h), poses, cam_h)
-    depth, _, support = caster.cast(*points, _CLOSEST)
-    _, raw_spread, raw_count = caster.cast(*_floor_points(spread_from[:, FLOOR], poses, cam_h), _MEDIAN)
+        depth, _, count = caster.cast(*points, MEDIAN)
+        points = caster.floor_points(np.where(count > 0, depth, np.nan), cam_h)
+    depth, _, support = caster.cast(*points, CLOSEST)
+    raw_points = caster.floor_points(_floor_depths(spread_from[:, FLOOR], cam_h), cam_h)
+    _, raw_spread, raw_count = caster.cast(*raw_points, MEDIAN)
 
     cast = support > 0
     depth = np.where(cast, depth, np.nan)
@@ -148,38 +140,10 @@ def ray_cast_boundaries(
     return phi.astype(np.float32), std.astype(np.float32), support.astype(np.int32)
 
 
-def _floor_latitudes(depth: np.ndarray, cam_h: np.ndarray) -> np.ndarray:
-    """Floor boundary latitudes ``(N, W)`` of floor points at horizontal distance ``depth``."""
-    return np.arctan2(cam_h[:, None], depth)
-
-
-def _floor_points(phi_floor: np.ndarray, poses: np.ndarray, cam_h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The finite world points ``(P, 3)`` of floor boundaries ``(N, W)`` (on the floor plane) and the
-    direction of the wall through each, ``(P, 3)`` unit vectors (NaN where unknown, see
-    :func:`_wall_directions`)."""
-    boundaries = np.stack([np.full_like(phi_floor, np.nan), phi_floor], axis=1)
-    with np.errstate(invalid="ignore"):
-        world = boundaries_to_world(boundaries, poses, cam_h)[:, FLOOR]
-    directions = _wall_directions(world)
-    finite = np.isfinite(world).all(axis=-1)
-    return world[finite], directions[finite]
-
-
-def _wall_directions(world: np.ndarray, corner_cos: float = 0.995) -> np.ndarray:
-    """Per frame and column of world floor points ``(N, W, 3)``: the unit direction of the wall
-    through the point, from its neighbours in the same frame (the panorama wraps around).
-
-    NaN where a neighbour is missing or where the two one-sided directions differ by more than
-    ``acos(corner_cos)`` (about 6 degrees): a corner, where no single wall passes through the point."""
-    ahead = np.roll(world, -1, axis=1) - world
-    behind = world - np.roll(world, 1, axis=1)
+def _floor_depths(phi_floor: np.ndarray, cam_h: np.ndarray) -> np.ndarray:
+    """Horizontal distances ``(N, W)`` of floor boundaries (``cam_h / tan(phi)``); NaN at or above the horizon."""
     with np.errstate(invalid="ignore", divide="ignore"):
-        ahead /= np.linalg.norm(ahead, axis=-1, keepdims=True)
-        behind /= np.linalg.norm(behind, axis=-1, keepdims=True)
-        straight = np.sum(ahead * behind, axis=-1) > corner_cos  # False where NaN
-        direction = ahead + behind
-        direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
-    return np.where(straight[..., None], direction, np.nan)
+        return np.where(phi_floor > 0, cam_h[:, None] / np.tan(phi_floor), np.nan)
 
 
 def _room_height(phi_coords: np.ndarray, cam_h: np.ndarray, near: float) -> float:
@@ -205,7 +169,7 @@ class _RayCaster:
         self.width = width
         longitudes = column_longitudes(width)
         self.rays = np.stack([np.sin(longitudes), np.cos(longitudes)], axis=1)  # (W, 2): x, z of each column's ray
-        # Who is a member of a ray (see _one_camera) ...
+        # Who is a member of a ray (see mlc.ray_kernels.ray_members) ...
         self.limits = (
             config.ray_half_width * unit,
             config.min_depth * unit,
@@ -220,165 +184,19 @@ class _RayCaster:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per camera and column: the median (or closest-surface) member depth, the members' population
         std of depth and their count, each ``(N, W)``; depth and std are 0 where no member.
-        ``directions``: the wall direction through each point (NaN: unknown), see :func:`_one_camera`."""
+        ``points`` about the cameras' centroid, ``directions``: the wall direction through each (NaN:
+        unknown), both from :meth:`floor_points`; see :func:`mlc.ray_kernels.ray_members`."""
         if len(points) == 0:
             n = len(self.rotations)
             return np.zeros((n, self.width)), np.zeros((n, self.width)), np.zeros((n, self.width), dtype=np.int32)
-        centred = np.ascontiguousarray(points - self.centre)
-        directions = np.ascontiguousarray(directions)
         targets = (self.rotations, self.translations)
-        return _ray_members(centred, directions, targets, self.rays, self.limits, self.surface, reduce)
+        return ray_members(points, directions, targets, self.rays, self.limits, self.surface, reduce)
 
-
-@numba.njit(parallel=True, cache=True)
-def _ray_members(
-    points: np.ndarray,
-    directions: np.ndarray,
-    targets: tuple[np.ndarray, np.ndarray],
-    rays: np.ndarray,
-    limits: tuple[float, float, float, float],
-    surface: tuple[float, int],
-    reduce: int,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover - compiled
-    """Per target and column ray: reduced member depth (median, or the closest surface), population std and count.
-
-    ``points``: (P, 3) world points about the cameras' centroid, ``directions``: (P, 3) their
-    walls' directions; ``targets``: (T, 3, 3) rotations and (T, 3) translations, world-to-camera
-    about the centroid; ``rays``: (W, 2) each column's ray direction (x, z). In parallel over
-    targets (see :func:`_one_camera`).
-    """
-    rotations, translations = targets
-    n_targets, width = rotations.shape[0], rays.shape[0]
-    value = np.zeros((n_targets, width))
-    std = np.zeros((n_targets, width))
-    count = np.zeros((n_targets, width), dtype=np.int32)
-    for target in numba.prange(n_targets):
-        seen = _in_camera(points, directions, rotations[target], translations[target], width, limits)
-        _one_camera(seen, rays, limits, surface, reduce, value[target], std[target], count[target])
-    return value, std, count
-
-
-@numba.njit(cache=True)
-def _in_camera(
-    points: np.ndarray,
-    directions: np.ndarray,
-    rotation: np.ndarray,
-    translation: np.ndarray,
-    width: int,
-    limits: tuple[float, float, float, float],
-) -> np.ndarray:  # pragma: no cover - compiled
-    """Every point seen from one camera, ``(P, 6)``: its x and z, its wall's direction (x, z), and the
-    first and last (unwrapped) column whose ray can have it as a member: those within
-    ``asin(half_width / distance)`` of its longitude; none (first > last) for points no nearer than
-    ``min_depth`` (no depth along a ray exceeds the distance) or NaN."""
-    half_width, min_depth = limits[0], limits[1]
-    step = 2.0 * np.pi / width
-    seen = np.empty((len(points), 6))
-    for p in range(len(points)):
-        x = _row_dot(rotation, 0, points[p]) + translation[0]
-        z = _row_dot(rotation, 2, points[p]) + translation[2]
-        seen[p, 0], seen[p, 1] = x, z
-        seen[p, 2], seen[p, 3] = _row_dot(rotation, 0, directions[p]), _row_dot(rotation, 2, directions[p])
-        distance = np.sqrt(x * x + z * z)
-        if not distance > min_depth:
-            seen[p, 4], seen[p, 5] = 1.0, 0.0
-            continue
-        half = np.arcsin(min(half_width / distance, 1.0)) / step
-        centre = np.arctan2(x, z) / step + width / 2.0 - 0.5  # the column convention of mlc.geometry
-        seen[p, 4], seen[p, 5] = np.ceil(centre - half), np.floor(centre + half)
-    return seen
-
-
-@numba.njit(cache=True, inline="always")
-def _row_dot(matrix: np.ndarray, row: int, vector: np.ndarray) -> float:  # pragma: no cover - compiled
-    return matrix[row, 0] * vector[0] + matrix[row, 1] * vector[1] + matrix[row, 2] * vector[2]
-
-
-@numba.njit(cache=True)
-def _one_camera(
-    seen: np.ndarray,
-    rays: np.ndarray,
-    limits: tuple[float, float, float, float],
-    surface: tuple[float, int],
-    reduce: int,
-    value: np.ndarray,
-    std: np.ndarray,
-    count: np.ndarray,
-) -> None:  # pragma: no cover - compiled
-    """One camera's rays, written into ``value``, ``std`` and ``count`` (each ``(W,)``).
-
-    ``seen``: the points in this camera (see :func:`_in_camera`). Ray ``k`` leaves along
-    ``rays[k]``; with ``limits = (half_width, min_depth, max_depth, min_crossing)``, a point is on
-    it when its distance from the ray is under ``half_width`` and its projection on the ray is in
-    ``(min_depth, max_depth)``. A member's depth is where its own wall crosses the ray, so points
-    beside the ray on an oblique wall all give the depth where the ray meets that wall; its
-    projection on the ray where the wall is unknown or meets the ray at an angle whose sine is
-    under ``min_crossing`` (infinite: always the projection). Two passes (count, then fill) make
-    each ray's member depths one contiguous segment.
-    """
-    width = rays.shape[0]
-    starts = np.zeros(width + 1, dtype=np.int64)
-    _visit_members(seen, rays, limits, starts, np.zeros(0, dtype=np.int64), np.zeros(0))
-    for k in range(width):
-        starts[k + 1] += starts[k]
-    depths = np.empty(starts[width])
-    _visit_members(seen, rays, limits, starts, starts[:width].copy(), depths)
-    for k in range(width):
-        lo, hi = starts[k], starts[k + 1]
-        count[k] = hi - lo
-        if hi == lo:
-            continue
-        segment = depths[lo:hi]
-        mean = segment.mean()
-        std[k] = np.sqrt(((segment - mean) ** 2).mean())
-        value[k] = _closest_surface(segment, *surface) if reduce == _CLOSEST else np.median(segment)
-
-
-@numba.njit(cache=True)
-def _closest_surface(depths: np.ndarray, gap: float, members: int) -> float:  # pragma: no cover - compiled
-    """The median depth of the nearest surface: the first run of sorted depths (consecutive gaps
-    under ``gap``) with at least ``members`` of them; the median of all when no run has that many.
-    Sorts ``depths`` in place."""
-    depths.sort()
-    start = 0
-    while start < len(depths):
-        end = start + 1
-        while end < len(depths) and depths[end] - depths[end - 1] < gap:
-            end += 1
-        if end - start >= members:
-            return np.median(depths[start:end])
-        start = end
-    return np.median(depths)
-
-
-@numba.njit(cache=True)
-def _visit_members(
-    seen: np.ndarray,
-    rays: np.ndarray,
-    limits: tuple[float, float, float, float],
-    starts: np.ndarray,
-    fill: np.ndarray,
-    depths: np.ndarray,
-) -> None:  # pragma: no cover - compiled
-    """Every (point, ray) membership: counted into ``starts[k + 1]`` when ``fill`` is empty, else
-    its depth written at ``depths[fill[k]]`` (``fill``: each ray's next free slot).
-    ``limits``: see :func:`_one_camera`."""
-    half_width, min_depth, max_depth, min_crossing = limits
-    counting = len(fill) == 0
-    width = rays.shape[0]
-    for p in range(len(seen)):
-        x, z, wall_x, wall_z = seen[p, 0], seen[p, 1], seen[p, 2], seen[p, 3]
-        for k in range(int(seen[p, 4]), int(seen[p, 5]) + 1):
-            column = k % width
-            ray_x, ray_z = rays[column, 0], rays[column, 1]
-            along = x * ray_x + z * ray_z
-            if abs(x * ray_z - z * ray_x) >= half_width or not min_depth < along < max_depth:
-                continue
-            if counting:
-                starts[column + 1] += 1
-                continue
-            crossing = ray_x * wall_z - ray_z * wall_x  # sin of the ray-wall angle; NaN: unknown wall
-            if abs(crossing) > min_crossing:
-                along = (x * wall_z - z * wall_x) / crossing
-            depths[fill[column]] = along
-            fill[column] += 1
+    def floor_points(self, depth: np.ndarray, cam_h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The points (P, 3) of each frame's floor at ``depth`` (N, W) along its column rays (NaN:
+        none), about the cameras' centroid, and the direction of the wall through each (see
+        :func:`mlc.ray_kernels.floor_points`)."""
+        targets = (self.rotations, self.translations)
+        points, directions = floor_points(np.ascontiguousarray(depth, dtype=np.float64), cam_h, targets, self.rays)
+        finite = np.isfinite(points[:, 0])
+        return points[finite], directions[finite]

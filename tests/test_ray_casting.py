@@ -7,6 +7,7 @@ from conftest import L_SHAPE
 from mlc.geometry import CEILING, FLOOR
 from mlc.pseudo_labels import multiview_pseudo_labels
 from mlc.ray_casting import RayCastingConfig, ray_cast_boundaries
+from mlc.ray_kernels import _LONGITUDE_ERROR, _longitude
 from mlc.synth.layout import render_room_views
 
 
@@ -91,3 +92,15 @@ def test_a_frame_without_boundaries_still_gets_labels_and_bad_input_is_refused(b
         ray_cast_boundaries(phi[:1], box_room.poses[:1], box_room.cam_h[:1])
     with pytest.raises(ValueError, match="cycles"):
         RayCastingConfig(cycles=-1)
+
+
+def test_the_fast_longitude_stays_within_the_margin_its_windows_allow():
+    # It only places each point's window of candidate columns, widened by _LONGITUDE_ERROR; the
+    # members are tested exactly. So it must never be further off than that, in any octant.
+    theta = np.concatenate([np.linspace(-np.pi, np.pi, 20001), np.arange(-4, 5) * np.pi / 4])
+    for radius in (1e-6, 1.0, 40.0):
+        x, z = radius * np.sin(theta), radius * np.cos(theta)
+        error = np.array([_longitude(a, b) for a, b in zip(x, z)]) - np.arctan2(x, z)
+        error = (error + np.pi) % (2 * np.pi) - np.pi  # +pi and -pi are one longitude
+        assert np.abs(error).max() < _LONGITUDE_ERROR / 5
+    assert _longitude(0.0, 0.0) == 0.0
