@@ -35,6 +35,8 @@ Named parts, each within an hour on 2 cores:
     .venv/bin/python -m benchmarks.selection --part test_bound --write  # the supervised bound on the same test seeds
     # mlc adapt on 20 x 24 rooms captured exactly and under --preset real-capture, held out on shifted rooms
     .venv/bin/python -m benchmarks.selection --part real_capture --write
+    # the same under the doorways alone and the walk alone, beside the exact capture
+    .venv/bin/python -m benchmarks.selection --part conditions_adapt --write
     .venv/bin/python -m benchmarks.selection --part quick              # a minute, nothing written
 
 Every checkpoint's 2D IoU is kept per room too (adapted and held-out rooms, in their order), so the
@@ -278,6 +280,17 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
                 adapt_recipe(f"{name}, mode+L1", 20, 24, epochs=10), conditions=conditions, held_out_domain="shifted"
             )
             for name, conditions in (("exact", REFERENCE), ("real-capture", "real-capture (all)"))
+        ),
+        DEV,
+    ),
+    # Issue 26, item 2: mlc adapt under each of the two conditions that cost the labels most (part capture_conditions),
+    # alone, beside the exact capture of real_capture (the same runs), held out on the same shifted rooms.
+    "conditions_adapt": (
+        tuple(
+            replace(
+                adapt_recipe(f"{name}, mode+L1", 20, 24, epochs=10), conditions=conditions, held_out_domain="shifted"
+            )
+            for name, conditions in (("exact", REFERENCE), ("doorways", "doorways"), ("walk", "walk"))
         ),
         DEV,
     ),
