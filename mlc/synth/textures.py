@@ -42,12 +42,12 @@ def _hash(i: float, j: float, seed: int) -> float:  # pragma: no cover - compile
     return (h & 0xFFFFFF) / 16777216.0
 
 
-@numba.vectorize(["float64(float64, float64, int64)"], cache=True)
+@numba.vectorize(cache=True)  # compiled at the first call, not on import
 def _lattice_hash(i: float, j: float, seed: int) -> float:  # pragma: no cover - compiled
     return _hash(i, j, seed)
 
 
-@numba.vectorize(["float64(float64, float64, float64, int64)"], cache=True)
+@numba.vectorize(cache=True)
 def _value_noise(u: float, v: float, cell: float, seed: int) -> float:  # pragma: no cover - compiled
     x, y = u / cell, v / cell
     i, j = np.floor(x), np.floor(y)
