@@ -165,7 +165,9 @@ class _RayCaster:
     """Casts every camera's column rays into a top-view point set (distances scaled by ``unit``)."""
 
     def __init__(self, poses: np.ndarray, width: int, config: RayCastingConfig, unit: float) -> None:
-        self.centre, self.rotations, self.translations = centred_world_to_camera(poses, np.float64)
+        # Points are kept about the cameras' centroid (see mlc.ray_kernels.floor_points): large world
+        # coordinates cost no precision.
+        _, self.rotations, self.translations = centred_world_to_camera(poses, np.float64)
         self.width = width
         longitudes = column_longitudes(width)
         self.rays = np.stack([np.sin(longitudes), np.cos(longitudes)], axis=1)  # (W, 2): x, z of each column's ray
