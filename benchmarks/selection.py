@@ -78,7 +78,7 @@ from mlc.synth.generate import SynthConfig, generate_dataset
 from mlc.training.mean_teacher import MeanTeacherConfig, mean_teacher_train
 from mlc.training.self_training import SelfTrainingConfig
 from mlc.training.supervised import ground_truth_fine_tune
-from mlc.training.tuning import Candidate, tune_without_labels
+from mlc.training.tuning import Candidate, hold_back_rooms, tune_without_labels
 
 HEIGHT = 256
 DEV = benchmark_seeds("dev", 3)  # every part chooses: the defaults came from these
@@ -117,6 +117,9 @@ class Capture:
     # Of the adapted rooms: a capture condition of benchmarks.capture_conditions (the held-out rooms stay exact).
     conditions: str = REFERENCE
     held_out_domain: str | None = None  # the held-out rooms' domain when not the adapted rooms' ("shifted")
+    # The share of the adapted rooms kept out of training, whose label-free scores alone pick the checkpoint
+    # (mlc.training.tuning.hold_back_rooms); the adapted rooms' 2D IoU still covers them all.
+    held_back: float = 0.0
 
 
 REGIMES = (("sparse", 40, 6), ("dense", 16, 24))  # (name, rooms, views): a sparse and a dense capture
@@ -294,6 +297,20 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
         ),
         DEV,
     ),
+    # Issue 26, item 3: the same with a fifth of the adapted rooms held back from training, the checkpoint picked by
+    # their label-free score (section held_back of benchmarks.held_back measured what unseen rooms can give).
+    "held_back_adapt": (
+        tuple(
+            replace(
+                adapt_recipe(f"{name}, held back 20%", 20, 24, epochs=10),
+                conditions=conditions,
+                held_out_domain="shifted",
+                held_back=0.2,
+            )
+            for name, conditions in (("walk", "walk"), ("real-capture", "real-capture (all)"))
+        ),
+        DEV,
+    ),
     "quick": ((Capture("quick", rooms=2, views=3, epochs=1, held_out_rooms=3),), (0,)),
 }
 
@@ -344,7 +361,14 @@ def fine_tune_capture(capture: Capture, model, train: dict, out: Path, lr: float
     )
     if capture.method == "supervised":
         return [ground_truth_fine_tune(model, train, out, config)]
-    result = tune_without_labels(lambda: copy.deepcopy(model), train, [Candidate("mlc", config)], out, capture.rounds)
+    result = tune_without_labels(
+        lambda: copy.deepcopy(model),
+        train,
+        [Candidate("mlc", config)],
+        out,
+        capture.rounds,
+        held_back=capture.held_back,
+    )
     return [records["mlc"] for records in result.rounds]
 
 
@@ -369,23 +393,26 @@ def adapt_and_score(capture: Capture, lr: float, seed: int, root: Path) -> dict:
     start = time.perf_counter()
     records = fine_tune_capture(capture, model, train, root / "checkpoints" / run_name(capture, lr, seed), lr, seed)
     training_s = time.perf_counter() - start
+    # The rooms the selection scores: all of them, or those held back from training.
+    scored = hold_back_rooms(train, capture.held_back)[1] if capture.held_back else train
     rows = []
     for number, entry in ((k, e) for k, record in enumerate(records, 1) for e in record.epochs):
         checkpoint = load_horizonnet(entry.checkpoint).to(best_device())
-        predicted = entry.predictions or room_predictions(
-            checkpoint, train
-        )  # the fine-tune's own scoring predicted them
+        # The fine-tune's own scoring predicted them, when it scored every room.
+        predicted = (not capture.held_back and entry.predictions) or room_predictions(checkpoint, train)
         adapted, held_out = score_predictions(train, predicted), evaluate_rooms(checkpoint, test)
         rows.append(
             {
                 "round": number,
                 "epoch": entry.epoch,
+                # Held back, a round's starting model is no pick (mlc.training.tuning.tune_without_labels).
+                "selectable": not capture.held_back or entry.epoch > 0,
                 "adapted_iou_2d": adapted.iou_2d,
                 "held_out_iou_2d": held_out.iou_2d,
                 # Per room, in the rooms' order: the intervals resample them.
                 "adapted_rooms": [room["iou_2d"] for room in adapted.per_room.values()],
                 "held_out_rooms": [room["iou_2d"] for room in held_out.per_room.values()],
-                "scores": {name: mean_score(score, train, predicted) for name, score in CANDIDATES.items()},
+                "scores": {name: mean_score(score, scored, predicted) for name, score in CANDIDATES.items()},
             }
         )
     return {
@@ -401,6 +428,7 @@ def adapt_and_score(capture: Capture, lr: float, seed: int, root: Path) -> dict:
         "aggregate": capture.aggregate,
         "loss": capture.loss,
         "selection": capture.selection,
+        "held_back_rooms": list(scored) if capture.held_back else [],
         "training_s": training_s,
         "pseudo_label_quality": quality,
         "epochs": rows,
@@ -416,12 +444,13 @@ def run_name(capture: Capture, lr: float, seed: int) -> str:
     recipe = f"e{capture.epochs}-r{capture.rounds}{selection}-{capture.aggregate}-{capture.loss}{method}"
     conditions = condition_suffix(capture.conditions)
     held_out = f"{capture.held_out_rooms}" + (f"-{capture.held_out_domain}" if capture.held_out_domain else "")
-    return f"{domain}{capture.rooms}x{capture.views}{conditions}-{recipe}-lr{lr:g}-seed{seed}-held{held_out}"
+    held_back = f"-back{capture.held_back:g}" if capture.held_back else ""
+    return f"{domain}{capture.rooms}x{capture.views}{conditions}-{recipe}{held_back}-lr{lr:g}-seed{seed}-held{held_out}"
 
 
 def pick(rows: list[dict], candidate: str) -> dict:
     """The checkpoint ``candidate`` selects, by the rule the flow applies (:func:`mlc.selection.lowest_score`)."""
-    return lowest_score(rows, lambda row: row["scores"][candidate])
+    return lowest_score((row for row in rows if row.get("selectable", True)), lambda row: row["scores"][candidate])
 
 
 def run_summary(rows: list[dict], candidate: str) -> dict:

@@ -12,7 +12,7 @@ from mlc.synth.generate import SynthConfig, generate_dataset
 from mlc.training.mean_teacher import MeanTeacherConfig, ema_update, mean_teacher_train
 from mlc.training.rounds import another_round
 from mlc.training.self_training import SelfTrainingConfig, predicted_pseudo_labels, self_train, subsample_frames
-from mlc.training.tuning import Candidate, subsample_rooms, tune_without_labels
+from mlc.training.tuning import Candidate, hold_back_rooms, subsample_rooms, tune_without_labels
 
 pytestmark = pytest.mark.slow  # training runs
 
@@ -198,6 +198,35 @@ def test_tuning_picks_the_lowest_selection_score_over_candidates_and_epochs(unla
     assert (result.best_name, result.best_epoch) == min(scores, key=scores.get)
     # Epoch 0 is the same pre-trained model for every candidate, scored on the same rooms.
     assert scores["lr_1e-3", 0] == pytest.approx(scores["lr_1e-2_half", 0])
+
+
+def test_rooms_held_back_are_scored_alone_and_the_starting_model_is_no_pick(unlabelled_rooms, tmp_path):
+    def fresh() -> HorizonNet:
+        torch.manual_seed(4)
+        return HorizonNet(TINY)
+
+    candidates = [Candidate("lr_1e-3", SelfTrainingConfig(epochs=2, batch_size=3, lr=1e-3))]
+    result = tune_without_labels(fresh, unlabelled_rooms, candidates, tmp_path, held_back=0.5)
+    trained, held = hold_back_rooms(unlabelled_rooms, 0.5)
+    assert result.held_back == list(held) and len(held) == 1 and set(trained) | set(held) == set(unlabelled_rooms)
+    record = result.rounds[0]["lr_1e-3"]
+    assert all(set(entry.room_selection_score) == set(held) for entry in record.epochs)
+    fine_tuned = {e.epoch: e.selection_score for e in record.epochs if e.epoch > 0}
+    assert result.best_epoch == record.selected_epoch == min(fine_tuned, key=fine_tuned.get)
+    with pytest.raises(ValueError, match="at least one epoch"):
+        tune_without_labels(
+            fresh, unlabelled_rooms, [Candidate("none", SelfTrainingConfig(epochs=0))], tmp_path, 1, None, 0.5
+        )
+
+
+def test_holding_rooms_back_keeps_one_to_train_on_and_says_what_it_needs(unlabelled_rooms):
+    trained, held = hold_back_rooms(unlabelled_rooms, 0.9)
+    assert len(trained) == 1 and len(held) == 1
+    assert set(trained).isdisjoint(held) and set(trained) | set(held) == set(unlabelled_rooms)
+    with pytest.raises(ValueError, match=r"in \(0, 1\)"):
+        hold_back_rooms(unlabelled_rooms, 1.0)
+    with pytest.raises(ValueError, match="at least 2 rooms"):
+        hold_back_rooms(dict(list(unlabelled_rooms.items())[:1]), 0.5)
 
 
 def test_subsampling_keeps_at_least_two_frames_per_room(unlabelled_rooms):

@@ -6,11 +6,17 @@ example its learning rate, or the share of the training rooms it sees), in round
 epoch of every candidate is scored with the configured label-free selection score
 (:mod:`mlc.selection`; the official H_MLC beside it) on the *same* rooms (all training rooms), so
 the scores are comparable, and the lowest wins. Ground truth plays no part.
+
+With ``held_back``, a share of the rooms is kept out of every candidate's training and only those
+rooms are scored: the pick is then the checkpoint that agrees with itself best on rooms it never
+trained on, which a fine-tune that fits its own rooms while it loses others cannot fool
+(BENCHMARKS.md, section ``held_back``: under a walk, the pick on the adapted rooms kept +1.3 points
+of held-out 2D IoU, one made on unseen rooms +7.0).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -26,6 +32,7 @@ from mlc.training.self_training import (
     SelfTrainingConfig,
     SelfTrainingRecord,
     predicted_pseudo_labels,
+    select_epoch,
     self_train,
     subsample_frames,
 )
@@ -49,6 +56,7 @@ class TuningResult:
     best_round: int
     best_name: str
     best_epoch: int
+    held_back: list[str] = field(default_factory=list)  # the rooms scored and never trained on, if any
 
     @property
     def best(self) -> EpochScore:
@@ -65,6 +73,21 @@ def subsample_rooms(rooms: dict[str, Room], fraction: float, seed: int = 0) -> d
     return {name: rooms[name] for i, name in enumerate(names) if i in chosen}
 
 
+def hold_back_rooms(rooms: dict[str, Room], share: float, seed: int = 0) -> tuple[dict[str, Room], dict[str, Room]]:
+    """The rooms to train on and the rooms held back (a random ``share`` of them, at least one, and at
+    least one left to train on), each in the rooms' order."""
+    if not 0 < share < 1:
+        raise ValueError(f"the share of rooms held back must be in (0, 1), got {share}")
+    if len(rooms) < 2:
+        raise ValueError(f"holding rooms back needs at least 2 rooms, got {len(rooms)}")
+    count = min(len(rooms) - 1, max(1, round(share * len(rooms))))
+    held = set(np.random.default_rng(seed).choice(list(rooms), size=count, replace=False).tolist())
+    return (
+        {name: room for name, room in rooms.items() if name not in held},
+        {name: room for name, room in rooms.items() if name in held},
+    )
+
+
 def tune_without_labels(
     load_model: Callable[[], HorizonNet],
     rooms: dict[str, Room],
@@ -72,18 +95,32 @@ def tune_without_labels(
     out_dir: Path,
     rounds: int = 1,
     on_epoch: Callable[[str, EpochScore], None] | None = None,
+    held_back: float = 0.0,
 ) -> TuningResult:
     """Run every candidate in up to ``rounds`` rounds (into ``out_dir / round<k> / <name>``) and
     choose the (round, candidate, epoch) of lowest selection score.
 
     ``load_model`` returns a fresh copy of the model to adapt on every call; round 1 starts every
     candidate from it, later rounds from the checkpoint the round before picked. ``on_epoch(name,
-    entry)`` hears every epoch.
+    entry)`` hears every epoch. ``held_back``: the share of the rooms (:func:`hold_back_rooms`)
+    that no candidate trains on and that alone are scored; 0 trains on and scores them all. Held
+    back, a round's starting model is not a candidate: on rooms nobody adapted to, ``free_space``
+    ranked the pre-trained model first in 44-100% of the halvings measured (its boundaries too near,
+    which contradicts no other frame) while it was never the best (BENCHMARKS.md, ``held_back``).
     """
     if len({c.name for c in candidates}) != len(candidates):
         raise ValueError("candidate names must be unique")
     if len({c.config.selection for c in candidates}) > 1:
         raise ValueError("candidates must share one selection score, or their scores cannot be compared")
+
+    if held_back and any(candidate.config.epochs < 1 for candidate in candidates):
+        raise ValueError("with rooms held back every candidate needs at least one epoch: its starting model is no pick")
+    trained, scored = hold_back_rooms(rooms, held_back) if held_back else (rooms, rooms)
+    # Which rooms were held back is part of what a run computes: a resumed run must have held back the same.
+    held_back_metadata = {"held_back": sorted(scored)} if held_back else {}
+
+    def selectable(entry: EpochScore) -> bool:
+        return not held_back or entry.epoch > 0
 
     def fine_tune_round(number: int, start: SelfTrainingRecord | None) -> list[SelfTrainingRecord]:
         records = []
@@ -93,21 +130,22 @@ def tune_without_labels(
                 model.load_state_dict(read_checkpoint(start.selected.checkpoint)["state_dict"])
             seed = candidate.config.seed
             train_rooms = subsample_frames(
-                subsample_rooms(rooms, candidate.room_fraction, seed), candidate.frame_fraction, seed
+                subsample_rooms(trained, candidate.room_fraction, seed), candidate.frame_fraction, seed
             )
             pseudo = predicted_pseudo_labels(model, train_rooms, candidate.config.aggregate)
             report = (lambda entry, name=candidate.name: on_epoch(name, entry)) if on_epoch else None
-            records.append(
-                self_train(
-                    model,
-                    rooms,
-                    pseudo,
-                    Path(out_dir) / f"round{number}" / candidate.name,
-                    candidate.config,
-                    metadata={"candidate": candidate.name, "round": number},
-                    on_epoch=report,
-                )
+            record = self_train(
+                model,
+                scored,
+                pseudo,
+                Path(out_dir) / f"round{number}" / candidate.name,
+                candidate.config,
+                metadata={"candidate": candidate.name, "round": number, **held_back_metadata},
+                on_epoch=report,
             )
+            if held_back:
+                record = replace(record, selected_epoch=select_epoch([e for e in record.epochs if selectable(e)]))
+            records.append(record)
         return records
 
     names = [candidate.name for candidate in candidates]
@@ -118,7 +156,14 @@ def tune_without_labels(
             for number, records in enumerate(finished, 1)
             for name, record in records.items()
             for entry in record.epochs
+            if selectable(entry)
         ),
         lambda item: item[2].selection_score,
     )
-    return TuningResult(rounds=finished, best_round=best_round, best_name=best_name, best_epoch=best.epoch)
+    return TuningResult(
+        rounds=finished,
+        best_round=best_round,
+        best_name=best_name,
+        best_epoch=best.epoch,
+        held_back=list(scored) if held_back else [],
+    )
