@@ -37,6 +37,8 @@ Named parts, each within an hour on 2 cores:
     .venv/bin/python -m benchmarks.selection --part real_capture --write
     # the same under the doorways alone and the walk alone, beside the exact capture
     .venv/bin/python -m benchmarks.selection --part conditions_adapt --write
+    # walk, preset and exact capture with a fifth of the rooms held back from training, picked on their scores
+    .venv/bin/python -m benchmarks.selection --part held_back_adapt --write
     .venv/bin/python -m benchmarks.selection --part quick              # a minute, nothing written
 
 Every checkpoint's 2D IoU is kept per room too (adapted and held-out rooms, in their order), so the
@@ -150,6 +152,18 @@ OTHER_RECIPES = (
     ("median+WBC", {"aggregate": "median", "loss": "wbc"}),
     ("ray casting+WBC", {"aggregate": "ray_casting", "loss": "wbc"}),
 )
+# Issue 26: mlc adapt's defaults on 20 rooms of 24 views under a capture condition, held out on exact rooms of the
+# shifted domain (the next building, another style).
+CAPTURED = {
+    name: replace(adapt_recipe(f"{name}, mode+L1", 20, 24, epochs=10), conditions=conditions, held_out_domain="shifted")
+    for name, conditions in (
+        ("exact", REFERENCE),
+        ("real-capture", "real-capture (all)"),
+        ("doorways", "doorways"),
+        ("walk", "walk"),
+    )
+}
+HELD_BACK_CAPTURES = ("walk", "real-capture", "exact")
 # The supervised bound at the same rate and budget: the labels with L1.
 BOUND = tuple(
     replace(adapt_recipe(f"{regime}, supervised", rooms, views, epochs=10), method="supervised")
@@ -277,38 +291,15 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
     "test_bound": (DEFAULT_ADAPT + BOUND, benchmark_seeds("test", 5)),
     # Issue 26: mlc adapt's defaults on 20 rooms of 24 views captured exactly and under --preset real-capture, held
     # out on exact rooms of the shifted domain (the next building, another style).
-    "real_capture": (
-        tuple(
-            replace(
-                adapt_recipe(f"{name}, mode+L1", 20, 24, epochs=10), conditions=conditions, held_out_domain="shifted"
-            )
-            for name, conditions in (("exact", REFERENCE), ("real-capture", "real-capture (all)"))
-        ),
-        DEV,
-    ),
+    "real_capture": ((CAPTURED["exact"], CAPTURED["real-capture"]), DEV),
     # Issue 26, item 2: mlc adapt under each of the two conditions that cost the labels most (part capture_conditions),
     # alone, beside the exact capture of real_capture (the same runs), held out on the same shifted rooms.
-    "conditions_adapt": (
-        tuple(
-            replace(
-                adapt_recipe(f"{name}, mode+L1", 20, 24, epochs=10), conditions=conditions, held_out_domain="shifted"
-            )
-            for name, conditions in (("exact", REFERENCE), ("doorways", "doorways"), ("walk", "walk"))
-        ),
-        DEV,
-    ),
-    # Issue 26, item 3: the same with a fifth of the adapted rooms held back from training, the checkpoint picked by
-    # their label-free score (section held_back of benchmarks.held_back measured what unseen rooms can give).
+    "conditions_adapt": ((CAPTURED["exact"], CAPTURED["doorways"], CAPTURED["walk"]), DEV),
+    # Issue 26, item 3: a fifth of the adapted rooms held back from training, the checkpoint picked by their label-free
+    # score (benchmarks.held_back measured what unseen rooms can give), beside the same captures trained on every room.
     "held_back_adapt": (
-        tuple(
-            replace(
-                adapt_recipe(f"{name}, held back 20%", 20, 24, epochs=10),
-                conditions=conditions,
-                held_out_domain="shifted",
-                held_back=0.2,
-            )
-            for name, conditions in (("walk", "walk"), ("real-capture", "real-capture (all)"))
-        ),
+        tuple(replace(CAPTURED[name], name=f"{name}, held back 20%", held_back=0.2) for name in HELD_BACK_CAPTURES)
+        + tuple(CAPTURED[name] for name in HELD_BACK_CAPTURES),
         DEV,
     ),
     "quick": ((Capture("quick", rooms=2, views=3, epochs=1, held_out_rooms=3),), (0,)),
@@ -682,6 +673,31 @@ def targets_table(runs: list[dict], candidate: str) -> list[str]:
     return lines
 
 
+def held_back_table(runs: list[dict], candidate: str) -> list[str]:
+    """Per capture with rooms held back: the held-out and adapted-room 2D IoU of its pick minus the pick of the same
+    capture trained on every room (the capture of the same first word, "..., mode+L1"), room by room, per seed."""
+    lines = [
+        (
+            "| capture | seeds | held-out: held back minus every room trained, points [95% interval] | per seed |"
+            " adapted rooms, the same | per seed |"
+        ),
+        "|---|---|---|---|---|---|",
+    ]
+    names = list(dict.fromkeys(r["capture"] for r in runs))
+    for capture in (name for name in names if "held back" in name):
+        reference = f"{capture.split(',')[0]}, mode+L1"
+        ours, theirs = paired_rooms(runs, capture, candidate), paired_rooms(runs, reference, candidate)
+        seeds = sorted(set(ours["held_out"]) & set(theirs["held_out"]))
+        if not seeds:
+            continue
+        cells = []
+        for key in ("held_out", "adapted"):
+            pairs = {seed: (ours[key][seed][0], theirs[key][seed][0]) for seed in seeds}
+            cells += [signed(pooled(pairs)), " / ".join(map(points, seed_means(pairs)))]
+        lines.append(f"| {capture} | {', '.join(map(str, seeds))} | {' | '.join(cells)} |")
+    return lines
+
+
 def recipe_table(runs: list[dict], candidate: str, reference: str = "mode+L1") -> list[str]:
     """Per capture of another recipe: the held-out and adapted-room 2D IoU of its pick by ``candidate`` minus the pick
     of the ``reference`` recipe in the same regime (the first word of a capture's name), room by room on the seeds
@@ -852,9 +868,15 @@ def what_ran(capture: Capture) -> str:
     rates = ", ".join(f"{lr:g}" for lr in capture.learning_rates)
     captured = "" if capture.conditions == REFERENCE else f" captured {capture.conditions}"
     held_out = f", held out on {capture.held_out_domain} rooms" if capture.held_out_domain else ""
+    held_back = (
+        f", {capture.held_back:.0%} of the rooms held back from training and scored alone (their pick: a fine-tuned"
+        " epoch)"
+        if capture.held_back
+        else ""
+    )
     return (
         f"{method}, {capture.rooms} rooms x {capture.views} views{captured}, {capture.epochs} epochs{rounds}, lr"
-        f" {rates}{held_out}"
+        f" {rates}{held_out}{held_back}"
     )
 
 
@@ -885,8 +907,9 @@ def render(part: str, runs: list[dict], seconds: float) -> str:
                 f" {', '.join(sorted({str(c.held_out_rooms) for c in captures}))} rooms x {HELD_OUT_VIEWS} views"
                 " of seed 3000"
                 " + seed, of the same domain unless said. Every checkpoint is scored by every candidate on the"
-                " adapted rooms (labels never read for that). Spearman: rank correlation of the score with GT 2D"
-                " IoU across one run's checkpoints (negative is right). Fine-tuning time summed over the runs"
+                " adapted rooms (those held back, where said; labels never read for that). Spearman: rank"
+                " correlation of the score with GT 2D IoU across one run's checkpoints (negative is right)."
+                " Fine-tuning time summed over the runs"
                 f" {sum(r['training_s'] for r in runs) / 60:.0f} min (scoring every checkpoint comes on top; this"
                 f" invocation {seconds / 60:.0f} min). Command: `.venv/bin/python -m benchmarks.selection --part {part}"
                 " --write`."
@@ -971,6 +994,16 @@ def render(part: str, runs: list[dict], seconds: float) -> str:
                     *recipe_table(runs, DEFAULT_SELECTION),
                 ]
                 if per_room and len({(c.aggregate, c.loss) for c in captures if c.method == "360-MLC"}) > 1
+                else []
+            ),
+            *(
+                [
+                    "",
+                    "Rooms held back from training against the same capture trained on every room (each at its pick):",
+                    "",
+                    *held_back_table(runs, DEFAULT_SELECTION),
+                ]
+                if per_room and any(c.held_back for c in captures)
                 else []
             ),
             *(

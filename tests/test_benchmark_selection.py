@@ -183,6 +183,19 @@ def test_the_recipe_table_pairs_each_recipe_with_the_reference_of_its_regime():
     assert rows[0][2].startswith("-4.0 [") and rows[1][2:4] == ["+5.0 [+5.0, +5.0]", "+5.0"]
 
 
+def test_rooms_held_back_are_compared_with_the_same_capture_trained_on_every_room_and_never_pick_the_start():
+    from benchmarks.selection import held_back_table, pick
+
+    held_back = plain_run("walk, held back 20%", 0, [0.5, 0.8, 0.7])
+    for row in held_back["epochs"]:
+        row["selectable"] = row["epoch"] > 0
+    held_back["epochs"][0]["scores"]["free_space"] = -10  # the starting model scores best, and is no pick
+    assert pick(held_back["epochs"], "free_space")["epoch"] == 2
+    runs = [held_back, plain_run("walk, mode+L1", 0, [0.5, 0.6]), plain_run("exact, held back 20%", 0, [0.5, 0.6])]
+    (row,) = [[cell.strip() for cell in line.strip("|").split("|")] for line in held_back_table(runs, "free_space")[2:]]
+    assert row == ["walk, held back 20%", "0", "+10.0 [+10.0, +10.0]", "+10.0", "+10.0 [+10.0, +10.0]", "+10.0"]
+
+
 def test_the_bound_table_divides_the_gain_by_the_supervised_oracle():
     from benchmarks.selection import bound_table
 
