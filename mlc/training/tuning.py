@@ -88,6 +88,17 @@ def hold_back_rooms(rooms: dict[str, Room], share: float, seed: int = 0) -> tupl
     )
 
 
+def check_candidates(candidates: list[Candidate], held_back: float) -> None:
+    """Raise ``ValueError`` unless the candidates can be compared: unique names, one selection score
+    and, with rooms held back, at least one epoch each (the starting model is then no pick)."""
+    if len({c.name for c in candidates}) != len(candidates):
+        raise ValueError("candidate names must be unique")
+    if len({c.config.selection for c in candidates}) > 1:
+        raise ValueError("candidates must share one selection score, or their scores cannot be compared")
+    if held_back and any(candidate.config.epochs < 1 for candidate in candidates):
+        raise ValueError("with rooms held back every candidate needs at least one epoch: its starting model is no pick")
+
+
 def tune_without_labels(
     load_model: Callable[[], HorizonNet],
     rooms: dict[str, Room],
@@ -108,19 +119,11 @@ def tune_without_labels(
     ranked the pre-trained model first in 44-100% of the halvings measured (its boundaries too near,
     which contradicts no other frame) while it was never the best (BENCHMARKS.md, ``held_back``).
     """
-    if len({c.name for c in candidates}) != len(candidates):
-        raise ValueError("candidate names must be unique")
-    if len({c.config.selection for c in candidates}) > 1:
-        raise ValueError("candidates must share one selection score, or their scores cannot be compared")
-
-    if held_back and any(candidate.config.epochs < 1 for candidate in candidates):
-        raise ValueError("with rooms held back every candidate needs at least one epoch: its starting model is no pick")
+    check_candidates(candidates, held_back)
     trained, scored = hold_back_rooms(rooms, held_back) if held_back else (rooms, rooms)
     # Which rooms were held back is part of what a run computes: a resumed run must have held back the same.
     held_back_metadata = {"held_back": sorted(scored)} if held_back else {}
-
-    def selectable(entry: EpochScore) -> bool:
-        return not held_back or entry.epoch > 0
+    selectable: Callable[[EpochScore], bool] = (lambda entry: entry.epoch > 0) if held_back else (lambda entry: True)
 
     def fine_tune_round(number: int, start: SelfTrainingRecord | None) -> list[SelfTrainingRecord]:
         records = []
@@ -144,7 +147,7 @@ def tune_without_labels(
                 on_epoch=report,
             )
             if held_back:
-                record = replace(record, selected_epoch=select_epoch([e for e in record.epochs if selectable(e)]))
+                record = replace(record, selected_epoch=select_epoch(list(filter(selectable, record.epochs))))
             records.append(record)
         return records
 
@@ -155,8 +158,7 @@ def tune_without_labels(
             (number, name, entry)
             for number, records in enumerate(finished, 1)
             for name, record in records.items()
-            for entry in record.epochs
-            if selectable(entry)
+            for entry in filter(selectable, record.epochs)
         ),
         lambda item: item[2].selection_score,
     )
