@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import points, write_section
-from benchmarks.protocol import Interval, data_seed, paired_interval
-from benchmarks.selection import HELD_OUT_VIEWS, PARTS, Capture, rooms_of, run_name, run_part
+from benchmarks.protocol import data_seed, paired_interval
+from benchmarks.selection import HELD_OUT_VIEWS, PARTS, Capture, rooms_of, run_name, run_part, signed
 from mlc.atomic import write_text_atomic
 from mlc.inference import room_predictions
 from mlc.models.checkpoints import load_horizonnet
@@ -139,21 +139,17 @@ def render(results: dict[str, dict]) -> str:
             minus = (
                 ""
                 if label == "adapted pick"
-                else _interval(paired_interval(picked, [r["adapted pick"] for r in seeds.values()]))
+                else signed(paired_interval(picked, [r["adapted pick"] for r in seeds.values()]))
             )
             starting = (
                 ""
                 if label == "adapted pick"
                 else " / ".join(f"{row[f'{label}: starting model']:.0%}" for row in seeds.values())
             )
-            lines.append(f"| {capture} | {label} | {_interval(gain)} | {per_seed} | {minus} | {starting} |")
+            lines.append(f"| {capture} | {label} | {signed(gain)} | {per_seed} | {minus} | {starting} |")
         oracle = [row["oracle"] - np.mean(row["start"]) for row in seeds.values()]
         lines.append(f"| {capture} | oracle | {points(np.mean(oracle))} | {' / '.join(map(points, oracle))} | | |")
     return "\n".join(lines)
-
-
-def _interval(interval: Interval) -> str:
-    return f"{points(interval.mean)} [{points(interval.low)}, {points(interval.high)}]"
 
 
 def main() -> None:
