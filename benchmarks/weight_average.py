@@ -26,7 +26,7 @@ import torch
 
 from benchmarks.common import points, write_section
 from benchmarks.protocol import data_seed, paired_interval
-from benchmarks.selection import HELD_OUT_VIEWS, PARTS, Capture, rooms_of, run_name, signed
+from benchmarks.selection import HELD_OUT_VIEWS, PARTS, Capture, pick, rooms_of, run_name, signed
 from mlc.atomic import write_text_atomic
 from mlc.evaluation import evaluate_rooms, score_predictions
 from mlc.inference import room_predictions
@@ -104,14 +104,11 @@ def measure(work: Path) -> dict[str, dict[int, dict]]:
                 continue
             run = json.loads((work / "runs" / f"{run_name(capture, capture.learning_rates[0], seed)}.json").read_text())
             epochs = run["epochs"]
-            pick = min(
-                (e for e in epochs if e["epoch"] > 0 or not capture.held_back),
-                key=lambda e: e["scores"][run["selection"]],
-            )
+            picked = pick(epochs, run["selection"])  # as the run's part picks: fine-tuned epochs only, held back
             results.setdefault(capture.name, {})[seed] = {
                 rooms: {
                     "start": epochs[0][f"{rooms}_rooms"],
-                    "pick": pick[f"{rooms}_rooms"],
+                    "pick": picked[f"{rooms}_rooms"],
                     "epoch mean": np.mean([e[f"{rooms}_rooms"] for e in epochs[1:]], axis=0).tolist(),
                     "average": averaged[rooms],
                 }
