@@ -9,9 +9,11 @@ the scores are comparable, and the lowest wins. Ground truth plays no part.
 
 With ``held_back``, a share of the rooms is kept out of every candidate's training and only those
 rooms are scored: the pick is then the checkpoint that agrees with itself best on rooms it never
-trained on, which a fine-tune that fits its own rooms while it loses others cannot fool
-(BENCHMARKS.md, section ``held_back``: under a walk, the pick on the adapted rooms kept +1.3 points
-of held-out 2D IoU, one made on unseen rooms +7.0).
+trained on, whose score a fine-tune that fits its own rooms while it loses others fools less
+(BENCHMARKS.md: on the next building's own rooms, section ``held_back``, a walk's pick kept +7.0
+points of held-out 2D IoU against +1.3; holding back 4 of the capture's 20 rooms, part
+``held_back_adapt``, gained +2.1 [-1.1, +5.1] under a walk and nothing on exact captures, so it is
+not the default).
 """
 
 from __future__ import annotations
