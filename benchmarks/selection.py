@@ -39,6 +39,8 @@ Named parts, each within an hour on 2 cores:
     .venv/bin/python -m benchmarks.selection --part conditions_adapt --write
     # walk, preset and exact capture with a fifth of the rooms held back from training, picked on their scores
     .venv/bin/python -m benchmarks.selection --part held_back_adapt --write
+    # a walk's pseudo-labels from and training on a random third of its frames, beside the walk on all of them
+    .venv/bin/python -m benchmarks.selection --part walk_frames --write
     .venv/bin/python -m benchmarks.selection --part quick              # a minute, nothing written
 
 Every checkpoint's 2D IoU is kept per room too (adapted and held-out rooms, in their order), so the
@@ -122,6 +124,9 @@ class Capture:
     # The share of the adapted rooms kept out of training, whose label-free scores alone pick the checkpoint
     # (mlc.training.tuning.hold_back_rooms); the adapted rooms' 2D IoU still covers them all.
     held_back: float = 0.0
+    # The share of each adapted room's frames that its pseudo-labels come from and the fine-tune trains on
+    # (mlc.training.self_training.subsample_frames, a random subset); every frame is still scored.
+    frame_fraction: float = 1.0
 
 
 REGIMES = (("sparse", 40, 6), ("dense", 16, 24))  # (name, rooms, views): a sparse and a dense capture
@@ -302,6 +307,12 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
         + tuple(CAPTURED[name] for name in HELD_BACK_CAPTURES),
         DEV,
     ),
+    # Issue 26, item 3: a walk's frames are neighbours along one path; its pseudo-labels from and training on a random
+    # third of them (further apart on average), beside the walk on all of them.
+    "walk_frames": (
+        (replace(CAPTURED["walk"], name="walk, a third of the frames", frame_fraction=1 / 3), CAPTURED["walk"]),
+        DEV,
+    ),
     "quick": ((Capture("quick", rooms=2, views=3, epochs=1, held_out_rooms=3),), (0,)),
 }
 
@@ -355,7 +366,7 @@ def fine_tune_capture(capture: Capture, model, train: dict, out: Path, lr: float
     result = tune_without_labels(
         lambda: copy.deepcopy(model),
         train,
-        [Candidate("mlc", config)],
+        [Candidate("mlc", config, frame_fraction=capture.frame_fraction)],
         out,
         capture.rounds,
         held_back=capture.held_back,
@@ -436,7 +447,11 @@ def run_name(capture: Capture, lr: float, seed: int) -> str:
     conditions = condition_suffix(capture.conditions)
     held_out = f"{capture.held_out_rooms}" + (f"-{capture.held_out_domain}" if capture.held_out_domain else "")
     held_back = f"-back{capture.held_back:g}" if capture.held_back else ""
-    return f"{domain}{capture.rooms}x{capture.views}{conditions}-{recipe}{held_back}-lr{lr:g}-seed{seed}-held{held_out}"
+    frames = f"-frames{capture.frame_fraction:.2f}" if capture.frame_fraction < 1 else ""
+    return (
+        f"{domain}{capture.rooms}x{capture.views}{conditions}-{recipe}{held_back}{frames}-lr{lr:g}-seed{seed}"
+        f"-held{held_out}"
+    )
 
 
 def pick(rows: list[dict], candidate: str) -> dict:
@@ -673,18 +688,18 @@ def targets_table(runs: list[dict], candidate: str) -> list[str]:
     return lines
 
 
-def held_back_table(runs: list[dict], candidate: str) -> list[str]:
-    """Per capture with rooms held back: the held-out and adapted-room 2D IoU of its pick minus the pick of the same
-    capture trained on every room (the capture of the same first word, "..., mode+L1"), room by room, per seed."""
+def variant_table(runs: list[dict], candidate: str, variants: list[str]) -> list[str]:
+    """Per capture of ``variants`` (rooms held back, frames left out): the held-out and adapted-room 2D IoU of its pick
+    minus the pick of the same capture trained on all of it (the capture of the same first word, "..., mode+L1"), room
+    by room, per seed."""
     lines = [
         (
-            "| capture | seeds | held-out: held back minus every room trained, points [95% interval] | per seed |"
+            "| capture | seeds | held-out: this capture minus all of it trained on, points [95% interval] | per seed |"
             " adapted rooms, the same | per seed |"
         ),
         "|---|---|---|---|---|---|",
     ]
-    names = list(dict.fromkeys(r["capture"] for r in runs))
-    for capture in (name for name in names if "held back" in name):
+    for capture in variants:
         reference = f"{capture.split(',')[0]}, mode+L1"
         ours, theirs = paired_rooms(runs, capture, candidate), paired_rooms(runs, reference, candidate)
         seeds = sorted(set(ours["held_out"]) & set(theirs["held_out"]))
@@ -874,9 +889,14 @@ def what_ran(capture: Capture) -> str:
         if capture.held_back
         else ""
     )
+    frames = (
+        f", pseudo-labels from and training on {capture.frame_fraction:.0%} of each room's frames (all scored)"
+        if capture.frame_fraction < 1
+        else ""
+    )
     return (
         f"{method}, {capture.rooms} rooms x {capture.views} views{captured}, {capture.epochs} epochs{rounds}, lr"
-        f" {rates}{held_out}{held_back}"
+        f" {rates}{held_out}{held_back}{frames}"
     )
 
 
@@ -999,11 +1019,14 @@ def render(part: str, runs: list[dict], seconds: float) -> str:
             *(
                 [
                     "",
-                    "Rooms held back from training against the same capture trained on every room (each at its pick):",
+                    "Rooms held back or frames left out against the same capture trained on all of it (each at its"
+                    " pick):",
                     "",
-                    *held_back_table(runs, DEFAULT_SELECTION),
+                    *variant_table(
+                        runs, DEFAULT_SELECTION, [c.name for c in captures if c.held_back or c.frame_fraction < 1]
+                    ),
                 ]
-                if per_room and any(c.held_back for c in captures)
+                if per_room and any(c.held_back or c.frame_fraction < 1 for c in captures)
                 else []
             ),
             *(

@@ -184,7 +184,7 @@ def test_the_recipe_table_pairs_each_recipe_with_the_reference_of_its_regime():
 
 
 def test_rooms_held_back_are_compared_with_the_same_capture_trained_on_every_room_and_never_pick_the_start():
-    from benchmarks.selection import held_back_table, pick
+    from benchmarks.selection import pick, variant_table
 
     held_back = plain_run("walk, held back 20%", 0, [0.5, 0.8, 0.7])
     for row in held_back["epochs"]:
@@ -192,7 +192,10 @@ def test_rooms_held_back_are_compared_with_the_same_capture_trained_on_every_roo
     held_back["epochs"][0]["scores"]["free_space"] = -10  # the starting model scores best, and is no pick
     assert pick(held_back["epochs"], "free_space")["epoch"] == 2
     runs = [held_back, plain_run("walk, mode+L1", 0, [0.5, 0.6]), plain_run("exact, held back 20%", 0, [0.5, 0.6])]
-    (row,) = [[cell.strip() for cell in line.strip("|").split("|")] for line in held_back_table(runs, "free_space")[2:]]
+    (row,) = [
+        [cell.strip() for cell in line.strip("|").split("|")]
+        for line in variant_table(runs, "free_space", ["walk, held back 20%", "exact, held back 20%"])[2:]
+    ]
     assert row == ["walk, held back 20%", "0", "+10.0 [+10.0, +10.0]", "+10.0", "+10.0 [+10.0, +10.0]", "+10.0"]
 
 
