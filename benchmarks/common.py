@@ -12,9 +12,11 @@ import threading
 import time
 from datetime import date
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterable
 
 import numpy as np
+
+from mlc.atomic import write_text_atomic
 
 REPO = Path(__file__).resolve().parent.parent
 BENCHMARKS_MD = REPO / "BENCHMARKS.md"
@@ -101,6 +103,15 @@ def write_section(name: str, body: str) -> None:
     temporary = BENCHMARKS_MD.with_suffix(".md.tmp")
     temporary.write_text(text)
     os.replace(temporary, BENCHMARKS_MD)
+
+
+def store_files(paths: Iterable[Path], destination: Path) -> None:
+    """Copy each of ``paths`` that exists into ``destination`` (atomically, by name): a benchmark's per-run files
+    kept in the repository beside the tables made from them."""
+    destination.mkdir(parents=True, exist_ok=True)
+    for path in paths:
+        if path.exists():
+            write_text_atomic(destination / path.name, path.read_text())
 
 
 def spearman(a: list[float], b: list[float]) -> float:

@@ -29,9 +29,9 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import points, write_section
-from benchmarks.protocol import data_seed, paired_interval
-from benchmarks.selection import HELD_OUT_VIEWS, PARTS, Capture, rooms_of, run_name, run_part, signed
+from benchmarks.common import points, store_files, write_section
+from benchmarks.protocol import paired_interval
+from benchmarks.selection import PARTS, Capture, held_out_rooms_of, run_name, run_part, signed, stored_checkpoint
 from mlc.atomic import write_text_atomic
 from mlc.inference import room_predictions
 from mlc.models.checkpoints import load_horizonnet
@@ -62,17 +62,10 @@ def held_out_scores(capture: Capture, seed: int, work: Path) -> list[dict[str, l
     if path.exists():
         return json.loads(path.read_text())
     run = json.loads((work / "runs" / f"{name}.json").read_text())
-    rooms = rooms_of(
-        work / "data",
-        data_seed("held_out", seed),
-        capture.held_out_rooms,
-        HELD_OUT_VIEWS,
-        "test",
-        capture.held_out_domain or capture.domain,
-    )
+    rooms = held_out_rooms_of(capture, seed, work / "data")
     rows = []
     for entry in run["epochs"]:
-        checkpoint = work / "checkpoints" / name / f"round{entry['round']}" / "mlc" / f"epoch_{entry['epoch']:03d}.pth"
+        checkpoint = stored_checkpoint(work, name, entry["round"], entry["epoch"])
         predictions = room_predictions(load_horizonnet(checkpoint), rooms)
         rows.append({score: list(scores_by(SELECTION_SCORES[score], rooms, predictions).values()) for score in SCORES})
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -163,9 +156,7 @@ def main() -> None:
     print(text)
     if args.write:
         write_section("held_back", text)
-        RESULTS.mkdir(parents=True, exist_ok=True)
-        for path in sorted((args.work / "held_back").glob("*.json")):
-            write_text_atomic(RESULTS / path.name, path.read_text())
+        store_files(sorted((args.work / "held_back").glob("*.json")), RESULTS)
 
 
 if __name__ == "__main__":

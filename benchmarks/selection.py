@@ -68,9 +68,8 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.capture_conditions import CONDITIONS, REFERENCE
-from benchmarks.common import git_revision, points, spearman, verdict, write_section
+from benchmarks.common import git_revision, points, spearman, store_files, verdict, write_section
 from benchmarks.protocol import Interval, benchmark_seeds, data_seed, paired_interval
-from mlc.atomic import write_text_atomic
 from mlc.entropy import h_mlc_density
 from mlc.evaluation import evaluate_rooms, score_predictions, score_pseudo_labels
 from mlc.inference import best_device, room_predictions
@@ -340,6 +339,30 @@ def rooms_of(
     return load_split(data, split).rooms
 
 
+def adapted_rooms_of(capture: Capture, seed: int, root: Path) -> dict:
+    """The rooms ``capture`` adapts to for ``seed``, captured under its conditions (generated once into ``root``)."""
+    return rooms_of(
+        root, data_seed("adapted", seed), capture.rooms, capture.views, "train", capture.domain, capture.conditions
+    )
+
+
+def held_out_rooms_of(capture: Capture, seed: int, root: Path) -> dict:
+    """The next building's rooms that ``capture``'s runs for ``seed`` are evaluated on (captured exactly)."""
+    return rooms_of(
+        root,
+        data_seed("held_out", seed),
+        capture.held_out_rooms,
+        HELD_OUT_VIEWS,
+        "test",
+        capture.held_out_domain or capture.domain,
+    )
+
+
+def stored_checkpoint(work: Path, name: str, round_number: int, epoch: int) -> Path:
+    """Where run ``name`` (:func:`run_name`) keeps the checkpoint of ``epoch`` of round ``round_number``."""
+    return work / "checkpoints" / name / f"round{round_number}" / "mlc" / f"epoch_{epoch:03d}.pth"
+
+
 def pseudo_label_quality(rooms: dict, predictions: dict) -> dict[str, float]:
     """GT 2D IoU of the pre-trained predictions and of their pseudo-labels per aggregate, on the adapted rooms."""
     quality = {"predictions": score_predictions(rooms, predictions).iou_2d}
@@ -376,19 +399,7 @@ def fine_tune_capture(capture: Capture, model, train: dict, out: Path, lr: float
 
 def adapt_and_score(capture: Capture, lr: float, seed: int, root: Path) -> dict:
     """One 360-MLC run; per checkpoint every candidate score and GT 2D IoU on adapted and held-out rooms."""
-    train = rooms_of(
-        root / "data",
-        data_seed("adapted", seed),
-        capture.rooms,
-        capture.views,
-        "train",
-        capture.domain,
-        capture.conditions,
-    )
-    held_out_domain = capture.held_out_domain or capture.domain
-    test = rooms_of(
-        root / "data", data_seed("held_out", seed), capture.held_out_rooms, HELD_OUT_VIEWS, "test", held_out_domain
-    )
+    train, test = adapted_rooms_of(capture, seed, root / "data"), held_out_rooms_of(capture, seed, root / "data")
     model = load_horizonnet(SHIPPED_CHECKPOINT).to(best_device())
     predictions = room_predictions(model, train)
     quality = pseudo_label_quality(train, predictions)
@@ -505,10 +516,8 @@ def store_runs(part: str, work: Path) -> None:
     """Copy the part's stored runs (every checkpoint's scores and 2D IoU) into ``benchmarks/results/selection/runs``,
     so that its tables can be rendered again, and other scores compared on them, without the work folder."""
     captures, seeds = PARTS[part]
-    RUNS.mkdir(parents=True, exist_ok=True)
-    for name in (run_name(c, lr, seed) for seed in seeds for c in captures for lr in c.learning_rates):
-        if (work / "runs" / f"{name}.json").exists():
-            write_text_atomic(RUNS / f"{name}.json", (work / "runs" / f"{name}.json").read_text())
+    names = (run_name(c, lr, seed) for seed in seeds for c in captures for lr in c.learning_rates)
+    store_files((work / "runs" / f"{name}.json" for name in names), RUNS)
 
 
 def percent(value: float) -> str:

@@ -24,9 +24,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from benchmarks.common import points, write_section
-from benchmarks.protocol import data_seed, paired_interval
-from benchmarks.selection import HELD_OUT_VIEWS, PARTS, Capture, pick, rooms_of, run_name, signed
+from benchmarks.common import points, store_files, write_section
+from benchmarks.protocol import paired_interval
+from benchmarks.selection import (
+    PARTS,
+    Capture,
+    adapted_rooms_of,
+    held_out_rooms_of,
+    pick,
+    run_name,
+    signed,
+    stored_checkpoint,
+)
 from mlc.atomic import write_text_atomic
 from mlc.evaluation import evaluate_rooms, score_predictions
 from mlc.inference import room_predictions
@@ -50,35 +59,19 @@ def average_state_dicts(state_dicts: list[dict[str, torch.Tensor]]) -> dict[str,
     return averaged
 
 
-def averaged_rooms(capture: Capture, seed: int, work: Path) -> dict[str, list[float]] | None:
-    """Per room, the held-out and adapted 2D IoU of the average of the run's fine-tuned epochs; None when its
-    checkpoints are not in ``work``."""
+def averaged_rooms(capture: Capture, seed: int, work: Path, run: dict) -> dict[str, list[float]] | None:
+    """Per room, the held-out and adapted 2D IoU of the average of ``run``'s fine-tuned epochs (its stored rows);
+    None when its checkpoints are not in ``work``."""
     name = run_name(capture, capture.learning_rates[0], seed)
     path = work / "weight_average" / f"{name}.json"
     if path.exists():
         return json.loads(path.read_text())
-    fine_tuned = sorted((work / "checkpoints" / name).glob("round1/*/epoch_*.pth"))[1:]  # epoch 0 is the start
-    if not fine_tuned:
+    fine_tuned = [stored_checkpoint(work, name, e["round"], e["epoch"]) for e in run["epochs"] if e["epoch"] > 0]
+    if not all(checkpoint.exists() for checkpoint in fine_tuned):
         return None
     model = load_horizonnet(SHIPPED_CHECKPOINT)
     model.load_state_dict(average_state_dicts([read_checkpoint(p)["state_dict"] for p in fine_tuned]))
-    held_out = rooms_of(
-        work / "data",
-        data_seed("held_out", seed),
-        capture.held_out_rooms,
-        HELD_OUT_VIEWS,
-        "test",
-        capture.held_out_domain or capture.domain,
-    )
-    adapted = rooms_of(
-        work / "data",
-        data_seed("adapted", seed),
-        capture.rooms,
-        capture.views,
-        "train",
-        capture.domain,
-        capture.conditions,
-    )
+    held_out, adapted = held_out_rooms_of(capture, seed, work / "data"), adapted_rooms_of(capture, seed, work / "data")
     row = {
         "epochs": len(fine_tuned),
         "held_out": [room["iou_2d"] for room in evaluate_rooms(model, held_out).per_room.values()],
@@ -98,11 +91,11 @@ def measure(work: Path) -> dict[str, dict[int, dict]]:
     captures, seeds = PARTS[PART]
     for capture in captures:
         for seed in seeds:
-            averaged = averaged_rooms(capture, seed, work)
+            run = json.loads((work / "runs" / f"{run_name(capture, capture.learning_rates[0], seed)}.json").read_text())
+            averaged = averaged_rooms(capture, seed, work, run)
             if averaged is None:
                 print(f"{capture.name}, seed {seed}: no checkpoints in {work}; left out", file=sys.stderr)
                 continue
-            run = json.loads((work / "runs" / f"{run_name(capture, capture.learning_rates[0], seed)}.json").read_text())
             epochs = run["epochs"]
             picked = pick(epochs, run["selection"])  # as the run's part picks: fine-tuned epochs only, held back
             results.setdefault(capture.name, {})[seed] = {
@@ -153,9 +146,7 @@ def main() -> None:
     print(text)
     if args.write:
         write_section("weight_average", text)
-        RESULTS.mkdir(parents=True, exist_ok=True)
-        for path in sorted((args.work / "weight_average").glob("*.json")):
-            write_text_atomic(RESULTS / path.name, path.read_text())
+        store_files(sorted((args.work / "weight_average").glob("*.json")), RESULTS)
 
 
 if __name__ == "__main__":
