@@ -1,4 +1,5 @@
 import shutil
+from typing import Callable
 
 import numpy as np
 import pytest
@@ -17,6 +18,16 @@ from mlc.training.tuning import Candidate, hold_back_rooms, subsample_rooms, tun
 pytestmark = pytest.mark.slow  # training runs
 
 TINY = HorizonNetConfig(backbone="resnet18", base_channels=8, rnn_hidden=16, input_height=64)
+
+
+def seeded_models(seed: int) -> Callable[[], HorizonNet]:
+    """A maker of tiny models, each initialised from ``seed``: every call the same weights, a fresh copy."""
+
+    def fresh() -> HorizonNet:
+        torch.manual_seed(seed)
+        return HorizonNet(TINY)
+
+    return fresh
 
 
 @pytest.fixture(scope="module")
@@ -184,10 +195,7 @@ def tiny_source_samples(tmp_path_factory):
 
 
 def test_tuning_picks_the_lowest_selection_score_over_candidates_and_epochs(unlabelled_rooms, tmp_path):
-    def fresh() -> HorizonNet:
-        torch.manual_seed(4)
-        return HorizonNet(TINY)
-
+    fresh = seeded_models(4)
     candidates = [
         Candidate("lr_1e-3", SelfTrainingConfig(epochs=1, batch_size=3, lr=1e-3)),
         Candidate("lr_1e-2_half", SelfTrainingConfig(epochs=1, batch_size=3, lr=1e-2), room_fraction=0.5),
@@ -201,10 +209,7 @@ def test_tuning_picks_the_lowest_selection_score_over_candidates_and_epochs(unla
 
 
 def test_rooms_held_back_are_scored_alone_and_the_starting_model_is_no_pick(unlabelled_rooms, tmp_path):
-    def fresh() -> HorizonNet:
-        torch.manual_seed(4)
-        return HorizonNet(TINY)
-
+    fresh = seeded_models(4)
     candidates = [Candidate("lr_1e-3", SelfTrainingConfig(epochs=2, batch_size=3, lr=1e-3))]
     result = tune_without_labels(fresh, unlabelled_rooms, candidates, tmp_path, held_back=0.5)
     trained, held = hold_back_rooms(unlabelled_rooms, 0.5)
@@ -256,10 +261,7 @@ class Interrupted(Exception):
 
 
 def test_an_interrupted_run_resumes_after_its_last_epoch_as_if_never_stopped(unlabelled_rooms, tmp_path):
-    def fresh():
-        torch.manual_seed(0)
-        return HorizonNet(TINY)
-
+    fresh = seeded_models(0)
     config = SelfTrainingConfig(epochs=3, batch_size=2, lr=1e-3)
     pseudo = predicted_pseudo_labels(fresh(), unlabelled_rooms)
     straight = self_train(fresh(), unlabelled_rooms, pseudo, tmp_path / "straight", config)
@@ -296,10 +298,7 @@ def test_an_interrupted_run_resumes_after_its_last_epoch_as_if_never_stopped(unl
 
 
 def test_rounds_start_from_the_last_pick_and_stop_when_nothing_improves(unlabelled_rooms, tmp_path):
-    def fresh() -> HorizonNet:
-        torch.manual_seed(5)
-        return HorizonNet(TINY)
-
+    fresh = seeded_models(5)
     candidates = [Candidate("lr_1e-3", SelfTrainingConfig(epochs=1, batch_size=3, lr=1e-3))]
     result = tune_without_labels(fresh, unlabelled_rooms, candidates, tmp_path, rounds=3)
     records = [round_records["lr_1e-3"] for round_records in result.rounds]
