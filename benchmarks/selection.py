@@ -33,6 +33,7 @@ Named parts, each within an hour on 2 cores:
     .venv/bin/python -m benchmarks.selection --part recipes_adapt --write
     .venv/bin/python -m benchmarks.selection --part test_default_adapt --write  # the reported numbers: test seeds
     .venv/bin/python -m benchmarks.selection --part test_bound --write  # the supervised bound on the same test seeds
+    .venv/bin/python -m benchmarks.selection --part test_paper_recipe --write  # the paper's recipe, same test seeds
     # mlc adapt on 20 x 24 rooms captured exactly and under --preset real-capture, held out on shifted rooms
     .venv/bin/python -m benchmarks.selection --part real_capture --write
     # the same under the doorways alone and the walk alone, beside the exact capture
@@ -41,6 +42,8 @@ Named parts, each within an hour on 2 cores:
     .venv/bin/python -m benchmarks.selection --part held_back_adapt --write
     # a walk's pseudo-labels from and training on a random third of its frames, beside the walk on all of them
     .venv/bin/python -m benchmarks.selection --part walk_frames --write
+    # the same third of the frames on the exact capture and under the preset, beside them on all frames
+    .venv/bin/python -m benchmarks.selection --part frames_left_out --write
     .venv/bin/python -m benchmarks.selection --part quick              # a minute, nothing written
 
 Every checkpoint's 2D IoU is kept per room too (adapted and held-out rooms, in their order), so the
@@ -155,6 +158,10 @@ DEFAULT_ADAPT = tuple(adapt_recipe(f"{regime}, mode+L1", rooms, views, epochs=10
 OTHER_RECIPES = (
     ("median+WBC", {"aggregate": "median", "loss": "wbc"}),
     ("ray casting+WBC", {"aggregate": "ray_casting", "loss": "wbc"}),
+)
+PAPER_RECIPE = tuple(
+    replace(adapt_recipe(f"{regime}, median+WBC", rooms, views, epochs=10), **dict(OTHER_RECIPES)["median+WBC"])
+    for regime, rooms, views in REGIMES
 )
 # Issue 26: mlc adapt's defaults on 20 rooms of 24 views under a capture condition, held out on exact rooms of the
 # shifted domain (the next building, another style).
@@ -293,6 +300,9 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
     "test_default_adapt": (DEFAULT_ADAPT, benchmark_seeds("test", 5)),
     # The supervised bound on the same test seeds beside the runs of test_default_adapt: the share of its gain kept.
     "test_bound": (DEFAULT_ADAPT + BOUND, benchmark_seeds("test", 5)),
+    # The paper's recipe (median pseudo-labels and WBC) on the same test seeds beside the runs of test_default_adapt, at
+    # mlc adapt's rate and budget: the baseline of issue 25, item 4.
+    "test_paper_recipe": (DEFAULT_ADAPT + PAPER_RECIPE, benchmark_seeds("test", 5)),
     # Issue 26: mlc adapt's defaults on 20 rooms of 24 views captured exactly and under --preset real-capture, held
     # out on exact rooms of the shifted domain (the next building, another style).
     "real_capture": ((CAPTURED["exact"], CAPTURED["real-capture"]), DEV),
@@ -310,6 +320,16 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
     # third of them (further apart on average), beside the walk on all of them.
     "walk_frames": (
         (replace(CAPTURED["walk"], name="walk, a third of the frames", frame_fraction=1 / 3), CAPTURED["walk"]),
+        DEV,
+    ),
+    # Issue 26, item 3: the same third of each room's frames on the exact capture and under --preset real-capture, to
+    # see whether scoring on frames never trained on picks better beyond the walk.
+    "frames_left_out": (
+        tuple(
+            replace(CAPTURED[name], name=f"{name}, a third of the frames", frame_fraction=1 / 3)
+            for name in ("exact", "real-capture")
+        )
+        + (CAPTURED["exact"], CAPTURED["real-capture"]),
         DEV,
     ),
     "quick": ((Capture("quick", rooms=2, views=3, epochs=1, held_out_rooms=3),), (0,)),
@@ -611,17 +631,21 @@ def signed(interval: Interval) -> str:
 
 def paired_rooms(runs: list[dict], capture: str, candidate: str) -> dict[str, dict[int, tuple[list, list]]]:
     """Per seed of ``capture``, room by room: ``held_out`` and ``adapted`` (the pick of ``candidate`` over the seed's
-    epochs and learning rates, and the pre-trained model) and ``below`` (the oracle checkpoint and the pick)."""
-    pairs: dict[str, dict[int, tuple[list, list]]] = {"held_out": {}, "adapted": {}, "below": {}}
+    epochs and learning rates, and the pre-trained model), ``below`` (the oracle checkpoint and the pick) and ``blind``
+    (the pick and the mean over the fine-tuned checkpoints: what a choice without any score gets on average; the
+    oracle is the maximum of a series that swings by points between epochs)."""
+    pairs: dict[str, dict[int, tuple[list, list]]] = {"held_out": {}, "adapted": {}, "below": {}, "blind": {}}
     for seed in sorted({r["seed"] for r in runs if r["capture"] == capture}):
         group = [r for r in runs if r["capture"] == capture and r["seed"] == seed]
         checkpoints = [row for r in group for row in r["epochs"]]
         chosen = pick(checkpoints, candidate)
         oracle = max(checkpoints, key=lambda row: row["held_out_iou_2d"])
         first = group[0]["epochs"][0]
+        tuned = [row["held_out_rooms"] for row in checkpoints if (row.get("round", 1), row["epoch"]) != (1, 0)]
         pairs["held_out"][seed] = (chosen["held_out_rooms"], first["held_out_rooms"])
         pairs["adapted"][seed] = (chosen["adapted_rooms"], first["adapted_rooms"])
         pairs["below"][seed] = (oracle["held_out_rooms"], chosen["held_out_rooms"])
+        pairs["blind"][seed] = (chosen["held_out_rooms"], np.mean(tuned, axis=0).tolist())
     return pairs
 
 
@@ -636,15 +660,17 @@ def seed_means(pairs: dict[int, tuple[list, list]]) -> list[float]:
 
 def interval_table(runs: list[dict], candidate: str) -> list[str]:
     """Per capture, pooled over its seeds and their rooms: the gain of ``candidate``'s pick (over the epochs and
-    learning rates of each seed) on held-out and adapted rooms, and how far it falls below the oracle checkpoint,
-    each a paired difference room by room with its 95% bootstrap interval (:mod:`benchmarks.protocol`)."""
+    learning rates of each seed) on held-out and adapted rooms, how far it falls below the oracle checkpoint and how
+    far it is above the fine-tuned checkpoints' mean, each a paired difference room by room with its 95% bootstrap
+    interval (:mod:`benchmarks.protocol`)."""
     lines = [
         (
             f"| capture | seeds | held-out gain of the `{candidate}` pick, points [95% interval] | per seed |"
-            " adapted-room gain [95% interval] | per seed | pick below the oracle [95% interval] | standard error of"
-            " one seed's held-out gain |"
+            " adapted-room gain [95% interval] | per seed | pick below the oracle [95% interval] | held-out: pick"
+            " minus the fine-tuned checkpoints' mean [95% interval] | per seed | standard error of one seed's"
+            " held-out gain |"
         ),
-        "|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for capture in dict.fromkeys(r["capture"] for r in runs):
         pairs = paired_rooms(runs, capture, candidate)
@@ -656,7 +682,8 @@ def interval_table(runs: list[dict], candidate: str) -> list[str]:
         lines.append(
             f"| {capture} | {', '.join(map(str, pairs['held_out']))} | {signed(pooled(pairs['held_out']))} |"
             f" {per_seed('held_out')} | {signed(pooled(pairs['adapted']))} | {per_seed('adapted')} |"
-            f" {signed(pooled(pairs['below']))} | {100 * np.median(errors):.1f} (median) |"
+            f" {signed(pooled(pairs['below']))} | {signed(pooled(pairs['blind']))} | {per_seed('blind')} |"
+            f" {100 * np.median(errors):.1f} (median) |"
         )
     return lines
 
@@ -914,8 +941,11 @@ def expected_runs(part: str) -> int:
     return len(seeds) * sum(len(c.learning_rates) for c in captures)
 
 
-def render(part: str, runs: list[dict], seconds: float) -> str:
+def render(part: str, runs: list[dict], seconds: float | None) -> str:
+    """The part's section of BENCHMARKS.md; ``seconds`` is how long this invocation took, None where its tables are
+    rendered again from stored runs."""
     captures, seeds = PARTS[part]
+    invocation = "rendered again from the stored runs" if seconds is None else f"this invocation {seconds / 60:.0f} min"
     partial = (
         f" (PARTIAL: {len(runs)} of {expected_runs(part)} runs, seeds"
         f" {', '.join(str(s) for s in sorted({r['seed'] for r in runs}))})"
@@ -939,9 +969,8 @@ def render(part: str, runs: list[dict], seconds: float) -> str:
                 " adapted rooms (those held back, where said; labels never read for that). Spearman: rank"
                 " correlation of the score with GT 2D IoU across one run's checkpoints (negative is right)."
                 " Fine-tuning time summed over the runs"
-                f" {sum(r['training_s'] for r in runs) / 60:.0f} min (scoring every checkpoint comes on top; this"
-                f" invocation {seconds / 60:.0f} min). Command: `.venv/bin/python -m benchmarks.selection --part {part}"
-                " --write`."
+                f" {sum(r['training_s'] for r in runs) / 60:.0f} min (scoring every checkpoint comes on top;"
+                f" {invocation}). Command: `.venv/bin/python -m benchmarks.selection --part {part} --write`."
             ),
             "",
             "Selection candidates over all runs of the part:",
@@ -1063,7 +1092,7 @@ def main() -> None:
     args = parser.parse_args()
     start = time.perf_counter()
     runs = run_part(args.part, args.work, train=not args.stored)
-    body = render(args.part, runs, time.perf_counter() - start)
+    body = render(args.part, runs, None if args.stored else time.perf_counter() - start)
     print(body)
     if args.write and args.part != "quick":
         write_section(f"selection_{args.part}", body)

@@ -101,7 +101,7 @@ def test_the_interval_table_pairs_each_room_with_itself():
     ]
     (row,) = interval_table(runs, "free_space")[2:]
     cells = [cell.strip() for cell in row.strip("|").split("|")]
-    assert cells[:7] == [
+    assert cells[:9] == [
         "c",
         "0, 1",
         "+10.0 [+10.0, +10.0]",
@@ -109,6 +109,9 @@ def test_the_interval_table_pairs_each_room_with_itself():
         "+20.0 [+20.0, +20.0]",
         "+20.0 / +20.0",
         "+10.0 [+10.0, +10.0]",
+        # against the mean of epochs 1 and 2 (the pre-trained model is no fine-tuned checkpoint): 5 below it
+        "-5.0 [-5.0, -5.0]",
+        "-5.0 / -5.0",
     ]
 
 
