@@ -34,6 +34,7 @@ Named parts, each within an hour on 2 cores:
     .venv/bin/python -m benchmarks.selection --part test_default_adapt --write  # the reported numbers: test seeds
     .venv/bin/python -m benchmarks.selection --part test_bound --write  # the supervised bound on the same test seeds
     .venv/bin/python -m benchmarks.selection --part test_paper_recipe --write  # the paper's recipe, same test seeds
+    .venv/bin/python -m benchmarks.selection --part mean_teacher_rates --write  # SSLayout360-ST's rate, on dev
     # mlc adapt on 20 x 24 rooms captured exactly and under --preset real-capture, held out on shifted rooms
     .venv/bin/python -m benchmarks.selection --part real_capture --write
     # the same under the doorways alone and the walk alone, beside the exact capture
@@ -159,6 +160,8 @@ OTHER_RECIPES = (
     ("median+WBC", {"aggregate": "median", "loss": "wbc"}),
     ("ray casting+WBC", {"aggregate": "ray_casting", "loss": "wbc"}),
 )
+# At 3e-4 SSLayout360-ST's best checkpoint was the pre-trained model in every seed (part methods): lower rates.
+MEAN_TEACHER_RATES = (1e-5, 3e-5, 1e-4)
 PAPER_RECIPE = tuple(
     replace(adapt_recipe(f"{regime}, median+WBC", rooms, views, epochs=10), **dict(OTHER_RECIPES)["median+WBC"])
     for regime, rooms, views in REGIMES
@@ -330,6 +333,20 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
             for name in ("exact", "real-capture")
         )
         + (CAPTURED["exact"], CAPTURED["real-capture"]),
+        DEV,
+    ),
+    # Issue 25, item 4: SSLayout360-ST (mean teacher) at its own rates, 10 epochs, in both regimes, beside mlc adapt's
+    # defaults; dev chooses its rate (its label-free pick over the rates is what a user of it would get).
+    "mean_teacher_rates": (
+        tuple(
+            replace(
+                adapt_recipe(f"{regime}, SSLayout360-ST", rooms, views, epochs=10),
+                method="SSLayout360-ST",
+                learning_rates=MEAN_TEACHER_RATES,
+            )
+            for regime, rooms, views in REGIMES
+        )
+        + DEFAULT_ADAPT,
         DEV,
     ),
     "quick": ((Capture("quick", rooms=2, views=3, epochs=1, held_out_rooms=3),), (0,)),
@@ -750,9 +767,9 @@ def variant_table(runs: list[dict], candidate: str, variants: list[str]) -> list
 
 
 def recipe_table(runs: list[dict], candidate: str, reference: str = "mode+L1") -> list[str]:
-    """Per capture of another recipe: the held-out and adapted-room 2D IoU of its pick by ``candidate`` minus the pick
-    of the ``reference`` recipe in the same regime (the first word of a capture's name), room by room on the seeds
-    both ran, with its interval."""
+    """Per capture of another recipe or method (not the supervised bound): the held-out and adapted-room 2D IoU of
+    its pick by ``candidate`` minus the pick of the ``reference`` recipe in the same regime (the first word of a
+    capture's name), room by room on the seeds both ran, with its interval."""
     lines = [
         (
             f"| capture | seeds | held-out: this recipe minus {reference}, points [95% interval] | per seed |"
@@ -760,7 +777,7 @@ def recipe_table(runs: list[dict], candidate: str, reference: str = "mode+L1") -
         ),
         "|---|---|---|---|---|---|",
     ]
-    for capture in dict.fromkeys(r["capture"] for r in runs if r["method"] == "360-MLC"):
+    for capture in dict.fromkeys(r["capture"] for r in runs if r["method"] != "supervised"):
         baseline = f"{capture.split(',')[0]}, {reference}"
         if capture == baseline:
             continue
@@ -1047,11 +1064,11 @@ def render(part: str, runs: list[dict], seconds: float | None) -> str:
             *(
                 [
                     "",
-                    "Other recipes against mlc adapt's at the same rate and budget (each at its own pick):",
+                    "Other recipes and methods against mlc adapt's at the same budget (each at its own pick):",
                     "",
                     *recipe_table(runs, DEFAULT_SELECTION),
                 ]
-                if per_room and len({(c.aggregate, c.loss) for c in captures if c.method == "360-MLC"}) > 1
+                if per_room and len({(c.method, c.aggregate, c.loss) for c in captures if c.method != "supervised"}) > 1
                 else []
             ),
             *(
