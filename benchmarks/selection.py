@@ -658,7 +658,8 @@ def paired_rooms(runs: list[dict], capture: str, candidate: str) -> dict[str, di
         chosen = pick(checkpoints, candidate)
         oracle = max(checkpoints, key=lambda row: row["held_out_iou_2d"])
         first = group[0]["epochs"][0]
-        tuned = [row["held_out_rooms"] for row in checkpoints if (row.get("round", 1), row["epoch"]) != (1, 0)]
+        # Every round's epochs from 1: a round's epoch 0 is the model it starts from, counted once already.
+        tuned = [row["held_out_rooms"] for row in checkpoints if row["epoch"] > 0]
         pairs["held_out"][seed] = (chosen["held_out_rooms"], first["held_out_rooms"])
         pairs["adapted"][seed] = (chosen["adapted_rooms"], first["adapted_rooms"])
         pairs["below"][seed] = (oracle["held_out_rooms"], chosen["held_out_rooms"])
