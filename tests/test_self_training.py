@@ -156,12 +156,37 @@ def test_wbc_and_l1_both_train(unlabelled_rooms, tmp_path):
 def test_the_teacher_follows_the_ema_formula():
     torch.manual_seed(2)
     student, teacher = HorizonNet(TINY), HorizonNet(TINY)
+    for buffer in student.buffers():
+        buffer.fill_(5)
     before = [t.detach().clone() for t in teacher.parameters()]
+    buffers_before = [t.detach().clone() for t in teacher.buffers()]
     ema_update(teacher, student, decay=0.9)
     for t, b, s in zip(teacher.parameters(), before, student.parameters()):
         torch.testing.assert_close(t, 0.9 * b + 0.1 * s)
-    for t, s in zip(teacher.buffers(), student.buffers()):
-        torch.testing.assert_close(t, s)
+    # Batch-norm statistics are the teacher's own, not the student's of perturbed images.
+    for t, b in zip(teacher.buffers(), buffers_before):
+        torch.testing.assert_close(t, b)
+
+
+def test_the_teachers_statistics_are_of_the_unperturbed_images(unlabelled_rooms, tmp_path):
+    """At rate 0 the weights stay put, so a teacher's checkpoint differs only if the student's noise reached it."""
+    checkpoints = []
+    for noise in (0.0, 0.3):
+        torch.manual_seed(3)
+        record = mean_teacher_train(
+            HorizonNet(TINY),
+            unlabelled_rooms,
+            tmp_path / f"noise{noise}",
+            MeanTeacherConfig(epochs=1, batch_size=3, lr=0.0, noise_std=noise),
+        )
+        checkpoints.append(load_horizonnet(record.epochs[1].checkpoint))
+    pretrained = HorizonNet(TINY)
+    moved = [
+        not torch.equal(a, b) for a, b in zip(checkpoints[0].buffers(), pretrained.buffers()) if a.is_floating_point()
+    ]
+    assert any(moved), "the teacher's statistics did not follow the target images"
+    for quiet, noisy in zip(checkpoints[0].state_dict().values(), checkpoints[1].state_dict().values()):
+        torch.testing.assert_close(quiet, noisy)
 
 
 def test_mean_teacher_runs_with_and_without_source_labels(unlabelled_rooms, tmp_path, tiny_source_samples):

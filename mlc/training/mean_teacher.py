@@ -2,9 +2,13 @@
 
 Student and teacher are the same HorizonNet; the teacher's weights are the exponential moving
 average of the student's (``t <- decay * t + (1 - decay) * s`` after every step, decay 0.999).
-On each unlabelled target image both see the same geometric augmentation (flip, rotation) but
-different photometric perturbations (gamma, luminance, sensor noise), and the student is pulled
-towards the teacher's boundaries with an L1 consistency loss. SSLayout360-ST uses no labels;
+On each unlabelled target image both see the same geometric augmentation (flip, rotation); the
+student sees a photometric perturbation of it (gamma, sensor noise) and is pulled towards the
+teacher's boundaries on the image as it is with an L1 consistency loss. The teacher's batch-norm
+statistics are its own, from the unperturbed images: perturbing both views and copying the
+student's statistics (our first reading of SSLayout360) cost the teacher 2.5 points of held-out
+2D IoU after one epoch at any rate: statistics of noisy images do not fit the clean ones it is
+scored on (BENCHMARKS.md, part mean_teacher_rates). SSLayout360-ST uses no labels;
 SSLayout360 adds the supervised L1 loss on labelled source frames, one source batch per target
 batch. Selection is the same as 360-MLC's: the epoch with the lowest H_MLC on the training rooms.
 """
@@ -45,8 +49,8 @@ class MeanTeacherConfig:
     grad_clip_inf_norm: float = 3.0
     ema_decay: float = 0.999
     consistency_weight: float = 1.0
-    noise_std: float = 0.02  # photometric noise of the two views, in [0, 1] image units
-    gamma_range: tuple[float, float] = (0.8, 1.25)
+    noise_std: float = 0.02  # sensor noise of the student's view, in [0, 1] image units
+    gamma_range: tuple[float, float] = (0.8, 1.25)  # of the student's view
     selection: str = DEFAULT_SELECTION  # the label-free score that selects the epoch (mlc.selection)
     seed: int = 0
     augmentation: Augmentation = field(
@@ -60,11 +64,10 @@ class MeanTeacherConfig:
 
 @torch.no_grad()
 def ema_update(teacher: torch.nn.Module, student: torch.nn.Module, decay: float) -> None:
-    """``teacher <- decay * teacher + (1 - decay) * student`` for parameters; buffers are copied."""
+    """``teacher <- decay * teacher + (1 - decay) * student`` for parameters; the teacher's buffers (batch-norm
+    statistics) stay its own, kept by its forward passes."""
     for t, s in zip(teacher.parameters(), student.parameters()):
         t.mul_(decay).add_(s.detach(), alpha=1.0 - decay)
-    for t, s in zip(teacher.buffers(), student.buffers()):
-        t.copy_(s)
 
 
 def photometric(images: torch.Tensor, config: MeanTeacherConfig, generator: torch.Generator) -> torch.Tensor:
@@ -123,12 +126,12 @@ def mean_teacher_train(
         start = time.perf_counter()
         target.set_epoch(epoch)
         student.train()
-        teacher.train()  # dropout and batch statistics as the student sees them
+        teacher.train()  # dropout as the student's, and its running statistics of the unperturbed target images
         losses = []
         for batch in target_loader:
             images = batch["image"].to(device)
             with torch.no_grad():
-                teacher_bon, _ = teacher(photometric(images, config, generator))
+                teacher_bon, _ = teacher(images)
             student_bon, _ = student(photometric(images, config, generator))
             loss = config.consistency_weight * (student_bon - teacher_bon).abs().mean()
             if source_batches is not None:
