@@ -168,25 +168,21 @@ def test_the_teacher_follows_the_ema_formula():
         torch.testing.assert_close(t, b)
 
 
-def test_the_teachers_statistics_are_of_the_unperturbed_images(unlabelled_rooms, tmp_path):
-    """At rate 0 the weights stay put, so a teacher's checkpoint differs only if the student's noise reached it."""
-    checkpoints = []
-    for noise in (0.0, 0.3):
-        torch.manual_seed(3)
-        record = mean_teacher_train(
-            HorizonNet(TINY),
-            unlabelled_rooms,
-            tmp_path / f"noise{noise}",
-            MeanTeacherConfig(epochs=1, batch_size=3, lr=0.0, noise_std=noise),
-        )
-        checkpoints.append(load_horizonnet(record.epochs[1].checkpoint))
-    pretrained = HorizonNet(TINY)
-    moved = [
-        not torch.equal(a, b) for a, b in zip(checkpoints[0].buffers(), pretrained.buffers()) if a.is_floating_point()
-    ]
-    assert any(moved), "the teacher's statistics did not follow the target images"
-    for quiet, noisy in zip(checkpoints[0].state_dict().values(), checkpoints[1].state_dict().values()):
-        torch.testing.assert_close(quiet, noisy)
+def test_the_mean_teacher_keeps_the_pretrained_batch_norm_statistics(unlabelled_rooms, tmp_path):
+    torch.manual_seed(3)
+    student = HorizonNet(TINY)
+    for module in student.modules():  # statistics no fresh model has, as a pre-trained one's
+        if isinstance(module, torch.nn.BatchNorm2d):
+            module.running_mean.normal_()
+            module.running_var.uniform_(0.5, 2.0)
+    pretrained = {k: v.clone() for k, v in student.state_dict().items() if "running" in k}
+    record = mean_teacher_train(
+        student, unlabelled_rooms, tmp_path, MeanTeacherConfig(epochs=1, batch_size=3, lr=1e-3, noise_std=0.3)
+    )
+    teacher = load_horizonnet(record.epochs[1].checkpoint).state_dict()
+    for name, statistic in pretrained.items():
+        torch.testing.assert_close(teacher[name], statistic, msg=name)
+        torch.testing.assert_close(student.state_dict()[name], statistic, msg=name)
 
 
 def test_mean_teacher_runs_with_and_without_source_labels(unlabelled_rooms, tmp_path, tiny_source_samples):

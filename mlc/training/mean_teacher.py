@@ -4,13 +4,16 @@ Student and teacher are the same HorizonNet; the teacher's weights are the expon
 average of the student's (``t <- decay * t + (1 - decay) * s`` after every step, decay 0.999).
 On each unlabelled target image both see the same geometric augmentation (flip, rotation); the
 student sees a photometric perturbation of it (gamma, sensor noise) and is pulled towards the
-teacher's boundaries on the image as it is with an L1 consistency loss. The teacher's batch-norm
-statistics are its own, from the unperturbed images: perturbing both views and copying the
-student's statistics (our first reading of SSLayout360) cost the teacher 2.5 points of held-out
-2D IoU after one epoch at any rate: statistics of noisy images do not fit the clean ones it is
-scored on (BENCHMARKS.md, part mean_teacher_rates). SSLayout360-ST uses no labels;
+teacher's boundaries on the image as it is with an L1 consistency loss. SSLayout360-ST uses no labels;
 SSLayout360 adds the supervised L1 loss on labelled source frames, one source batch per target
 batch. Selection is the same as 360-MLC's: the epoch with the lowest H_MLC on the training rooms.
+
+Batch norm keeps the pre-trained statistics in both networks (``freeze_batch_norm``), measured on
+dev seed 0 (BENCHMARKS.md, part mean_teacher_rates): statistics re-estimated on the adapted rooms'
+images alone, without a weight update, cost 0.9 (40 rooms x 6 views) and 2.9 (16 x 24) points of
+held-out 2D IoU, and the consistency loss never won them back (360-MLC's pseudo-labels do: frozen,
+its dense run lost about 2 points). Perturbing both views and copying the student's statistics, of
+noisy images, cost another 2.5.
 """
 
 from __future__ import annotations
@@ -70,6 +73,13 @@ def ema_update(teacher: torch.nn.Module, student: torch.nn.Module, decay: float)
         t.mul_(decay).add_(s.detach(), alpha=1.0 - decay)
 
 
+def freeze_batch_norm(model: torch.nn.Module) -> None:
+    """Put every batch-norm layer of ``model`` in eval mode: it normalises with, and keeps, its running statistics."""
+    for module in model.modules():
+        if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
+            module.eval()
+
+
 def photometric(images: torch.Tensor, config: MeanTeacherConfig, generator: torch.Generator) -> torch.Tensor:
     """A random gamma per image and Gaussian noise: a perturbed view with the same geometry."""
     low, high = config.gamma_range
@@ -126,7 +136,9 @@ def mean_teacher_train(
         start = time.perf_counter()
         target.set_epoch(epoch)
         student.train()
-        teacher.train()  # dropout as the student's, and its running statistics of the unperturbed target images
+        teacher.train()  # dropout as the student's
+        freeze_batch_norm(student)
+        freeze_batch_norm(teacher)
         losses = []
         for batch in target_loader:
             images = batch["image"].to(device)
