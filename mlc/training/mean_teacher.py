@@ -12,7 +12,7 @@ Batch norm keeps the pre-trained statistics in both networks (``freeze_batch_nor
 dev seed 0 (BENCHMARKS.md, part mean_teacher_rates): statistics re-estimated on the adapted rooms'
 images alone, without a weight update, cost 0.9 (40 rooms x 6 views) and 2.9 (16 x 24) points of
 held-out 2D IoU, and the consistency loss never won them back (360-MLC's pseudo-labels do: frozen,
-its dense run lost about 2 points). Perturbing both views and copying the student's statistics, of
+its dense run averaged 2 points less). Perturbing both views and copying the student's statistics, of
 noisy images, cost another 2.5.
 """
 
