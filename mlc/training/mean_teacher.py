@@ -11,9 +11,9 @@ batch. Selection is the same as 360-MLC's: the epoch with the lowest H_MLC on th
 Batch norm keeps the pre-trained statistics in both networks (``freeze_batch_norm``), measured on
 dev seed 0 (BENCHMARKS.md, part mean_teacher_rates): statistics re-estimated on the adapted rooms'
 images alone, without a weight update, cost 0.9 (40 rooms x 6 views) and 2.9 (16 x 24) points of
-held-out 2D IoU, and the consistency loss never won them back (360-MLC's pseudo-labels do: frozen,
-its dense run averaged 2 points less). Perturbing both views and copying the student's statistics, of
-noisy images, cost another 2.5.
+held-out 2D IoU, and the consistency loss never won them back (360-MLC's fine-tune keeps its
+re-estimated ones: frozen, its dense run averaged 2 points less). Perturbing both views and copying
+the student's statistics, of noisy images, cost another 2.5.
 """
 
 from __future__ import annotations
@@ -68,7 +68,7 @@ class MeanTeacherConfig:
 @torch.no_grad()
 def ema_update(teacher: torch.nn.Module, student: torch.nn.Module, decay: float) -> None:
     """``teacher <- decay * teacher + (1 - decay) * student`` for parameters; the teacher's buffers (batch-norm
-    statistics) stay its own, kept by its forward passes."""
+    statistics) are left as they are."""
     for t, s in zip(teacher.parameters(), student.parameters()):
         t.mul_(decay).add_(s.detach(), alpha=1.0 - decay)
 
@@ -76,7 +76,7 @@ def ema_update(teacher: torch.nn.Module, student: torch.nn.Module, decay: float)
 def freeze_batch_norm(model: torch.nn.Module) -> None:
     """Put every batch-norm layer of ``model`` in eval mode: it normalises with, and keeps, its running statistics."""
     for module in model.modules():
-        if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
+        if isinstance(module, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d, torch.nn.BatchNorm3d)):
             module.eval()
 
 
