@@ -162,8 +162,8 @@ OTHER_RECIPES = (
 )
 # SSLayout360-ST's rates. With its batch-norm statistics re-estimated (before mlc.training.mean_teacher froze them)
 # it stayed within a point of the pre-trained model at 1e-5, 3e-5 and 1e-4 alike; frozen, it still rose at every
-# epoch at 1e-4 (dev seed 0, dense), so the sweep goes up to 3e-4.
-MEAN_TEACHER_RATES = (3e-5, 1e-4, 3e-4)
+# epoch at 1e-4 (dev seed 0, dense), so the sweep went up to 3e-4, and to 1e-3 when 3e-4 was best.
+MEAN_TEACHER_RATES = (3e-5, 1e-4, 3e-4, 1e-3)
 PAPER_RECIPE = tuple(
     replace(adapt_recipe(f"{regime}, median+WBC", rooms, views, epochs=10), **dict(OTHER_RECIPES)["median+WBC"])
     for regime, rooms, views in REGIMES
