@@ -35,6 +35,8 @@ Named parts, each within an hour on 2 cores:
     .venv/bin/python -m benchmarks.selection --part test_bound --write  # the supervised bound on the same test seeds
     .venv/bin/python -m benchmarks.selection --part test_paper_recipe --write  # the paper's recipe, same test seeds
     .venv/bin/python -m benchmarks.selection --part mean_teacher_rates --write  # SSLayout360-ST's rate, on dev
+    # SSLayout360-ST at the rate dev chose, beside mlc adapt's defaults on the same test seeds
+    .venv/bin/python -m benchmarks.selection --part test_mean_teacher --write
     # mlc adapt on 20 x 24 rooms captured exactly and under --preset real-capture, held out on shifted rooms
     .venv/bin/python -m benchmarks.selection --part real_capture --write
     # the same under the doorways alone and the walk alone, beside the exact capture
@@ -164,6 +166,17 @@ OTHER_RECIPES = (
 # it stayed within a point of the pre-trained model at 1e-5, 3e-5 and 1e-4 alike; frozen, it still rose at every
 # epoch at 1e-4 (dev seed 0, dense), so the sweep went up to 3e-4, and to 1e-3 when 3e-4 was best.
 MEAN_TEACHER_RATES = (3e-5, 1e-4, 3e-4, 1e-3)
+# The rate dev chose from them (part mean_teacher_rates, seeds 0 and 1): its free_space pick was the best of the four
+# in both regimes and seeds.
+MEAN_TEACHER_RATE = 3e-4
+MEAN_TEACHER = tuple(
+    replace(
+        adapt_recipe(f"{regime}, SSLayout360-ST", rooms, views, epochs=10),
+        method="SSLayout360-ST",
+        learning_rates=(MEAN_TEACHER_RATE,),
+    )
+    for regime, rooms, views in REGIMES
+)
 PAPER_RECIPE = tuple(
     replace(adapt_recipe(f"{regime}, median+WBC", rooms, views, epochs=10), **dict(OTHER_RECIPES)["median+WBC"])
     for regime, rooms, views in REGIMES
@@ -340,17 +353,12 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
     # Issue 25, item 4: SSLayout360-ST (mean teacher) at its own rates, 10 epochs, in both regimes, beside mlc adapt's
     # defaults; dev chooses its rate (its label-free pick over the rates is what a user of it would get).
     "mean_teacher_rates": (
-        tuple(
-            replace(
-                adapt_recipe(f"{regime}, SSLayout360-ST", rooms, views, epochs=10),
-                method="SSLayout360-ST",
-                learning_rates=MEAN_TEACHER_RATES,
-            )
-            for regime, rooms, views in REGIMES
-        )
-        + DEFAULT_ADAPT,
+        tuple(replace(capture, learning_rates=MEAN_TEACHER_RATES) for capture in MEAN_TEACHER) + DEFAULT_ADAPT,
         DEV,
     ),
+    # Issue 25, item 4: SSLayout360-ST at the rate dev chose, on the same test seeds beside the runs of
+    # test_default_adapt.
+    "test_mean_teacher": (DEFAULT_ADAPT + MEAN_TEACHER, benchmark_seeds("test", 5)),
     "quick": ((Capture("quick", rooms=2, views=3, epochs=1, held_out_rooms=3),), (0,)),
 }
 

@@ -54,6 +54,17 @@ def table_rows(output: str) -> list[str]:
     return [line for line in output.splitlines() if line.startswith("|")]
 
 
+def test_only_the_parts_named_test_read_the_test_seeds():
+    from benchmarks.protocol import SEEDS
+    from benchmarks.selection import MEAN_TEACHER_RATE, MEAN_TEACHER_RATES, PARTS
+
+    for part, (_, seeds) in PARTS.items():
+        split = "test" if part.startswith("test_") else "dev"
+        assert set(seeds) <= set(SEEDS[split]), f"part {part} runs seeds {seeds} outside {split}"
+    # The baseline's test rate is one dev swept.
+    assert MEAN_TEACHER_RATE in MEAN_TEACHER_RATES
+
+
 def test_each_round_is_picked_by_the_score_its_run_ran():
     from benchmarks.selection import rounds_table
 
