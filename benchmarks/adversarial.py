@@ -10,6 +10,8 @@ worse than every copy, and rises with a realistic error (smooth per-view errors 
 
     .venv/bin/python -m benchmarks.adversarial            # print the table (about a minute)
     .venv/bin/python -m benchmarks.adversarial --write    # and write BENCHMARKS.md and the per-room CSV
+    # issue 25's target, once, on 5 test seeds (after dev chose the default score)
+    .venv/bin/python -m benchmarks.adversarial --split test --seeds 5 --write
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ SHAPES = ("box", "L", "U", "convex")
 WRONG = ("convex hull", "grown 10%", "shrunk 10%", "rotated 3 deg", "rounded corners", "frame 0 everywhere", "horizon")
 ERRORS = (0.0, 0.01, 0.02, 0.04, 0.08)  # radians: amplitude of the smooth per-view errors
 TOLERANCE = 1e-3  # relative: "no worse up to discretisation"
-RESULTS = Path(__file__).resolve().parent / "results" / "adversarial_rooms.csv"
+RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def footprint(shape: str, rng: np.random.Generator) -> np.ndarray:
@@ -188,23 +190,29 @@ def summary(rows: list[dict]) -> list[str]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rooms", type=int, default=10, help="rooms per shape and seed")
-    parser.add_argument("--seeds", type=int, default=3, help="dev seeds")
+    parser.add_argument("--split", choices=("dev", "test"), default="dev", help="the seeds' split (test: report only)")
+    parser.add_argument("--seeds", type=int, default=3, help="seeds of the split")
     parser.add_argument("--write", action="store_true")
     args = parser.parse_args()
-    seeds = benchmark_seeds("dev", args.seeds)
+    seeds = benchmark_seeds(args.split, args.seeds)
     rows = suite(seeds, args.rooms)
     lines = summary(rows)
     print("\n".join(lines))
     if args.write:
-        RESULTS.parent.mkdir(parents=True, exist_ok=True)
-        with RESULTS.open("w", newline="") as out:
+        suffix = "" if args.split == "dev" else f"_{args.split}"
+        csv_path = RESULTS / f"adversarial_rooms{suffix}.csv"
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        with csv_path.open("w", newline="") as out:
             writer = csv.DictWriter(out, fieldnames=list(rows[0]))
             writer.writeheader()
             writer.writerows(rows)
         rooms = len(seeds) * len(SHAPES) * args.rooms
+        command = "python -m benchmarks.adversarial" + (
+            "" if args.split == "dev" else f" --split test --seeds {args.seeds}"
+        )
         write_section(
-            "adversarial",
-            f"{rooms} analytic rooms ({', '.join(SHAPES)}; {args.rooms} per shape and dev seed"
+            f"adversarial{suffix}",
+            f"{rooms} analytic rooms ({', '.join(SHAPES)}; {args.rooms} per shape and {args.split} seed"
             f" {', '.join(map(str, seeds))}), {VIEWS} views at W = {WIDTH}, exact boundaries. Each column: the share of"
             " rooms whose exact layout scores no worse (within 0.1%) than the copy (the convex hull: of the L and U"
             " rooms), which is consistent across the"
@@ -212,8 +220,8 @@ def main() -> None:
             " (frame 0's boundary in every frame; 80% of the columns at the horizon). Rises with error: the score"
             f" grows at every step of smooth per-view errors of {', '.join(f'{a:g}' for a in ERRORS[1:])} rad. All:"
             " both, for every copy. ms per room: the median time of one score of one layout (8 views x 256 columns),"
-            " alone on the machine. Per-room scores: `benchmarks/results/adversarial_rooms.csv`. Command:"
-            " `.venv/bin/python -m benchmarks.adversarial --write`.\n\n" + "\n".join(lines),
+            f" alone on the machine. Per-room scores: `benchmarks/results/{csv_path.name}`. Command:"
+            f" `.venv/bin/{command} --write`.\n\n" + "\n".join(lines),
         )
 
 

@@ -3,8 +3,9 @@
 Per dev seed, the same target rooms (``data_seed("adapted", s)``) are written once per condition:
 exact and scattered (the reference), then each condition alone, then ``--preset real-capture``.
 On each: the shipped model's predictions and their multi-view pseudo-labels (median, mode, ray
-casting; fused with the *written* poses and camera heights, so pose errors count), scored with GT
-2D IoU per room. Every condition is compared with the reference room by room (the same rooms; a
+casting; fused with the *written* poses and camera heights, so pose errors count; the median and
+mode also with votes weighted by their distance from the camera that cast them, ``d^-k``), scored
+with GT 2D IoU per room. Every condition is compared with the reference room by room (the same rooms; a
 walk moves the cameras, the other conditions keep them), with a 95% bootstrap interval over
 seeds, then rooms (:mod:`benchmarks.protocol`). Per-room rows go to
 ``benchmarks/results/capture_conditions_rooms.csv``.
@@ -32,7 +33,18 @@ from mlc.scenes import load_split
 from mlc.synth.generate import PRESETS, SynthConfig, generate_dataset
 
 RESULTS = Path(__file__).resolve().parent / "results"
-AGGREGATES = ("median", "mode", "ray_casting")
+# The pseudo-labels scored: name -> (aggregate, the votes' distance power of mlc.pseudo_labels; 0: every vote alike).
+LABELS: dict[str, tuple[str, float]] = {
+    "median": ("median", 0.0),
+    "mode": ("mode", 0.0),
+    "ray_casting": ("ray_casting", 0.0),
+    "median d^-2": ("median", 2.0),
+    "mode d^-1": ("mode", 1.0),
+    "mode d^-2": ("mode", 2.0),
+    "mode d^-4": ("mode", 4.0),
+}
+# Each weighted label against the same aggregate with every vote alike, in the second table.
+WEIGHTED = {name: aggregate for name, (aggregate, power) in LABELS.items() if power}
 # Each condition alone at the preset's value (clutter, which the preset leaves off, at a third of the walls), then all.
 CONDITIONS: dict[str, dict] = {
     "exact, scattered": {},
@@ -66,8 +78,8 @@ def condition_rows(root: Path, condition: str, seed: int, rooms: int, views: int
     """Per room of ``seed`` written under ``condition``: GT 2D IoU of the predictions and of each pseudo-label."""
     scenes, predictions = condition_rooms(root, condition, seed, model, rooms, views, height)
     scored = {"predictions": score_predictions(scenes, predictions).per_room}
-    for aggregate in AGGREGATES:
-        scored[aggregate] = score_pseudo_labels(scenes, predictions, aggregate).per_room
+    for name, (aggregate, power) in LABELS.items():
+        scored[name] = score_pseudo_labels(scenes, predictions, aggregate, distance_power=power).per_room
     return [
         {
             "condition": condition,
@@ -88,7 +100,7 @@ def by_seed(rows: list[dict], condition: str, what: str) -> list[list[float]]:
 
 def table(rows: list[dict]) -> list[str]:
     """Per condition: each quantity's mean 2D IoU and its paired difference from the reference, with intervals."""
-    whats = ("predictions", *AGGREGATES)
+    whats = ("predictions", *LABELS)
     lines = [
         "| condition | "
         + " | ".join(f"{w.replace('_', ' ')}: 2D IoU (%), minus the exact capture [95% interval]" for w in whats)
@@ -111,13 +123,15 @@ def table(rows: list[dict]) -> list[str]:
 
 
 def labels_table(rows: list[dict]) -> list[str]:
-    """Per condition: ray casting and the mode against the median, room by room (where ray casting should pay)."""
-    lines = ["| condition | ray casting minus median, points [95% interval] | mode minus median |", "|---|---|---|"]
+    """Per condition, room by room: ray casting and the mode against the median (where ray casting should pay), and
+    each weighted vote against the same aggregate with every vote alike."""
+    pairs = [("ray_casting", "median"), ("mode", "median"), *WEIGHTED.items()]
+    header = " | ".join(f"{what.replace('_', ' ')} minus {base}, points [95% interval]" for what, base in pairs)
+    lines = [f"| condition | {header} |", "|---|" + "---|" * len(pairs)]
     for condition in dict.fromkeys(r["condition"] for r in rows):
-        median = by_seed(rows, condition, "median")
         cells = []
-        for what in ("ray_casting", "mode"):
-            d = paired_interval(by_seed(rows, condition, what), median)
+        for what, base in pairs:
+            d = paired_interval(by_seed(rows, condition, what), by_seed(rows, condition, base))
             cells.append(f"{points(d.mean)} [{points(d.low)}, {points(d.high)}]")
         lines.append(f"| {condition} | " + " | ".join(cells) + " |")
     return lines
@@ -156,7 +170,10 @@ def main() -> None:
             "",
             *table(rows),
             "",
-            "Which pseudo-label pays under which condition (each minus the median, room by room):",
+            (
+                "Which pseudo-label pays under which condition (room by room; `d^-k`: each vote weighted by its"
+                " distance from the camera that cast it, to the power -k):"
+            ),
             "",
             *labels_table(rows),
         ]

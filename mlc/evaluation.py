@@ -71,11 +71,15 @@ def score_pseudo_labels(
     predictions: dict[str, np.ndarray],
     aggregate: str,
     ray_casting: RayCastingConfig = RayCastingConfig(),
+    distance_power: float = 0.0,
 ) -> Evaluation:
-    """Score the multi-view pseudo-labels (``aggregate``; ``ray_casting`` its settings) that ``predictions``
-    give, fused with each room's written poses and camera heights, against the rooms' labels."""
+    """Score the multi-view pseudo-labels (``aggregate``; ``ray_casting`` its settings, ``distance_power`` its
+    votes' weighting) that ``predictions`` give, fused with each room's written poses and camera heights, against
+    the rooms' labels."""
     labels = {
-        name: multiview_pseudo_labels(predictions[name], room.poses, room.cam_h, aggregate, ray_casting=ray_casting).phi
+        name: multiview_pseudo_labels(
+            predictions[name], room.poses, room.cam_h, aggregate, ray_casting=ray_casting, distance_power=distance_power
+        ).phi
         for name, room in rooms.items()
     }
     return score_predictions(rooms, labels)

@@ -8,6 +8,14 @@ resolution, H = W / 2, as the official implementation does), ``std`` is their po
 standard deviation and ``support`` their count. A column with no vote keeps the frame's own
 estimate, with ``std = NaN`` and ``support = 0``.
 
+With ``distance_power`` k > 0 each vote weighs ``d^-k``, ``d`` the horizontal distance of the
+voting point from the camera that saw it: a boundary's angular error grows into a depth error
+about ``d^2 / cam_h`` times larger, so near views are the better witnesses, and the floor seen
+far away through a doorway counts little. The median and mode become the weighted median (ties
+of the cumulative weight at half average the two values, as the plain median does) and the
+heaviest row, the mean and ``std`` the weighted ones; the weights' scale cancels, so poses known
+up to scale give the same labels. k = 0 is the paper's vote, every vote alike.
+
 Points that cannot be lifted (a floor boundary at or above the horizon, a ceiling boundary at
 or below it, NaN values) cast no vote: a frame whose boundaries are all NaN still receives
 pseudo-labels from the others but contributes nothing.
@@ -26,7 +34,7 @@ from typing import Literal
 import numba
 import numpy as np
 
-from mlc.geometry import boundaries_to_world, centred_world_to_camera, check_boundaries, check_poses
+from mlc.geometry import boundaries_to_world, centred_world_to_camera, check_boundaries, check_poses, lift_boundaries
 from mlc.ray_casting import RayCastingConfig, ray_cast_boundaries
 from mlc.threads import start_numba_threads
 
@@ -58,6 +66,7 @@ def multiview_pseudo_labels(
     aggregate: Aggregate = "median",
     memory_budget_bytes: int = DEFAULT_MEMORY_BUDGET,
     ray_casting: RayCastingConfig = RayCastingConfig(),
+    distance_power: float = 0.0,
 ) -> PseudoLabels:
     """Pseudo-labels for every frame of one room.
 
@@ -65,11 +74,17 @@ def multiview_pseudo_labels(
     ``poses``: (N, 4, 4) camera-to-world; ``cam_h``: (N,) camera heights in pose units.
     ``aggregate="ray_casting"``: the closest-surface consensus of :mod:`mlc.ray_casting`
     (with ``ray_casting``) instead of a per-column statistic of the votes.
-    Raises ``ValueError`` for fewer than 2 frames, mismatched shapes, non-rigid poses or
-    non-positive camera heights.
+    ``distance_power``: each vote weighs ``d^-distance_power`` (module docstring); 0, every
+    vote alike. Raises ``ValueError`` for fewer than 2 frames, mismatched shapes, non-rigid
+    poses, non-positive camera heights, or a negative or non-finite ``distance_power``
+    (or a non-zero one with ray casting, which keeps the closest surface instead of weighing).
     """
     if aggregate not in AGGREGATES:
         raise ValueError(f"aggregate must be one of {AGGREGATES}, got {aggregate!r}")
+    if not (np.isfinite(distance_power) and distance_power >= 0):
+        raise ValueError(f"distance_power must be finite and at least 0, got {distance_power}")
+    if aggregate == "ray_casting" and distance_power:
+        raise ValueError("distance_power weighs the votes of median, mean and mode; ray casting does not vote")
     if aggregate == "ray_casting":
         start = (
             phi_coords
@@ -85,6 +100,7 @@ def multiview_pseudo_labels(
     start_numba_threads()
 
     world = boundaries_to_world(phi_coords, poses, cam_h)  # (N, 2, W, 3)
+    weights = vote_weights(phi_coords, cam_h, distance_power)  # (N, 2, W); empty when every vote is alike
     # Votes are projected in float32 (SIMD trigonometry, about 1e-7 rad) relative to the
     # cameras' centroid, so that large world coordinates cost no precision.
     centre, rotations, translations = centred_world_to_camera(poses)
@@ -95,18 +111,32 @@ def multiview_pseudo_labels(
     support_out = np.zeros(phi_coords.shape, dtype=np.int32)
     for boundary in range(2):
         sources = world[:, boundary].reshape(-1, 3)
-        sources = sources[np.isfinite(sources).all(axis=1)] - centre
+        liftable = np.isfinite(sources).all(axis=1)
+        sources = sources[liftable] - centre
         sources_t = np.ascontiguousarray(sources.T, dtype=np.float32)  # (3, P)
+        source_weights = weights[:, boundary].reshape(-1)[liftable] if weights.size else weights.reshape(0)
         chunk = max(1, memory_budget_bytes // (max(len(sources), 1) * _BYTES_PER_VOTE))
         for start in range(0, n_frames, chunk):
             targets = slice(start, min(start + chunk, n_frames))
             column_coords, phi = _project_votes(rotations[targets], translations[targets], sources_t, width)
-            value, std, support = _aggregate_columns(column_coords, phi, width, code)
+            value, std, support = _aggregate_columns(column_coords, phi, source_weights, width, code)
             voted = support > 0
             phi_out[targets, boundary] = np.where(voted, value, phi_out[targets, boundary])
             std_out[targets, boundary] = np.where(voted, std, np.nan)
             support_out[targets, boundary] = support
     return PseudoLabels(phi=phi_out, std=std_out, support=support_out)
+
+
+def vote_weights(phi_coords: np.ndarray, cam_h: np.ndarray, distance_power: float) -> np.ndarray:
+    """Each boundary point's vote weight ``d^-distance_power`` (float64, (N, 2, W); NaN where it cannot
+    be lifted), ``d`` its horizontal distance from its own camera; an empty array for power 0."""
+    phi_coords, cam_h = check_boundaries(phi_coords, cam_h)
+    if distance_power == 0:
+        return np.empty((0, 2, 0))
+    points = lift_boundaries(phi_coords, cam_h)  # camera frame, y down: x and z are horizontal
+    # At least cam_h / 1000: a point straight below the camera must not weigh infinitely.
+    distance = np.maximum(np.hypot(points[..., 0], points[..., 2]), 1e-3 * cam_h[:, None, None])
+    return distance**-distance_power
 
 
 def _project_votes(
@@ -133,14 +163,16 @@ def _project_votes(
 
 @numba.njit(parallel=True, cache=True)
 def _aggregate_columns(
-    column_coords: np.ndarray, phi: np.ndarray, width: int, aggregate_code: int
+    column_coords: np.ndarray, phi: np.ndarray, weights: np.ndarray, width: int, aggregate_code: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover - compiled
     """Per target and column: aggregated latitude, population std and count of the votes.
 
-    ``column_coords``, ``phi``: (T, P) votes (see ``_project_votes``); ``aggregate_code``:
-    index into ``AGGREGATES``. Columns without a vote have count 0 and value and std 0.
+    ``column_coords``, ``phi``: (T, P) votes (see ``_project_votes``); ``weights``: (P,) each
+    source point's vote weight, or empty for every vote alike; ``aggregate_code``: index into
+    ``AGGREGATES``. Columns without a vote have count 0 and value and std 0.
     """
     n_targets, n_votes = column_coords.shape
+    weighted = weights.size > 0
     height = width // 2
     value = np.zeros((n_targets, width))
     std = np.zeros((n_targets, width))
@@ -155,45 +187,87 @@ def _aggregate_columns(
             starts[col + 1] += 1
         for c in range(width):
             starts[c + 1] += starts[c]
-        # Counting sort by column: each column's votes become one contiguous segment.
+        # Counting sort by column: each column's votes (and weights) become one contiguous segment.
         fill = starts[:width].copy()
         bucketed = np.empty(n_votes)
+        bucketed_weights = np.empty(n_votes if weighted else 0)
         for p in range(n_votes):
             c = cols[p]
             bucketed[fill[c]] = phi[target, p]
+            if weighted:
+                bucketed_weights[fill[c]] = weights[p]
             fill[c] += 1
         for c in range(width):
             lo, hi = starts[c], starts[c + 1]
-            count = hi - lo
-            support[target, c] = count
-            if count == 0:
+            support[target, c] = hi - lo
+            if hi == lo:
                 continue
-            segment = bucketed[lo:hi]
-            total = 0.0
-            for k in range(count):
-                total += segment[k]
-            mean = total / count
-            squares = 0.0
-            for k in range(count):
-                squares += (segment[k] - mean) ** 2
-            std[target, c] = np.sqrt(squares / count)
-            if aggregate_code == 1:
-                value[target, c] = mean
-                continue
-            if aggregate_code == 0:
-                value[target, c] = _median_in_place(segment)
+            if weighted:
+                value[target, c], std[target, c] = _weighted_statistics(
+                    bucketed[lo:hi], bucketed_weights[lo:hi], height, aggregate_code
+                )
             else:
-                segment.sort()
-                # Most voted image row (sorted votes give runs of equal rows); ties: the lowest row.
-                best_row, best_run, run, previous = -1, 0, 0, -1
-                for k in range(count):
-                    row = min(max(int(np.floor((segment[k] / np.pi + 0.5) * height)), 0), height - 1)
-                    run = run + 1 if row == previous else 1
-                    previous = row
-                    if run > best_run:
-                        best_run, best_row = run, row
-                value[target, c] = ((best_row + 0.5) / height - 0.5) * np.pi
+                value[target, c], std[target, c] = _statistics(bucketed[lo:hi], height, aggregate_code)
     return value, std, support
+
+
+@numba.njit(cache=True)
+def _statistics(segment: np.ndarray, height: int, aggregate_code: int) -> tuple[float, float]:  # pragma: no cover
+    """The aggregate and population std of one column's votes, every vote alike (reorders ``segment``)."""
+    count = len(segment)
+    total = 0.0
+    for k in range(count):
+        total += segment[k]
+    mean = total / count
+    squares = 0.0
+    for k in range(count):
+        squares += (segment[k] - mean) ** 2
+    std = np.sqrt(squares / count)
+    if aggregate_code == 1:
+        return mean, std
+    if aggregate_code == 0:
+        return _median_in_place(segment), std
+    segment.sort()
+    return _heaviest_row(segment, np.empty(0), height), std
+
+
+@numba.njit(cache=True)
+def _weighted_statistics(
+    segment: np.ndarray, weights: np.ndarray, height: int, aggregate_code: int
+) -> tuple[float, float]:  # pragma: no cover - compiled
+    """The weighted aggregate and std of one column's votes (weighted median: the first value whose
+    cumulative weight reaches half the total, averaged with the next where it equals half)."""
+    order = np.argsort(segment)
+    values, w = segment[order], weights[order]
+    total = np.sum(w)
+    mean = np.sum(w * values) / total
+    std = np.sqrt(np.sum(w * (values - mean) ** 2) / total)
+    if aggregate_code == 1:
+        return mean, std
+    if aggregate_code != 0:
+        return _heaviest_row(values, w, height), std
+    half, cumulative = 0.5 * total, 0.0
+    for k in range(len(values)):
+        cumulative += w[k]
+        if cumulative >= half * (1 - 1e-12):
+            tied = abs(cumulative - half) <= 1e-12 * total and k + 1 < len(values)
+            return (0.5 * (values[k] + values[k + 1]) if tied else values[k]), std
+    return values[-1], std
+
+
+@numba.njit(cache=True)
+def _heaviest_row(values: np.ndarray, weights: np.ndarray, height: int) -> float:  # pragma: no cover - compiled
+    """The latitude of the centre of the image row whose votes weigh most (``values`` sorted, so equal rows
+    come in runs; ``weights`` empty: every vote weighs 1); ties: the lowest row."""
+    best_row, best_weight, run, previous = -1, 0.0, 0.0, -1
+    for k in range(len(values)):
+        row = min(max(int(np.floor((values[k] / np.pi + 0.5) * height)), 0), height - 1)
+        weight = weights[k] if weights.size else 1.0
+        run = run + weight if row == previous else weight
+        previous = row
+        if run > best_weight:
+            best_weight, best_row = run, row
+    return ((best_row + 0.5) / height - 0.5) * np.pi
 
 
 @numba.njit(cache=True)

@@ -141,3 +141,59 @@ def test_degenerate_input_is_refused(box_room):
         multiview_pseudo_labels(box_room.phi_coords, box_room.poses[:3], box_room.cam_h)
     with pytest.raises(ValueError, match="aggregate"):
         multiview_pseudo_labels(box_room.phi_coords, box_room.poses, box_room.cam_h, "max")
+    with pytest.raises(ValueError, match="distance_power"):
+        multiview_pseudo_labels(box_room.phi_coords, box_room.poses, box_room.cam_h, distance_power=-1)
+    with pytest.raises(ValueError, match="ray casting does not vote"):
+        multiview_pseudo_labels(box_room.phi_coords, box_room.poses, box_room.cam_h, "ray_casting", distance_power=2)
+
+
+WIDTH = 64  # a frame of 32 rows for the mode
+
+
+def one_column_statistics(votes: list[float], weights: list[float], aggregate: str) -> tuple[float, float]:
+    """The kernel's value and std of one column holding ``votes`` (weights empty: every vote alike)."""
+    from mlc.pseudo_labels import AGGREGATES, _aggregate_columns
+
+    phi = np.array([votes])
+    columns = np.full_like(phi, 0.5, dtype=np.float32)  # every vote in column 0
+    weights = np.array(weights, dtype=np.float64)
+    value, std, _ = _aggregate_columns(columns, phi, weights, WIDTH, AGGREGATES.index(aggregate))
+    return value[0, 0], std[0, 0]
+
+
+@pytest.mark.parametrize("aggregate", ["median", "mean", "mode"])
+def test_equal_weights_give_the_unweighted_statistics(aggregate):
+    rng = np.random.default_rng(5)
+    for count in (1, 2, 5, 8):
+        votes = list(rng.uniform(-1, 1, count))
+        alike = one_column_statistics(votes, [], aggregate)
+        assert one_column_statistics(votes, [0.7] * count, aggregate) == pytest.approx(alike, abs=1e-12)
+
+
+def test_near_votes_outweigh_more_numerous_far_ones():
+    near, far = [0.30, 0.31], [0.80, 0.81, 0.82]
+    weights = [25.0, 25.0, 1.0, 1.0, 1.0]  # (5 m / 1 m)^2: the near camera's votes
+    assert one_column_statistics(near + far, [], "median")[0] == pytest.approx(0.80)
+    assert one_column_statistics(near + far, weights, "median")[0] == pytest.approx(0.31)
+    assert one_column_statistics(near + far, weights, "mean")[0] == pytest.approx(
+        np.average(near + far, weights=weights)
+    )
+    # The mode: two far votes in row 28 of 32 outvote one near vote in row 19, unless it weighs more.
+    rows = WIDTH // 2
+    centre = {row: ((row + 0.5) / rows - 0.5) * np.pi for row in (19, 28)}
+    assert one_column_statistics([0.3, 1.2, 1.21], [], "mode")[0] == pytest.approx(centre[28])
+    assert one_column_statistics([0.3, 1.2, 1.21], [10.0, 1.0, 1.0], "mode")[0] == pytest.approx(centre[19])
+
+
+def test_weighted_labels_are_exact_on_exact_input_and_free_of_the_poses_scale(box_room, pentagon_room):
+    for views in (box_room, pentagon_room):
+        labels = multiview_pseudo_labels(views.phi_coords, views.poses, views.cam_h, distance_power=2)
+        assert np.mean(np.abs(labels.phi - views.phi_coords) < 2e-3) >= 0.99
+    scaled = box_room.poses.copy()
+    scaled[:, :3, 3] *= 3.0
+    noisy = (box_room.phi_coords + np.random.default_rng(2).normal(0, 0.02, box_room.phi_coords.shape)).astype(
+        np.float32
+    )
+    once = multiview_pseudo_labels(noisy, box_room.poses, box_room.cam_h, "mode", distance_power=2)
+    thrice = multiview_pseudo_labels(noisy, scaled, 3.0 * box_room.cam_h, "mode", distance_power=2)
+    assert np.mean(np.abs(once.phi - thrice.phi) < 1e-5) > 0.99
