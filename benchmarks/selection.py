@@ -166,8 +166,8 @@ OTHER_RECIPES = (
 # it stayed within a point of the pre-trained model at 1e-5, 3e-5 and 1e-4 alike; frozen, it still rose at every
 # epoch at 1e-4 (dev seed 0, dense), so the sweep went up to 3e-4, and to 1e-3 when 3e-4 was best.
 MEAN_TEACHER_RATES = (3e-5, 1e-4, 3e-4, 1e-3)
-# The rate dev chose from them (part mean_teacher_rates, seeds 0 and 1): its free_space pick was the best of the four
-# in both regimes and seeds.
+# The rate dev chose from them (part mean_teacher_rates): its free_space pick was the best of the four in both regimes
+# and seeds.
 MEAN_TEACHER_RATE = 3e-4
 MEAN_TEACHER = tuple(
     replace(
@@ -351,10 +351,11 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
         DEV,
     ),
     # Issue 25, item 4: SSLayout360-ST (mean teacher) at its own rates, 10 epochs, in both regimes, beside mlc adapt's
-    # defaults; dev chooses its rate (its label-free pick over the rates is what a user of it would get).
+    # defaults; dev chooses its rate (its label-free pick over the rates is what a user of it would get). Two dev
+    # seeds, not three: 8 runs of about 6 minutes a seed, and the pick agreed in all four seed-regime pairs.
     "mean_teacher_rates": (
         tuple(replace(capture, learning_rates=MEAN_TEACHER_RATES) for capture in MEAN_TEACHER) + DEFAULT_ADAPT,
-        DEV,
+        benchmark_seeds("dev", 2),
     ),
     # Issue 25, item 4: SSLayout360-ST at the rate dev chose, on the same test seeds beside the runs of
     # test_default_adapt.
