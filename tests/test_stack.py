@@ -87,12 +87,26 @@ def stack(request) -> Iterator[Stack]:
         )
         deployed = subprocess.run(STACK + ["deploy"], env=env, capture_output=True, text=True, timeout=300, cwd=REPO)
         assert deployed.returncode == 0, deployed.stdout[-3000:] + deployed.stderr[-3000:]
+        pause_schedules(env["PREFECT_API_URL"], "adapt/nightly")
         yield Stack(database, env, root, nightly_data)
     finally:
         stopped = subprocess.run(STACK + ["stop"], env=env, capture_output=True, text=True, timeout=120)
         assert stopped.returncode == 0, stopped.stderr
         assert not list((root / "stack" / "pids").glob("*.pid"))
         shutil.rmtree(root, ignore_errors=True)
+
+
+def pause_schedules(api_url: str, deployment: str) -> None:
+    """Pause ``deployment``'s schedules (which deletes its scheduled runs): the tests run adapt/nightly
+    themselves, and its cron (02:00 UTC) firing during a test would register a version of its own."""
+    from prefect.client.orchestration import get_client
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    with temporary_settings(updates={PREFECT_API_URL: api_url}), get_client(sync_client=True) as client:
+        found = client.read_deployment_by_name(deployment)
+        for schedule in found.schedules:
+            client.update_deployment_schedule(found.id, schedule.id, active=False)
+        assert not any(s.active for s in client.read_deployment_schedules(found.id))
 
 
 def test_deployment_runs_on_the_local_stack(stack):
