@@ -115,6 +115,7 @@ class Capture:
     learning_rates: tuple[float, ...] = (5e-5,)
     rounds: int = 1  # self-training rounds (mlc.training.rounds.fine_tune_in_rounds), each of ``epochs``
     aggregate: str = "median"
+    distance_power: float = 0.0  # the pseudo-labels' votes weigh d^-distance_power (mlc.pseudo_labels)
     loss: str = "wbc"
     # or "SSLayout360-ST" (mean teacher, no source data) or "supervised" (the labels, L1: the upper bound)
     method: str = "360-MLC"
@@ -350,6 +351,17 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
         + (CAPTURED["exact"], CAPTURED["real-capture"]),
         DEV,
     ),
+    # Issue 26, item 3: the mode with votes weighted d^-2 (part capture_conditions: the doorways' labels gained 7.3
+    # points, the preset's 1.7 with an interval across zero) under the preset and the doorways, beside the same
+    # captures' runs with every vote alike.
+    "weighted_votes": (
+        tuple(
+            replace(CAPTURED[name], name=f"{name}, mode d^-2+L1", distance_power=2.0)
+            for name in ("real-capture", "doorways")
+        )
+        + (CAPTURED["real-capture"], CAPTURED["doorways"]),
+        DEV,
+    ),
     # Issue 25, item 4: SSLayout360-ST (mean teacher) at its own rates, 10 epochs, in both regimes, beside mlc adapt's
     # defaults; dev chooses its rate (its label-free pick over the rates is what a user of it would get). Two dev
     # seeds, not three: 8 runs of about 6 minutes a seed, and the pick agreed in all four seed-regime pairs.
@@ -411,12 +423,23 @@ def stored_checkpoint(work: Path, name: str, round_number: int, epoch: int) -> P
     return work / "checkpoints" / name / f"round{round_number}" / "mlc" / f"epoch_{epoch:03d}.pth"
 
 
-def pseudo_label_quality(rooms: dict, predictions: dict) -> dict[str, float]:
-    """GT 2D IoU of the pre-trained predictions and of their pseudo-labels per aggregate, on the adapted rooms."""
+def pseudo_label_quality(rooms: dict, predictions: dict, capture: Capture) -> dict[str, float]:
+    """GT 2D IoU of the pre-trained predictions and of their pseudo-labels per aggregate, on the adapted rooms (and of
+    the capture's own, where its votes are weighted)."""
     quality = {"predictions": score_predictions(rooms, predictions).iou_2d}
     for aggregate in AGGREGATES:
         quality[aggregate] = score_pseudo_labels(rooms, predictions, aggregate).iou_2d
+    if capture.distance_power:
+        quality[f"{capture.aggregate} d^-{capture.distance_power:g}"] = score_pseudo_labels(
+            rooms, predictions, capture.aggregate, distance_power=capture.distance_power
+        ).iou_2d
     return quality
+
+
+def trained_labels(run: dict) -> str:
+    """The key in a stored run's ``pseudo_label_quality`` of the pseudo-labels it trained on."""
+    aggregate, power = run.get("aggregate", "median"), run.get("distance_power", 0.0)
+    return f"{aggregate} d^-{power:g}" if power else aggregate
 
 
 def fine_tune_capture(capture: Capture, model, train: dict, out: Path, lr: float, seed: int) -> list:
@@ -429,6 +452,7 @@ def fine_tune_capture(capture: Capture, model, train: dict, out: Path, lr: float
         lr=lr,
         seed=seed,
         aggregate=capture.aggregate,
+        distance_power=capture.distance_power,
         loss=capture.loss,
         selection=capture.selection,
     )
@@ -450,7 +474,7 @@ def adapt_and_score(capture: Capture, lr: float, seed: int, root: Path) -> dict:
     train, test = adapted_rooms_of(capture, seed, root / "data"), held_out_rooms_of(capture, seed, root / "data")
     model = load_horizonnet(SHIPPED_CHECKPOINT).to(best_device())
     predictions = room_predictions(model, train)
-    quality = pseudo_label_quality(train, predictions)
+    quality = pseudo_label_quality(train, predictions, capture)
     start = time.perf_counter()
     records = fine_tune_capture(capture, model, train, root / "checkpoints" / run_name(capture, lr, seed), lr, seed)
     training_s = time.perf_counter() - start
@@ -487,6 +511,7 @@ def adapt_and_score(capture: Capture, lr: float, seed: int, root: Path) -> dict:
         "lr": lr,
         "seed": seed,
         "aggregate": capture.aggregate,
+        "distance_power": capture.distance_power,
         "loss": capture.loss,
         "selection": capture.selection,
         "held_back_rooms": list(scored) if capture.held_back else [],
@@ -502,7 +527,8 @@ def run_name(capture: Capture, lr: float, seed: int) -> str:
     domain = "" if capture.domain == "target" else f"{capture.domain}-"
     # The score decides what later rounds start from; one round's checkpoints are the same under any.
     selection = f"-{capture.selection}" if capture.rounds > 1 and capture.selection != "vote_spread" else ""
-    recipe = f"e{capture.epochs}-r{capture.rounds}{selection}-{capture.aggregate}-{capture.loss}{method}"
+    votes = f"-d{capture.distance_power:g}" if capture.distance_power else ""
+    recipe = f"e{capture.epochs}-r{capture.rounds}{selection}-{capture.aggregate}{votes}-{capture.loss}{method}"
     conditions = condition_suffix(capture.conditions)
     held_out = f"{capture.held_out_rooms}" + (f"-{capture.held_out_domain}" if capture.held_out_domain else "")
     held_back = f"-back{capture.held_back:g}" if capture.held_back else ""
@@ -639,7 +665,7 @@ def gain_table(runs: list[dict], candidate: str) -> list[str]:
             first = group[0]["epochs"][0]
             q = group[0]["pseudo_label_quality"]
             oracle = max(row["held_out_iou_2d"] for _, row in checkpoints)
-            labels_gain = q[group[0].get("aggregate", "median")] - first["adapted_iou_2d"]
+            labels_gain = q[trained_labels(group[0])] - first["adapted_iou_2d"]
             lines.append(
                 f"| {capture} | {seed} | {percent(q['predictions'])} |"
                 f" {' / '.join(percent(q[a]) if a in q else '-' for a in AGGREGATES)} |"
@@ -939,7 +965,8 @@ def methods_table(runs: list[dict], candidate: str) -> list[str]:
 def what_ran(capture: Capture) -> str:
     """A capture's run in words: the method and its recipe, the data and the budget."""
     if capture.method == "360-MLC":
-        method = f"360-MLC with {capture.aggregate} pseudo-labels and {capture.loss.upper()}"
+        weighted = f" (votes weighted d^-{capture.distance_power:g})" if capture.distance_power else ""
+        method = f"360-MLC with {capture.aggregate} pseudo-labels{weighted} and {capture.loss.upper()}"
     elif capture.method == "supervised":
         method = "fine-tuning on the labels with L1 (the supervised bound)"
     else:
@@ -1080,7 +1107,11 @@ def render(part: str, runs: list[dict], seconds: float | None) -> str:
                     "",
                     *recipe_table(runs, DEFAULT_SELECTION),
                 ]
-                if per_room and len({(c.method, c.aggregate, c.loss) for c in captures if c.method != "supervised"}) > 1
+                if per_room
+                and len(
+                    {(c.method, c.aggregate, c.distance_power, c.loss) for c in captures if c.method != "supervised"}
+                )
+                > 1
                 else []
             ),
             *(

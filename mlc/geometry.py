@@ -237,7 +237,11 @@ def lift_boundaries(phi_coords: np.ndarray, cam_h: np.ndarray) -> np.ndarray:
 
 def boundaries_to_world(phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.ndarray) -> np.ndarray:
     """Lift boundaries ``(N, 2, W)`` and move them to world coordinates: ``(N, 2, W, 3)``."""
-    points = lift_boundaries(phi_coords, cam_h)
+    return points_to_world(lift_boundaries(phi_coords, cam_h), poses)
+
+
+def points_to_world(points: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """Move lifted boundary points ``(N, 2, W, 3)``, each frame's in its camera frame, to world coordinates."""
     poses = check_poses(poses, points.shape[0])
     n, _, width, _ = points.shape
     world = points.reshape(n, 2 * width, 3) @ np.swapaxes(poses[:, :3, :3], 1, 2) + poses[:, None, :3, 3]

@@ -34,7 +34,7 @@ from typing import Literal
 import numba
 import numpy as np
 
-from mlc.geometry import boundaries_to_world, centred_world_to_camera, check_boundaries, check_poses, lift_boundaries
+from mlc.geometry import centred_world_to_camera, check_boundaries, check_poses, lift_boundaries, points_to_world
 from mlc.ray_casting import RayCastingConfig, ray_cast_boundaries
 from mlc.threads import start_numba_threads
 
@@ -50,13 +50,25 @@ class PseudoLabels:
     """Pseudo-labels of a room's frames.
 
     ``phi``: (N, 2, W) float32 radians; ``std``: (N, 2, W) float32 raw population standard
-    deviation of the votes in radians (NaN where no vote; no floor: the loss applies one);
+    deviation of the votes in radians, weighted when they are (NaN where no vote; no floor: the
+    loss applies one);
     ``support``: (N, 2, W) int32 number of votes per column.
     """
 
     phi: np.ndarray
     std: np.ndarray
     support: np.ndarray
+
+
+def check_votes(aggregate: str, distance_power: float) -> None:
+    """Raise ``ValueError`` for an unknown ``aggregate``, a negative or non-finite ``distance_power``, or
+    a non-zero one with ray casting (which keeps the closest surface instead of weighing votes)."""
+    if aggregate not in AGGREGATES:
+        raise ValueError(f"aggregate must be one of {AGGREGATES}, got {aggregate!r}")
+    if not (np.isfinite(distance_power) and distance_power >= 0):
+        raise ValueError(f"distance_power must be finite and at least 0, got {distance_power}")
+    if aggregate == "ray_casting" and distance_power:
+        raise ValueError("distance_power weighs the votes of median, mean and mode; ray casting does not vote")
 
 
 def multiview_pseudo_labels(
@@ -79,12 +91,7 @@ def multiview_pseudo_labels(
     poses, non-positive camera heights, or a negative or non-finite ``distance_power``
     (or a non-zero one with ray casting, which keeps the closest surface instead of weighing).
     """
-    if aggregate not in AGGREGATES:
-        raise ValueError(f"aggregate must be one of {AGGREGATES}, got {aggregate!r}")
-    if not (np.isfinite(distance_power) and distance_power >= 0):
-        raise ValueError(f"distance_power must be finite and at least 0, got {distance_power}")
-    if aggregate == "ray_casting" and distance_power:
-        raise ValueError("distance_power weighs the votes of median, mean and mode; ray casting does not vote")
+    check_votes(aggregate, distance_power)
     if aggregate == "ray_casting":
         start = (
             phi_coords
@@ -99,8 +106,9 @@ def multiview_pseudo_labels(
     poses = check_poses(poses, n_frames)
     start_numba_threads()
 
-    world = boundaries_to_world(phi_coords, poses, cam_h)  # (N, 2, W, 3)
-    weights = vote_weights(phi_coords, cam_h, distance_power)  # (N, 2, W); empty when every vote is alike
+    points = lift_boundaries(phi_coords, cam_h)  # (N, 2, W, 3), each frame's camera frame
+    world = points_to_world(points, poses)
+    weights = _vote_weights(points, cam_h, distance_power)  # (N, 2, W); empty when every vote is alike
     # Votes are projected in float32 (SIMD trigonometry, about 1e-7 rad) relative to the
     # cameras' centroid, so that large world coordinates cost no precision.
     centre, rotations, translations = centred_world_to_camera(poses)
@@ -127,13 +135,12 @@ def multiview_pseudo_labels(
     return PseudoLabels(phi=phi_out, std=std_out, support=support_out)
 
 
-def vote_weights(phi_coords: np.ndarray, cam_h: np.ndarray, distance_power: float) -> np.ndarray:
-    """Each boundary point's vote weight ``d^-distance_power`` (float64, (N, 2, W); NaN where it cannot
-    be lifted), ``d`` its horizontal distance from its own camera; an empty array for power 0."""
-    phi_coords, cam_h = check_boundaries(phi_coords, cam_h)
+def _vote_weights(points: np.ndarray, cam_h: np.ndarray, distance_power: float) -> np.ndarray:
+    """Each lifted boundary point's vote weight ``d^-distance_power`` (float64, (N, 2, W); NaN where it
+    could not be lifted), ``d`` its horizontal distance from its own camera (camera frame, y down: x
+    and z are horizontal); an empty array for power 0."""
     if distance_power == 0:
         return np.empty((0, 2, 0))
-    points = lift_boundaries(phi_coords, cam_h)  # camera frame, y down: x and z are horizontal
     # At least cam_h / 1000: a point straight below the camera must not weigh infinitely.
     distance = np.maximum(np.hypot(points[..., 0], points[..., 2]), 1e-3 * cam_h[:, None, None])
     return distance**-distance_power

@@ -7,6 +7,7 @@ import torch
 
 from mlc.inference import room_predictions
 from mlc.models import HorizonNet, HorizonNetConfig, load_horizonnet
+from mlc.pseudo_labels import multiview_pseudo_labels
 from mlc.scenes import Room, load_split
 from mlc.scenes.dataset import Augmentation, LayoutSample
 from mlc.synth.generate import SynthConfig, generate_dataset
@@ -213,6 +214,23 @@ def tiny_source_samples(tmp_path_factory):
     out = tmp_path_factory.mktemp("source")
     generate_dataset(out, SynthConfig(domain="source", rooms=1, views=3, height=64, seed=5))
     return [LayoutSample.with_ground_truth(frame) for room in load_split(out).rooms.values() for frame in room.frames]
+
+
+def test_the_pseudo_labels_weigh_their_votes_by_distance_as_asked(unlabelled_rooms):
+    model = seeded_models(3)()
+    predictions = room_predictions(model, unlabelled_rooms)
+    weighted = predicted_pseudo_labels(model, unlabelled_rooms, "mode", distance_power=2.0)
+    alike = predicted_pseudo_labels(model, unlabelled_rooms, "mode")
+    for name, room in unlabelled_rooms.items():
+        expected = multiview_pseudo_labels(predictions[name], room.poses, room.cam_h, "mode", distance_power=2.0)
+        np.testing.assert_array_equal(weighted[name].phi, expected.phi)
+    assert any(not np.array_equal(weighted[name].phi, alike[name].phi) for name in unlabelled_rooms)
+
+
+@pytest.mark.parametrize("aggregate, power", [("mode", -1.0), ("median", float("nan")), ("ray_casting", 2.0)])
+def test_a_fine_tune_refuses_votes_it_cannot_weigh(aggregate, power):
+    with pytest.raises(ValueError, match="distance_power"):
+        SelfTrainingConfig(aggregate=aggregate, distance_power=power)
 
 
 def test_tuning_picks_the_lowest_selection_score_over_candidates_and_epochs(unlabelled_rooms, tmp_path):

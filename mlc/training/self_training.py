@@ -34,7 +34,7 @@ from mlc.inference import room_predictions
 from mlc.losses import DEFAULT_MIN_STD, l1_loss, wbc_loss
 from mlc.models.checkpoints import CheckpointError, read_checkpoint, save_checkpoint
 from mlc.models.horizonnet import HorizonNet
-from mlc.pseudo_labels import Aggregate, multiview_pseudo_labels
+from mlc.pseudo_labels import Aggregate, check_votes, multiview_pseudo_labels
 from mlc.scenes.dataset import Augmentation, LayoutDataset, LayoutSample
 from mlc.scenes.mvl import Room
 from mlc.selection import (
@@ -64,6 +64,8 @@ class SelfTrainingConfig:
     min_std: float = DEFAULT_MIN_STD
     std_floor: float = 0.03  # radians; weights are at most 1 / (std_floor + min_std)^2
     aggregate: Aggregate = "median"
+    # The pseudo-labels' votes weigh d^-distance_power (mlc.pseudo_labels); 0, every vote alike, is the paper's.
+    distance_power: float = 0.0
     loss: Loss = "wbc"
     selection: str = DEFAULT_SELECTION  # the label-free score that selects the epoch (mlc.selection)
     seed: int = 0
@@ -71,6 +73,7 @@ class SelfTrainingConfig:
 
     def __post_init__(self) -> None:
         check_selection(self.selection)
+        check_votes(self.aggregate, self.distance_power)
 
     @property
     def optimiser(self) -> Optimiser:
@@ -141,13 +144,14 @@ def dataset_score(selection: str, rooms: dict[str, Room], predictions: dict[str,
 
 
 def predicted_pseudo_labels(
-    model: HorizonNet, rooms: dict[str, Room], aggregate: Aggregate = "median"
+    model: HorizonNet, rooms: dict[str, Room], aggregate: Aggregate = "median", distance_power: float = 0.0
 ) -> dict[str, RoomPseudoLabels]:
-    """Predict every frame and turn each room's predictions into multi-view pseudo-labels."""
+    """Predict every frame and turn each room's predictions into multi-view pseudo-labels (their votes
+    weighted by ``distance_power``, :func:`mlc.pseudo_labels.multiview_pseudo_labels`)."""
     labelled = {}
     for name, phi in room_predictions(model, rooms).items():
         room = rooms[name]
-        labels = multiview_pseudo_labels(phi, room.poses, room.cam_h, aggregate)
+        labels = multiview_pseudo_labels(phi, room.poses, room.cam_h, aggregate, distance_power=distance_power)
         labelled[name] = RoomPseudoLabels(room=room, phi=labels.phi, std=labels.std)
     return labelled
 

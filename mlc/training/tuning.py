@@ -137,7 +137,9 @@ def tune_without_labels(
             train_rooms = subsample_frames(
                 subsample_rooms(trained, candidate.room_fraction, seed), candidate.frame_fraction, seed
             )
-            pseudo = predicted_pseudo_labels(model, train_rooms, candidate.config.aggregate)
+            pseudo = predicted_pseudo_labels(
+                model, train_rooms, candidate.config.aggregate, candidate.config.distance_power
+            )
             report = (lambda entry, name=candidate.name: on_epoch(name, entry)) if on_epoch else None
             record = self_train(
                 model,
