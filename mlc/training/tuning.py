@@ -133,20 +133,18 @@ def tune_without_labels(
             model = load_model()
             if start is not None:
                 model.load_state_dict(read_checkpoint(start.selected.checkpoint)["state_dict"])
-            seed = candidate.config.seed
+            config = candidate.config
             train_rooms = subsample_frames(
-                subsample_rooms(trained, candidate.room_fraction, seed), candidate.frame_fraction, seed
+                subsample_rooms(trained, candidate.room_fraction, config.seed), candidate.frame_fraction, config.seed
             )
-            pseudo = predicted_pseudo_labels(
-                model, train_rooms, candidate.config.aggregate, candidate.config.distance_power
-            )
+            pseudo = predicted_pseudo_labels(model, train_rooms, config.aggregate, config.distance_power)
             report = (lambda entry, name=candidate.name: on_epoch(name, entry)) if on_epoch else None
             record = self_train(
                 model,
                 scored,
                 pseudo,
                 Path(out_dir) / f"round{number}" / candidate.name,
-                candidate.config,
+                config,
                 metadata={"candidate": candidate.name, "round": number, **held_back_metadata},
                 on_epoch=report,
             )
