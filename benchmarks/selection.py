@@ -362,6 +362,17 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
         + (CAPTURED["real-capture"], CAPTURED["doorways"]),
         DEV,
     ),
+    # Issue 26, item 3: under the preset the fine-tune fits the adapted rooms and loses the next building (part
+    # weighted_votes); a lower rate beside mlc adapt's, the label-free pick over both (mlc adapt --lr 1e-4 --lr 3e-4).
+    "real_capture_rates": (
+        (
+            replace(
+                CAPTURED["real-capture"], name="real-capture, mode+L1, lr 1e-4 or 3e-4", learning_rates=(1e-4, 3e-4)
+            ),
+            CAPTURED["real-capture"],
+        ),
+        DEV,
+    ),
     # Issue 25, item 4: SSLayout360-ST (mean teacher) at its own rates, 10 epochs, in both regimes, beside mlc adapt's
     # defaults; dev chooses its rate (its label-free pick over the rates is what a user of it would get). Two dev
     # seeds, not three: 8 runs of about 6 minutes a seed, and the pick agreed in all four seed-regime pairs.
