@@ -441,16 +441,21 @@ def pseudo_label_quality(rooms: dict, predictions: dict, capture: Capture) -> di
     for aggregate in AGGREGATES:
         quality[aggregate] = score_pseudo_labels(rooms, predictions, aggregate).iou_2d
     if capture.distance_power:
-        quality[f"{capture.aggregate} d^-{capture.distance_power:g}"] = score_pseudo_labels(
+        quality[labels_name(capture.aggregate, capture.distance_power)] = score_pseudo_labels(
             rooms, predictions, capture.aggregate, distance_power=capture.distance_power
         ).iou_2d
     return quality
 
 
+def labels_name(aggregate: str, distance_power: float) -> str:
+    """The pseudo-labels' name in a stored run's ``pseudo_label_quality``: the aggregate, and ``d^-k`` where the votes
+    are weighted."""
+    return f"{aggregate} d^-{distance_power:g}" if distance_power else aggregate
+
+
 def trained_labels(run: dict) -> str:
-    """The key in a stored run's ``pseudo_label_quality`` of the pseudo-labels it trained on."""
-    aggregate, power = run.get("aggregate", "median"), run.get("distance_power", 0.0)
-    return f"{aggregate} d^-{power:g}" if power else aggregate
+    """The name in a stored run's ``pseudo_label_quality`` of the pseudo-labels it trained on."""
+    return labels_name(run.get("aggregate", "median"), run.get("distance_power", 0.0))
 
 
 def fine_tune_capture(capture: Capture, model, train: dict, out: Path, lr: float, seed: int) -> list:
