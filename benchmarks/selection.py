@@ -47,6 +47,10 @@ Named parts, each within an hour on 2 cores:
     .venv/bin/python -m benchmarks.selection --part walk_frames --write
     # the same third of the frames on the exact capture and under the preset, beside them on all frames
     .venv/bin/python -m benchmarks.selection --part frames_left_out --write
+    # the preset with the weights pulled back to the pre-trained ones at every step, two strengths, beside it free
+    .venv/bin/python -m benchmarks.selection --part anchored --write
+    # the stronger of those anchors on the exact capture, beside it free
+    .venv/bin/python -m benchmarks.selection --part anchored_exact --write
     .venv/bin/python -m benchmarks.selection --part quick              # a minute, nothing written
 
 Every checkpoint's 2D IoU is kept per room too (adapted and held-out rooms, in their order), so the
@@ -117,6 +121,8 @@ class Capture:
     aggregate: str = "median"
     distance_power: float = 0.0  # the pseudo-labels' votes weigh d^-distance_power (mlc.pseudo_labels)
     loss: str = "wbc"
+    # Each step pulls the weights lr * anchor_decay of the way back to the pre-trained ones (SelfTrainingConfig).
+    anchor_decay: float = 0.0
     # or "SSLayout360-ST" (mean teacher, no source data) or "supervised" (the labels, L1: the upper bound)
     method: str = "360-MLC"
     # of the adapted and the held-out rooms: or "nonconvex" (L, T, U rooms, cluttered: occlusion is common)
@@ -194,6 +200,7 @@ CAPTURED = {
     )
 }
 HELD_BACK_CAPTURES = ("walk", "real-capture", "exact")
+ANCHOR_DECAYS = (10.0, 30.0)  # part anchored
 # The supervised bound at the same rate and budget: the labels with L1.
 BOUND = tuple(
     replace(adapt_recipe(f"{regime}, supervised", rooms, views, epochs=10), method="supervised")
@@ -373,6 +380,29 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
         ),
         DEV,
     ),
+    # Issue 26, item 3: the preset's fine-tune fits the adapted rooms and loses the next building (parts weighted_votes,
+    # real_capture_rates); every step pulls the weights back towards the pre-trained ones (L2-SP in AdamW's decoupled
+    # form), at two strengths: after a step the deviation keeps 1 - lr * anchor_decay of itself, so at lr 3e-4 it
+    # forgets over about 1 / (3e-4 * anchor_decay) steps (96 steps an epoch here): about 3.5 epochs at 10, 1.2 at 30.
+    "anchored": (
+        tuple(
+            replace(CAPTURED["real-capture"], name=f"real-capture, mode+L1, anchor {decay:g}", anchor_decay=decay)
+            for decay in ANCHOR_DECAYS
+        )
+        + (CAPTURED["real-capture"],),
+        DEV,
+    ),
+    # Part anchored's stronger anchor on the exact capture, beside it free: does the held-out gain under the preset
+    # cost captures without its conditions?
+    "anchored_exact": (
+        (
+            replace(
+                CAPTURED["exact"], name=f"exact, mode+L1, anchor {ANCHOR_DECAYS[-1]:g}", anchor_decay=ANCHOR_DECAYS[-1]
+            ),
+            CAPTURED["exact"],
+        ),
+        DEV,
+    ),
     # Issue 25, item 4: SSLayout360-ST (mean teacher) at its own rates, 10 epochs, in both regimes, beside mlc adapt's
     # defaults; dev chooses its rate (its label-free pick over the rates is what a user of it would get). Two dev
     # seeds, not three: 8 runs of about 6 minutes a seed, and the pick agreed in all four seed-regime pairs.
@@ -470,6 +500,7 @@ def fine_tune_capture(capture: Capture, model, train: dict, out: Path, lr: float
         aggregate=capture.aggregate,
         distance_power=capture.distance_power,
         loss=capture.loss,
+        anchor_decay=capture.anchor_decay,
         selection=capture.selection,
     )
     if capture.method == "supervised":
@@ -529,6 +560,7 @@ def adapt_and_score(capture: Capture, lr: float, seed: int, root: Path) -> dict:
         "aggregate": capture.aggregate,
         "distance_power": capture.distance_power,
         "loss": capture.loss,
+        "anchor_decay": capture.anchor_decay,
         "selection": capture.selection,
         "held_back_rooms": list(scored) if capture.held_back else [],
         "training_s": training_s,
@@ -544,7 +576,8 @@ def run_name(capture: Capture, lr: float, seed: int) -> str:
     # The score decides what later rounds start from; one round's checkpoints are the same under any.
     selection = f"-{capture.selection}" if capture.rounds > 1 and capture.selection != "vote_spread" else ""
     votes = f"-d{capture.distance_power:g}" if capture.distance_power else ""
-    recipe = f"e{capture.epochs}-r{capture.rounds}{selection}-{capture.aggregate}{votes}-{capture.loss}{method}"
+    anchor = f"-anchor{capture.anchor_decay:g}" if capture.anchor_decay else ""
+    recipe = f"e{capture.epochs}-r{capture.rounds}{selection}-{capture.aggregate}{votes}-{capture.loss}{anchor}{method}"
     conditions = condition_suffix(capture.conditions)
     held_out = f"{capture.held_out_rooms}" + (f"-{capture.held_out_domain}" if capture.held_out_domain else "")
     held_back = f"-back{capture.held_back:g}" if capture.held_back else ""
@@ -982,7 +1015,12 @@ def what_ran(capture: Capture) -> str:
     """A capture's run in words: the method and its recipe, the data and the budget."""
     if capture.method == "360-MLC":
         weighted = f" (votes weighted d^-{capture.distance_power:g})" if capture.distance_power else ""
-        method = f"360-MLC with {capture.aggregate} pseudo-labels{weighted} and {capture.loss.upper()}"
+        anchored = (
+            f", weights pulled back to the pre-trained ones (anchor_decay {capture.anchor_decay:g})"
+            if capture.anchor_decay
+            else ""
+        )
+        method = f"360-MLC with {capture.aggregate} pseudo-labels{weighted} and {capture.loss.upper()}{anchored}"
     elif capture.method == "supervised":
         method = "fine-tuning on the labels with L1 (the supervised bound)"
     else:
@@ -1125,7 +1163,11 @@ def render(part: str, runs: list[dict], seconds: float | None) -> str:
                 ]
                 if per_room
                 and len(
-                    {(c.method, c.aggregate, c.distance_power, c.loss) for c in captures if c.method != "supervised"}
+                    {
+                        (c.method, c.aggregate, c.distance_power, c.loss, c.anchor_decay)
+                        for c in captures
+                        if c.method != "supervised"
+                    }
                 )
                 > 1
                 else []

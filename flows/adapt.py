@@ -62,6 +62,7 @@ def adapt(
     selection: str = DEFAULT_SELECTION,
     rounds: int = 1,
     loss: str = ADAPT_RECIPE.loss,
+    anchor_decay: float = ADAPT_RECIPE.anchor_decay,
     rooms_per_task: int = ROOMS_PER_TASK,
 ) -> dict:
     """Adapt a layout model to the rooms of ``data_dir`` without labels; register the checkpoint of lowest
@@ -77,7 +78,9 @@ def adapt(
     ``poses``: ``metric`` or ``up-to-scale`` (default: what the scene list's metadata declares);
     the scale of an up-to-scale room (and of one whose frames give no ``cam_h``) is recovered
     from the boundaries before its pseudo-labels. ``loss``: ``wbc`` (weighted by the pseudo-labels'
-    std, the paper's) or ``l1``. ``rooms_per_task``: rooms per task of the per-room stages
+    std, the paper's) or ``l1``. ``anchor_decay``: every step pulls the weights back towards those
+    the fine-tune (each round's) started from (``SelfTrainingConfig.anchor_decay``; 0, free, by
+    default). ``rooms_per_task``: rooms per task of the per-room stages
     (:data:`flows.tasking.ROOMS_PER_TASK`). Returns the JSON summary of ``mlc adapt``.
 
     Long because it is the pipeline: its stages in order, each one call, between the argument checks and the
@@ -90,18 +93,24 @@ def adapt(
         selection=selection,
         rounds=rounds,
         loss=loss,
+        learning_rates=learning_rates,
+        anchor_decay=anchor_decay,
         rooms_per_task=rooms_per_task,
     )
-    config = replace(
-        ADAPT_RECIPE,
-        epochs=epochs,
-        batch_size=batch_size,
-        aggregate=aggregate,
-        std_floor=std_floor,
-        selection=selection,
-        loss=loss,
-    )
-    configs = [replace(config, lr=lr) for lr in learning_rates or ADAPT_LEARNING_RATES]
+    configs = [
+        replace(
+            ADAPT_RECIPE,
+            lr=lr,
+            epochs=epochs,
+            batch_size=batch_size,
+            aggregate=aggregate,
+            std_floor=std_floor,
+            selection=selection,
+            loss=loss,
+            anchor_decay=anchor_decay,
+        )
+        for lr in learning_rates or ADAPT_LEARNING_RATES
+    ]
     work = writable_workdir(workdir)
     uri = tracking.tracking_uri(work)
     run = FlowRun(

@@ -7,12 +7,13 @@ the flow calls them again for callers that start it directly (deployments, tests
 from __future__ import annotations
 
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 from mlc.pseudo_labels import AGGREGATES
 from mlc.scenes.mvl import POSE_KINDS, read_scene_list
 from mlc.selection import DEFAULT_SELECTION, check_selection
-from mlc.training.self_training import ADAPT_RECIPE, LOSSES
+from mlc.training.self_training import ADAPT_LEARNING_RATES, ADAPT_RECIPE, LOSSES
 
 TASK_RUNNERS = ("thread", "dask")
 
@@ -32,6 +33,8 @@ def check_arguments(
     selection: str = DEFAULT_SELECTION,
     rounds: int = 1,
     loss: str = ADAPT_RECIPE.loss,
+    learning_rates: list[float] | None = None,
+    anchor_decay: float = ADAPT_RECIPE.anchor_decay,
     rooms_per_task: int = 1,
 ) -> dict:
     """Every check on the flow's arguments, cheap enough to run before a server starts (the CLI does).
@@ -43,6 +46,9 @@ def check_arguments(
     check_choice("aggregate", aggregate, AGGREGATES)
     check_choice("loss", loss, LOSSES)
     check_selection(selection)
+    # The fine-tune's settings check themselves: anchor_decay against each rate.
+    for lr in learning_rates or ADAPT_LEARNING_RATES:
+        replace(ADAPT_RECIPE, lr=lr, anchor_decay=anchor_decay)
     if rounds < 1:
         raise ValueError(f"rounds must be at least 1, got {rounds}")
     if rooms_per_task < 1:

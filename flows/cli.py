@@ -255,6 +255,17 @@ def adapt(
             )
         ),
     ] = "l1",
+    anchor_decay: Annotated[
+        float,
+        typer.Option(
+            help=(
+                "Pull the weights back towards the starting checkpoint's after every step, lr x this of the way"
+                " (0, free, is the default; on dev, 30 kept 3.3 more points of held-out 2D IoU on walked, cluttered"
+                " captures with doorways and cost clean captures 1.6 on the adapted rooms: BENCHMARKS.md, parts"
+                " anchored and anchored_exact)."
+            )
+        ),
+    ] = 0.0,
     rooms_per_task: Annotated[
         int,
         typer.Option(
@@ -292,6 +303,8 @@ def adapt(
             selection=selection,
             rounds=rounds,
             loss=loss,
+            learning_rates=lr or None,
+            anchor_decay=anchor_decay,
             rooms_per_task=rooms_per_task,
         )
         writable_workdir(str(workdir))
@@ -317,6 +330,7 @@ def adapt(
                 selection=selection,
                 rounds=rounds,
                 loss=loss,
+                anchor_decay=anchor_decay,
                 rooms_per_task=rooms_per_task,
             )
     except (DataDirError, CheckpointError, FileNotFoundError, UnusableWorkdir) as error:

@@ -103,6 +103,8 @@ def test_adapt_checks_its_arguments_before_anything_starts(tmp_path, monkeypatch
         (data, "--poses", "exact"): "poses must be one of metric, up-to-scale, got 'exact'",
         (data, "--aggregate", "max"): "aggregate must be one of median, mean, mode, ray_casting, got 'max'",
         (data, "--loss", "l2"): "loss must be one of wbc, l1, got 'l2'",
+        (data, "--anchor-decay=-1"): "anchor_decay must be at least 0",
+        (data, "--lr", "1e-3", "--lr", "1e-2", "--anchor-decay", "200"): "below 1 / lr (100)",
         (data, "--selection", "best"): "selection score must be one of",
         (data, "--task-runner", "ray"): "task runner must be one of thread, dask, got 'ray'",
         (data, "--workdir", str(tmp_path / "a-file")): "is not usable",
@@ -127,9 +129,9 @@ def test_adapt_defaults_are_the_library_defaults():
 
     options = {p.name: p.default for p in typer.main.get_command(app).commands["adapt"].params}
     flow = inspect.signature(adapt.fn).parameters
-    for name in ("epochs", "batch_size", "aggregate", "split", "rounds", "loss", "rooms_per_task"):
+    for name in ("epochs", "batch_size", "aggregate", "split", "rounds", "loss", "anchor_decay", "rooms_per_task"):
         assert options[name] == flow[name].default, name
-    for name in ("epochs", "batch_size", "aggregate", "std_floor", "loss"):
+    for name in ("epochs", "batch_size", "aggregate", "std_floor", "loss", "anchor_decay"):
         assert flow[name].default == getattr(ADAPT_RECIPE, name), name
     assert options["selection"] is None and flow["selection"].default == DEFAULT_SELECTION  # None: the flow's default
     lr = next(p for p in typer.main.get_command(app).commands["adapt"].params if p.name == "lr")

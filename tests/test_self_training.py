@@ -233,6 +233,27 @@ def test_a_fine_tune_refuses_votes_it_cannot_weigh(aggregate, power):
         SelfTrainingConfig(aggregate=aggregate, distance_power=power)
 
 
+def test_the_anchor_keeps_the_fine_tune_nearer_its_start(unlabelled_rooms, tmp_path):
+    fresh = seeded_models(6)
+    start = list(fresh().parameters())
+    pseudo = predicted_pseudo_labels(fresh(), unlabelled_rooms)
+
+    def moved(anchor_decay: float) -> float:
+        model = fresh()
+        config = SelfTrainingConfig(epochs=1, batch_size=2, lr=1e-3, anchor_decay=anchor_decay)
+        self_train(model, unlabelled_rooms, pseudo, tmp_path / f"anchor{anchor_decay:g}", config)
+        return float(sum(((p.detach() - q.detach()) ** 2).sum() for p, q in zip(model.parameters(), start)) ** 0.5)
+
+    free, anchored = moved(0.0), moved(500.0)
+    assert 0 < anchored < 0.5 * free
+
+
+@pytest.mark.parametrize("anchor_decay", [-1.0, float("nan"), 1e3])
+def test_a_fine_tune_refuses_an_anchor_that_overshoots_or_pushes_away(anchor_decay):
+    with pytest.raises(ValueError, match="anchor_decay"):
+        SelfTrainingConfig(lr=1e-3, anchor_decay=anchor_decay)
+
+
 def test_tuning_picks_the_lowest_selection_score_over_candidates_and_epochs(unlabelled_rooms, tmp_path):
     fresh = seeded_models(4)
     candidates = [
@@ -299,9 +320,11 @@ class Interrupted(Exception):
     pass
 
 
-def test_an_interrupted_run_resumes_after_its_last_epoch_as_if_never_stopped(unlabelled_rooms, tmp_path):
+# Anchored, a resumed run must pull towards the weights it was given, not those of the epoch it resumes from.
+@pytest.mark.parametrize("anchor_decay", [0.0, 300.0])
+def test_an_interrupted_run_resumes_after_its_last_epoch_as_if_never_stopped(unlabelled_rooms, tmp_path, anchor_decay):
     fresh = seeded_models(0)
-    config = SelfTrainingConfig(epochs=3, batch_size=2, lr=1e-3)
+    config = SelfTrainingConfig(epochs=3, batch_size=2, lr=1e-3, anchor_decay=anchor_decay)
     pseudo = predicted_pseudo_labels(fresh(), unlabelled_rooms)
     straight = self_train(fresh(), unlabelled_rooms, pseudo, tmp_path / "straight", config)
 

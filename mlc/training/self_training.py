@@ -67,6 +67,9 @@ class SelfTrainingConfig:
     # The pseudo-labels' votes weigh d^-distance_power (mlc.pseudo_labels); 0, every vote alike, is the paper's.
     distance_power: float = 0.0
     loss: Loss = "wbc"
+    # Decoupled decay towards the starting weights (L2-SP in AdamW's form): after every step each weight moves
+    # lr * anchor_decay of its way back to where the fine-tune started; 0 leaves it free (the paper's).
+    anchor_decay: float = 0.0
     selection: str = DEFAULT_SELECTION  # the label-free score that selects the epoch (mlc.selection)
     seed: int = 0
     augmentation: Augmentation = field(default_factory=Augmentation)
@@ -74,6 +77,10 @@ class SelfTrainingConfig:
     def __post_init__(self) -> None:
         check_selection(self.selection)
         check_votes(self.aggregate, self.distance_power)
+        if not (np.isfinite(self.anchor_decay) and 0 <= self.anchor_decay * self.lr < 1):
+            raise ValueError(
+                f"anchor_decay must be at least 0 and below 1 / lr ({1 / self.lr:g}), got {self.anchor_decay}"
+            )
 
     @property
     def optimiser(self) -> Optimiser:
@@ -196,6 +203,13 @@ def source_loss(model: HorizonNet, source_batches: Iterator[dict], device: torch
     return l1_loss(bon, labelled["phi"].to(device))
 
 
+def pull_towards(parameters: list[torch.nn.Parameter], anchor: list[torch.Tensor], share: float) -> None:
+    """Move every parameter ``share`` of its way back to its ``anchor`` value (in place)."""
+    with torch.no_grad():
+        for parameter, start in zip(parameters, anchor):
+            parameter.lerp_(start, share)
+
+
 def checkpoint_epoch(
     model: HorizonNet,
     rooms: dict[str, Room],
@@ -310,19 +324,24 @@ def self_train(
     A run killed part-way resumes: when ``out_dir`` holds completed epochs of a run with the
     same settings and ``metadata``, training continues after the last of them with its
     weights, optimiser, schedule and random state, so the epochs and the selection are those
-    of an uninterrupted run; ``on_epoch`` hears only the epochs trained now. (Setting 1 starts
+    of an uninterrupted run; ``on_epoch`` hears only the epochs trained now. With
+    ``config.anchor_decay`` every step pulls the weights back towards ``model``'s as given (a
+    resumed run's too, not those of the epoch it resumes from). (Setting 1 starts
     over: the stream of source batches is not kept.)
 
     Long because it is one training loop, resume and checkpoints included, read top to bottom."""
     out_dir = Path(out_dir)
     device = next(model.parameters()).device
+    # The weights as given, before a resumed run loads its last epoch: what anchor_decay pulls towards.
+    parameters = list(model.parameters())
+    anchor = [parameter.detach().clone() for parameter in parameters] if config.anchor_decay else []
     torch.manual_seed(config.seed)
     dataset = LayoutDataset(
         pseudo_label_samples(pseudo), model.config.input_height, config.augmentation, seed=config.seed
     )
     shuffle = torch.Generator().manual_seed(config.seed)
     loader = DataLoader(dataset, batch_size=config.batch_size, shuffle=True, generator=shuffle)
-    optimizer, scheduler = config.optimiser.build(model.parameters())
+    optimizer, scheduler = config.optimiser.build(parameters)
     plain_config = plain_data(asdict(config))
     metadata = plain_data({**(metadata or {}), "self_training": plain_config})
 
@@ -361,7 +380,9 @@ def self_train(
                 loss = l1_loss(bon, target, std)
             if source_batches is not None:
                 loss = loss + source_loss(model, source_batches, device)
-            losses.append(config.optimiser.step(optimizer, loss, model.parameters()))
+            losses.append(config.optimiser.step(optimizer, loss, parameters))
+            if anchor:
+                pull_towards(parameters, anchor, optimizer.param_groups[0]["lr"] * config.anchor_decay)
         scheduler.step()
         save_training_state(state_path(out_dir, epoch), optimizer, scheduler, shuffle)
         epochs.append(
