@@ -47,9 +47,9 @@ Named parts, each within an hour on 2 cores:
     .venv/bin/python -m benchmarks.selection --part walk_frames --write
     # the same third of the frames on the exact capture and under the preset, beside them on all frames
     .venv/bin/python -m benchmarks.selection --part frames_left_out --write
-    # the preset with the weights pulled back to the pre-trained ones at every step, two strengths, beside it free
+    # the preset with the weights pulled back to the pre-trained ones at every step, three strengths, beside it free
     .venv/bin/python -m benchmarks.selection --part anchored --write
-    # the stronger of those anchors on the exact capture, beside it free
+    # an anchor of 30 on the exact capture, beside it free
     .venv/bin/python -m benchmarks.selection --part anchored_exact --write
     .venv/bin/python -m benchmarks.selection --part quick              # a minute, nothing written
 
@@ -200,7 +200,8 @@ CAPTURED = {
     )
 }
 HELD_BACK_CAPTURES = ("walk", "real-capture", "exact")
-ANCHOR_DECAYS = (10.0, 30.0)  # part anchored
+ANCHOR_DECAYS = (10.0, 30.0, 100.0)  # part anchored
+EXACT_ANCHOR_DECAY = 30.0  # part anchored_exact: the best of part anchored when it held 10 and 30
 # The supervised bound at the same rate and budget: the labels with L1.
 BOUND = tuple(
     replace(adapt_recipe(f"{regime}, supervised", rooms, views, epochs=10), method="supervised")
@@ -382,8 +383,9 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
     ),
     # Issue 26, item 3: the preset's fine-tune fits the adapted rooms and loses the next building (parts weighted_votes,
     # real_capture_rates); every step pulls the weights back towards the pre-trained ones (L2-SP in AdamW's decoupled
-    # form), at two strengths: after a step the deviation keeps 1 - lr * anchor_decay of itself, so at lr 3e-4 it
-    # forgets over about 1 / (3e-4 * anchor_decay) steps (96 steps an epoch here): about 3.5 epochs at 10, 1.2 at 30.
+    # form), at three strengths: after a step the deviation keeps 1 - lr * anchor_decay of itself, so at lr 3e-4 it
+    # forgets over about 1 / (3e-4 * anchor_decay) steps (96 steps an epoch here): about 3.5 epochs at 10, 1.2 at 30,
+    # a third of one at 100.
     "anchored": (
         tuple(
             replace(CAPTURED["real-capture"], name=f"real-capture, mode+L1, anchor {decay:g}", anchor_decay=decay)
@@ -397,7 +399,9 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
     "anchored_exact": (
         (
             replace(
-                CAPTURED["exact"], name=f"exact, mode+L1, anchor {ANCHOR_DECAYS[-1]:g}", anchor_decay=ANCHOR_DECAYS[-1]
+                CAPTURED["exact"],
+                name=f"exact, mode+L1, anchor {EXACT_ANCHOR_DECAY:g}",
+                anchor_decay=EXACT_ANCHOR_DECAY,
             ),
             CAPTURED["exact"],
         ),

@@ -250,12 +250,19 @@ def test_mlc_adapt_prints_the_summary_and_loads_the_champion_back(prefect_api, t
 
     params = MlflowClient(tracking_uri=summary["tracking_uri"]).get_run(summary["run_id"]).data.params
     assert (params["aggregate"], params["loss"], float(params["lr"])) == ("mode", "l1", 3e-4)  # ... and recipe
+    assert float(params["anchor_decay"]) == 0  # free by default
 
     again = subprocess.run(
-        command + ["--checkpoint", "models:/room-layout@champion"], capture_output=True, text=True, timeout=600, env=env
+        command + ["--checkpoint", "models:/room-layout@champion", "--anchor-decay", "20"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
     )
     assert again.returncode == 0, again.stderr[-3000:]
     resumed = json.loads(again.stdout)
+    anchored = MlflowClient(tracking_uri=resumed["tracking_uri"]).get_run(resumed["run_id"]).data.params
+    assert float(anchored["anchor_decay"]) == 20  # the option reaches the fine-tune
     assert resumed["stages"]["infer"]["computed"] == 2  # another checkpoint: boundaries are computed again
     # Its epoch 0 is the champion itself, so the champion moves only to a strictly better epoch.
     assert resumed["previous_champion_score"] == pytest.approx(summary["selection_score"], abs=1e-9)
