@@ -51,6 +51,8 @@ Named parts, each within an hour on 2 cores:
     .venv/bin/python -m benchmarks.selection --part anchored --write
     # an anchor of 30 on the exact capture, beside it free
     .venv/bin/python -m benchmarks.selection --part anchored_exact --write
+    # the reported numbers of issue 26: exact capture and --preset real-capture on the test seeds
+    .venv/bin/python -m benchmarks.selection --part test_real_capture --write
     .venv/bin/python -m benchmarks.selection --part quick              # a minute, nothing written
 
 Every checkpoint's 2D IoU is kept per room too (adapted and held-out rooms, in their order), so the
@@ -333,6 +335,9 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
     # Issue 26: mlc adapt's defaults on 20 rooms of 24 views captured exactly and under --preset real-capture, held
     # out on exact rooms of the shifted domain (the next building, another style).
     "real_capture": ((CAPTURED["exact"], CAPTURED["real-capture"]), DEV),
+    # Issue 26's numbers against its targets: the same on 5 test seeds, run once, after dev chose the defaults (the
+    # anchor stays off: dev measured it on the preset only, not in the default regimes).
+    "test_real_capture": ((CAPTURED["exact"], CAPTURED["real-capture"]), benchmark_seeds("test", 5)),
     # Issue 26, item 2: mlc adapt under each of the two conditions that cost the labels most (part capture_conditions),
     # alone, beside the exact capture of real_capture (the same runs), held out on the same shifted rooms.
     "conditions_adapt": ((CAPTURED["exact"], CAPTURED["doorways"], CAPTURED["walk"]), DEV),
