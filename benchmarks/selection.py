@@ -837,6 +837,53 @@ def targets_table(runs: list[dict], candidate: str) -> list[str]:
     return lines
 
 
+# Issue 26's targets under --preset real-capture (on the test seeds): the held-out gain and its interval's lower end,
+# the adapted rooms' gain, the share of the exact capture's gain kept, and the ray-cast labels' lead over the median's.
+PRESET_HELD_OUT_TARGETS = (0.12, 0.08)
+PRESET_ADAPTED_TARGET = 0.10
+PRESET_SHARE = 0.7
+RAY_CAST_LEAD = 0.03
+
+
+def capture_targets_table(runs: list[dict], candidate: str, preset: str, exact: str) -> list[str]:
+    """Issue 26's targets: capture ``preset``'s gains at its pick by ``candidate``, their share of capture ``exact``'s
+    gains on the same seeds (the ratio of the pooled means), and its ray-cast pseudo-labels minus its median ones
+    (the mean over seeds of each run's mean over rooms)."""
+    ours, theirs = paired_rooms(runs, preset, candidate), paired_rooms(runs, exact, candidate)
+    held_out, adapted = pooled(ours["held_out"]), pooled(ours["adapted"])
+    mean_target, low_target = PRESET_HELD_OUT_TARGETS
+    lines = [
+        "| target | measured | per seed | verdict |",
+        "|---|---|---|---|",
+        (
+            f"| {preset}: held-out gain at least {100 * mean_target:+.0f}, interval's lower end at least"
+            f" {100 * low_target:+.0f} | {signed(held_out)} | {' / '.join(map(points, seed_means(ours['held_out'])))}"
+            f" | {verdict(held_out.mean >= mean_target and held_out.low >= low_target)} |"
+        ),
+        (
+            f"| {preset}: adapted-room gain at least {100 * PRESET_ADAPTED_TARGET:+.0f} | {signed(adapted)} |"
+            f" {' / '.join(map(points, seed_means(ours['adapted'])))} |"
+            f" {verdict(adapted.mean >= PRESET_ADAPTED_TARGET)} |"
+        ),
+    ]
+    for key, where in (("held_out", "held-out"), ("adapted", "adapted-room")):
+        seeds = sorted(set(ours[key]) & set(theirs[key]))
+        share = pooled({s: ours[key][s] for s in seeds}).mean / pooled({s: theirs[key][s] for s in seeds}).mean
+        shares = [a / b for a, b in zip(seed_means(ours[key]), seed_means(theirs[key]))]
+        lines.append(
+            f"| {preset}: {where} gain at least {PRESET_SHARE:.0%} of {exact}'s | {share:.0%} |"
+            f" {' / '.join(f'{x:.0%}' for x in shares)} | {verdict(share >= PRESET_SHARE)} |"
+        )
+    quality = [r["pseudo_label_quality"] for r in runs if r["capture"] == preset]
+    leads = [q["ray_casting"] - q["median"] for q in quality]
+    lines.append(
+        f"| {preset}: ray-cast pseudo-labels at least {100 * RAY_CAST_LEAD:.0f} points above the median's (adapted"
+        f" rooms) | {points(float(np.mean(leads)))} | {' / '.join(map(points, leads))} |"
+        f" {verdict(np.mean(leads) >= RAY_CAST_LEAD)} |"
+    )
+    return lines
+
+
 def variant_table(runs: list[dict], candidate: str, variants: list[str]) -> list[str]:
     """Per capture of ``variants`` (rooms held back, frames left out): the held-out and adapted-room 2D IoU of its pick
     minus the pick of the same capture trained on all of it (the capture of the same first word, "..., mode+L1"), room
@@ -1135,6 +1182,18 @@ def render(part: str, runs: list[dict], seconds: float | None) -> str:
             *(
                 ["", "Issue 25's targets (on the test seeds):", "", *targets_table(runs, DEFAULT_SELECTION)]
                 if part == "test_default_adapt"
+                else []
+            ),
+            *(
+                [
+                    "",
+                    "Issue 26's targets (on the test seeds):",
+                    "",
+                    *capture_targets_table(
+                        runs, DEFAULT_SELECTION, CAPTURED["real-capture"].name, CAPTURED["exact"].name
+                    ),
+                ]
+                if part == "test_real_capture"
                 else []
             ),
             *(

@@ -235,6 +235,28 @@ def test_the_bound_table_divides_the_gain_by_the_supervised_oracle():
     assert rows[1][0] == "dense" and rows[1][6:] == ["25%", "25%", "**MISSED**"]
 
 
+def test_the_capture_targets_table_compares_the_preset_with_the_exact_capture():
+    from benchmarks.selection import capture_targets_table
+
+    # The exact capture gains 20 points everywhere; the preset 15 held out (lower end +14: both targets met) and 12
+    # on the adapted rooms (60% of 20: the share missed), its ray-cast labels 2 points above the median's (missed).
+    runs = [plain_run("exact", s, [0.5, 0.7]) for s in (0, 1)] + [plain_run("preset", s, [0.5, 0.65]) for s in (0, 1)]
+    for run in runs[2:]:
+        run["epochs"][1]["adapted_rooms"] = [0.62, 0.62]
+        run["pseudo_label_quality"] = {"median": 0.6, "ray_casting": 0.62}
+    rows = [
+        [cell.strip() for cell in line.strip("|").split("|")]
+        for line in capture_targets_table(runs, "free_space", "preset", "exact")[2:]
+    ]
+    assert [row[1:] for row in rows] == [
+        ["+15.0 [+15.0, +15.0]", "+15.0 / +15.0", "met"],
+        ["+12.0 [+12.0, +12.0]", "+12.0 / +12.0", "met"],
+        ["75%", "75% / 75%", "met"],
+        ["60%", "60% / 60%", "**MISSED**"],
+        ["+2.0", "+2.0 / +2.0", "**MISSED**"],
+    ]
+
+
 def test_points_never_print_minus_zero():
     from benchmarks.common import points
 
