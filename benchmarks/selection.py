@@ -25,7 +25,7 @@ Named parts, each within an hour on 2 cores:
     .venv/bin/python -m benchmarks.selection --part recipes --write
     # the recipe of mlc adapt (mode+L1, lr 3e-4) in both regimes: which score picks best
     .venv/bin/python -m benchmarks.selection --part default_recipe --write
-    # 3 rounds picked and stopped by free_space against one round, both regimes
+    # 3 rounds of 3 epochs picked and stopped by free_space against mlc adapt's one round of 10, both regimes
     .venv/bin/python -m benchmarks.selection --part rounds_free_space --write
     # mlc adapt's defaults (10 epochs) in both regimes, and the same runs cut at 6 epochs
     .venv/bin/python -m benchmarks.selection --part default_adapt --write
@@ -296,13 +296,11 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
         )
         for regime, rooms, views in REGIMES
     },
-    # Rounds picked and stopped by the occlusion-aware score, beside one round (the runs of ``default_recipe``).
+    # Rounds picked and stopped by the occlusion-aware score (3 epochs a round, as parts rounds_sparse and rounds_dense
+    # ran them), beside mlc adapt's one round of 10 epochs (the runs of ``default_adapt``), on the current target rooms.
     "rounds_free_space": (
-        tuple(
-            adapt_recipe(f"{regime}, {n} round{'s' * (n > 1)}", rooms, views, n, "free_space")
-            for regime, rooms, views in REGIMES
-            for n in (1, 3)
-        ),
+        tuple(adapt_recipe(f"{regime}, 3 rounds", rooms, views, 3, "free_space") for regime, rooms, views in REGIMES)
+        + DEFAULT_ADAPT,
         DEV,
     ),
     # The recipe of ``mlc adapt`` in both regimes, the runs every selection score is chosen on (the first captures of
@@ -1041,6 +1039,37 @@ def rounds_table(runs: list[dict]) -> list[str]:
     return lines
 
 
+def rounds_gain_table(runs: list[dict], candidate: str, reference: str = "mode+L1") -> list[str]:
+    """Per capture of several rounds: the round its pick by ``candidate`` comes from, and that pick's held-out and
+    adapted-room 2D IoU minus round 1's pick in the same run, and minus the one-round ``reference`` capture of its
+    regime (the first word of a capture's name), room by room with their intervals."""
+    lines = [
+        (
+            "| capture | seeds | round picked, per seed | held-out: pick minus round 1's pick [95% interval] |"
+            f" per seed | held-out: pick minus one round of {reference} [95% interval] | per seed | adapted rooms:"
+            f" pick minus one round of {reference} [95% interval] | per seed |"
+        ),
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for capture in dict.fromkeys(r["capture"] for r in runs if any(row["round"] > 1 for row in r["epochs"])):
+        group = {r["seed"]: r for r in runs if r["capture"] == capture}
+        ours = paired_rooms(runs, capture, candidate)
+        theirs = paired_rooms(runs, f"{capture.split(',')[0]}, {reference}", candidate)
+        seeds = sorted(set(group) & set(theirs["held_out"]))
+        picked = {s: pick(group[s]["epochs"], candidate) for s in seeds}
+        first = {s: pick([row for row in group[s]["epochs"] if row["round"] == 1], candidate) for s in seeds}
+        against_first = {s: (picked[s]["held_out_rooms"], first[s]["held_out_rooms"]) for s in seeds}
+        cells = [", ".join(str(picked[s]["round"]) for s in seeds)]
+        for pairs in (
+            against_first,
+            {s: (ours["held_out"][s][0], theirs["held_out"][s][0]) for s in seeds},
+            {s: (ours["adapted"][s][0], theirs["adapted"][s][0]) for s in seeds},
+        ):
+            cells += [signed(pooled(pairs)), " / ".join(map(points, seed_means(pairs)))]
+        lines.append(f"| {capture} | {', '.join(map(str, seeds))} | {' | '.join(cells)} |")
+    return lines
+
+
 def methods_table(runs: list[dict], candidate: str) -> list[str]:
     """Per seed: each method's held-out gain at the pick of ``candidate``, 360-MLC's lead over SSLayout360-ST,
     and the share of the supervised bound's gain (at its oracle epoch) that 360-MLC recovers."""
@@ -1205,6 +1234,12 @@ def render(part: str, runs: list[dict], seconds: float | None) -> str:
                     ),
                     "",
                     *rounds_table(runs),
+                    *(
+                        ["", "The rounds' pick against round 1's and against one round (room by room):", ""]
+                        + rounds_gain_table(runs, DEFAULT_SELECTION)
+                        if per_room
+                        else []
+                    ),
                 ]
                 if any(c.rounds > 1 for c in captures)
                 else []

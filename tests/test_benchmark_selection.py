@@ -257,6 +257,35 @@ def test_the_capture_targets_table_compares_the_preset_with_the_exact_capture():
     ]
 
 
+def test_the_rounds_gain_table_compares_the_pick_with_round_one_and_with_one_round():
+    from benchmarks.selection import rounds_gain_table
+
+    # Round 1 reaches 60%, round 2 (scored best) 55%: the pick is round 2's, 5 points below round 1's pick and
+    # 15 below the one-round run's 70%.
+    rounds = plain_run("sparse, 3 rounds", 0, [0.5, 0.6, 0.6, 0.55])
+    for row, round_number in zip(rounds["epochs"], (1, 1, 2, 2)):
+        row["round"] = round_number
+    rounds["epochs"][1]["scores"]["free_space"] = -1.5  # round 1's pick, scored worse than round 2's last epoch
+    one_round = plain_run("sparse, mode+L1", 0, [0.5, 0.7])
+    for row in one_round["epochs"]:
+        row["round"] = 1
+    (row,) = [
+        [cell.strip() for cell in line.strip("|").split("|")]
+        for line in rounds_gain_table([rounds, one_round], "free_space")[2:]
+    ]
+    assert row == [
+        "sparse, 3 rounds",
+        "0",
+        "2",
+        "-5.0 [-5.0, -5.0]",
+        "-5.0",
+        "-15.0 [-15.0, -15.0]",
+        "-15.0",
+        "-15.0 [-15.0, -15.0]",
+        "-15.0",
+    ]
+
+
 def test_points_never_print_minus_zero():
     from benchmarks.common import points
 
