@@ -843,10 +843,16 @@ PRESET_SHARE = 0.7
 RAY_CAST_LEAD = 0.03
 
 
+def share(gain: float, reference: float) -> str:
+    """``gain`` as a share of ``reference``; where the reference gained nothing a share means nothing: both gains."""
+    return f"{gain / reference:.0%}" if reference > 0 else f"{points(gain)} against {points(reference)}"
+
+
 def capture_targets_table(runs: list[dict], candidate: str, preset: str, exact: str) -> list[str]:
     """Issue 26's targets: capture ``preset``'s gains at its pick by ``candidate``, their share of capture ``exact``'s
-    gains on the same seeds (the ratio of the pooled means), and its ray-cast pseudo-labels minus its median ones
-    (the mean over seeds of each run's mean over rooms)."""
+    gains on the same seeds (pooled means; met when the preset's gain is at least that share of the exact capture's,
+    which also decides where the exact capture lost), and its ray-cast pseudo-labels minus its median ones (the mean
+    over seeds of each run's mean over rooms)."""
     ours, theirs = paired_rooms(runs, preset, candidate), paired_rooms(runs, exact, candidate)
     held_out, adapted = pooled(ours["held_out"]), pooled(ours["adapted"])
     mean_target, low_target = PRESET_HELD_OUT_TARGETS
@@ -866,11 +872,11 @@ def capture_targets_table(runs: list[dict], candidate: str, preset: str, exact: 
     ]
     for key, where in (("held_out", "held-out"), ("adapted", "adapted-room")):
         seeds = sorted(set(ours[key]) & set(theirs[key]))
-        share = pooled({s: ours[key][s] for s in seeds}).mean / pooled({s: theirs[key][s] for s in seeds}).mean
-        shares = [a / b for a, b in zip(seed_means(ours[key]), seed_means(theirs[key]))]
+        mine, reference = (pooled({s: rooms[key][s] for s in seeds}).mean for rooms in (ours, theirs))
+        per_seed = zip(*(seed_means({s: rooms[key][s] for s in seeds}) for rooms in (ours, theirs)))
         lines.append(
-            f"| {preset}: {where} gain at least {PRESET_SHARE:.0%} of {exact}'s | {share:.0%} |"
-            f" {' / '.join(f'{x:.0%}' for x in shares)} | {verdict(share >= PRESET_SHARE)} |"
+            f"| {preset}: {where} gain at least {PRESET_SHARE:.0%} of {exact}'s | {share(mine, reference)} |"
+            f" {' / '.join(share(a, b) for a, b in per_seed)} | {verdict(mine >= PRESET_SHARE * reference)} |"
         )
     quality = [r["pseudo_label_quality"] for r in runs if r["capture"] == preset]
     leads = [q["ray_casting"] - q["median"] for q in quality]

@@ -255,6 +255,16 @@ def test_the_capture_targets_table_compares_the_preset_with_the_exact_capture():
         ["60%", "60% / 60%", "**MISSED**"],
         ["+2.0", "+2.0 / +2.0", "**MISSED**"],
     ]
+    # Where the exact capture loses held-out points, a ratio of two losses would read as a share met: the table
+    # gives both gains, and a larger loss under the preset misses.
+    for run in runs[:2]:
+        run["epochs"][1]["held_out_rooms"] = [0.49, 0.49]
+    held_out_share = capture_targets_table(runs, "free_space", "preset", "exact")[4]
+    assert held_out_share.endswith("| +15.0 against -1.0 | +15.0 against -1.0 / +15.0 against -1.0 | met |")
+    for run in runs[2:]:
+        run["epochs"][1]["held_out_rooms"] = [0.45, 0.45]
+    held_out_share = capture_targets_table(runs, "free_space", "preset", "exact")[4]
+    assert held_out_share.endswith("| -5.0 against -1.0 | -5.0 against -1.0 / -5.0 against -1.0 | **MISSED** |")
 
 
 def test_the_rounds_gain_table_compares_the_pick_with_round_one_and_with_one_round():
