@@ -765,6 +765,19 @@ def pooled(pairs: dict[int, tuple[list, list]]) -> Interval:
     return paired_interval([a for a, _ in pairs.values()], [b for _, b in pairs.values()])
 
 
+def in_regime(capture: str, recipe: str) -> str:
+    """The capture of ``recipe`` in ``capture``'s regime (the first word of a capture's name)."""
+    return f"{capture.split(',')[0]}, {recipe}"
+
+
+def picks_against(runs: list[dict], capture: str, baseline: str, candidate: str) -> dict[str, dict[int, tuple]]:
+    """Room by room on the seeds both ran: ``held_out`` and ``adapted`` of ``capture``'s pick by ``candidate``
+    against ``baseline``'s pick."""
+    ours, theirs = paired_rooms(runs, capture, candidate), paired_rooms(runs, baseline, candidate)
+    seeds = sorted(set(ours["held_out"]) & set(theirs["held_out"]))
+    return {key: {s: (ours[key][s][0], theirs[key][s][0]) for s in seeds} for key in ("held_out", "adapted")}
+
+
 def seed_means(pairs: dict[int, tuple[list, list]]) -> list[float]:
     return [float(np.mean(np.subtract(a, b))) for a, b in pairs.values()]
 
@@ -843,7 +856,7 @@ PRESET_SHARE = 0.7
 RAY_CAST_LEAD = 0.03
 
 
-def share(gain: float, reference: float) -> str:
+def share_of(gain: float, reference: float) -> str:
     """``gain`` as a share of ``reference``; where the reference gained nothing a share means nothing: both gains."""
     return f"{gain / reference:.0%}" if reference > 0 else f"{points(gain)} against {points(reference)}"
 
@@ -875,8 +888,8 @@ def capture_targets_table(runs: list[dict], candidate: str, preset: str, exact: 
         mine, reference = (pooled({s: rooms[key][s] for s in seeds}).mean for rooms in (ours, theirs))
         per_seed = zip(*(seed_means({s: rooms[key][s] for s in seeds}) for rooms in (ours, theirs)))
         lines.append(
-            f"| {preset}: {where} gain at least {PRESET_SHARE:.0%} of {exact}'s | {share(mine, reference)} |"
-            f" {' / '.join(share(a, b) for a, b in per_seed)} | {verdict(mine >= PRESET_SHARE * reference)} |"
+            f"| {preset}: {where} gain at least {PRESET_SHARE:.0%} of {exact}'s | {share_of(mine, reference)} |"
+            f" {' / '.join(share_of(a, b) for a, b in per_seed)} | {verdict(mine >= PRESET_SHARE * reference)} |"
         )
     quality = [r["pseudo_label_quality"] for r in runs if r["capture"] == preset]
     leads = [q["ray_casting"] - q["median"] for q in quality]
@@ -900,16 +913,11 @@ def variant_table(runs: list[dict], candidate: str, variants: list[str]) -> list
         "|---|---|---|---|---|---|",
     ]
     for capture in variants:
-        reference = f"{capture.split(',')[0]}, mode+L1"
-        ours, theirs = paired_rooms(runs, capture, candidate), paired_rooms(runs, reference, candidate)
-        seeds = sorted(set(ours["held_out"]) & set(theirs["held_out"]))
-        if not seeds:
+        pairs = picks_against(runs, capture, in_regime(capture, "mode+L1"), candidate)
+        if not pairs["held_out"]:
             continue
-        cells = []
-        for key in ("held_out", "adapted"):
-            pairs = {seed: (ours[key][seed][0], theirs[key][seed][0]) for seed in seeds}
-            cells += [signed(pooled(pairs)), " / ".join(map(points, seed_means(pairs)))]
-        lines.append(f"| {capture} | {', '.join(map(str, seeds))} | {' | '.join(cells)} |")
+        cells = [f"{signed(pooled(pairs[key]))} | {' / '.join(map(points, seed_means(pairs[key])))}" for key in pairs]
+        lines.append(f"| {capture} | {', '.join(map(str, pairs['held_out']))} | {' | '.join(cells)} |")
     return lines
 
 
@@ -925,16 +933,14 @@ def recipe_table(runs: list[dict], candidate: str, reference: str = "mode+L1") -
         "|---|---|---|---|---|---|",
     ]
     for capture in dict.fromkeys(r["capture"] for r in runs if r["method"] != "supervised"):
-        baseline = f"{capture.split(',')[0]}, {reference}"
+        baseline = in_regime(capture, reference)
         if capture == baseline:
             continue
-        ours, theirs = paired_rooms(runs, capture, candidate), paired_rooms(runs, baseline, candidate)
-        seeds = sorted(set(ours["held_out"]) & set(theirs["held_out"]))
-        pairs = {key: {s: (ours[key][s][0], theirs[key][s][0]) for s in seeds} for key in ("held_out", "adapted")}
-        if not seeds:
+        pairs = picks_against(runs, capture, baseline, candidate)
+        if not pairs["held_out"]:
             continue
         lines.append(
-            f"| {capture} | {', '.join(map(str, seeds))} | {signed(pooled(pairs['held_out']))} |"
+            f"| {capture} | {', '.join(map(str, pairs['held_out']))} | {signed(pooled(pairs['held_out']))} |"
             f" {' / '.join(map(points, seed_means(pairs['held_out'])))} |"
             f" {signed(pooled(pairs['adapted']))} |"
             f" {' / '.join(map(points, seed_means(pairs['adapted'])))} |"
@@ -1059,18 +1065,13 @@ def rounds_gain_table(runs: list[dict], candidate: str, reference: str = "mode+L
     ]
     for capture in dict.fromkeys(r["capture"] for r in runs if any(row["round"] > 1 for row in r["epochs"])):
         group = {r["seed"]: r for r in runs if r["capture"] == capture}
-        ours = paired_rooms(runs, capture, candidate)
-        theirs = paired_rooms(runs, f"{capture.split(',')[0]}, {reference}", candidate)
-        seeds = sorted(set(group) & set(theirs["held_out"]))
+        against_one_round = picks_against(runs, capture, in_regime(capture, reference), candidate)
+        seeds = list(against_one_round["held_out"])
         picked = {s: pick(group[s]["epochs"], candidate) for s in seeds}
         first = {s: pick([row for row in group[s]["epochs"] if row["round"] == 1], candidate) for s in seeds}
         against_first = {s: (picked[s]["held_out_rooms"], first[s]["held_out_rooms"]) for s in seeds}
         cells = [", ".join(str(picked[s]["round"]) for s in seeds)]
-        for pairs in (
-            against_first,
-            {s: (ours["held_out"][s][0], theirs["held_out"][s][0]) for s in seeds},
-            {s: (ours["adapted"][s][0], theirs["adapted"][s][0]) for s in seeds},
-        ):
+        for pairs in (against_first, against_one_round["held_out"], against_one_round["adapted"]):
             cells += [signed(pooled(pairs)), " / ".join(map(points, seed_means(pairs)))]
         lines.append(f"| {capture} | {', '.join(map(str, seeds))} | {' | '.join(cells)} |")
     return lines
