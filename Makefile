@@ -23,7 +23,7 @@ setup: $(VENV)/.installed
 ## labelled test rooms; the shipped model evaluated before, adapted by the Prefect flow `adapt`
 ## (three learning rates taking turns, the epoch and rate picked by the label-free selection
 ## score, registered in the MLflow store under .mlc/demo/work), and the champion evaluated after.
-## It ends with the champion's layouts of the sixteen rooms and their floor plan (GeoJSON and SVG).
+## It ends with the champion's layouts of the sixteen rooms and their floor plan (GeoJSON, SVG and glTF).
 DEMO := .mlc/demo
 demo: setup
 	$(BIN)/mlc synth $(DEMO)/data --domain target --rooms 16 --views 6 --height 256 --split training --seed 0 --building
@@ -32,7 +32,7 @@ demo: setup
 	$(BIN)/mlc adapt $(DEMO)/data --epochs 4 --lr 5e-5 --lr 1e-4 --lr 3e-4 --workdir $(DEMO)/work
 	$(BIN)/mlc evaluate $(DEMO)/data --split testing --checkpoint models:/room-layout@champion --workdir $(DEMO)/work
 	$(BIN)/mlc predict $(DEMO)/data --split training --checkpoint models:/room-layout@champion --workdir $(DEMO)/work --out $(DEMO)/plan
-	@echo "The floor plan of the adapted rooms: $(DEMO)/plan/floor_plan.svg (and .geojson); layouts: $(DEMO)/plan/layouts/"
+	@echo "The floor plan of the adapted rooms: $(DEMO)/plan/floor_plan.svg (and .geojson); in 3D: $(DEMO)/plan/building.glb; layouts: $(DEMO)/plan/layouts/"
 
 ## The test suite (the ten slowest tests are listed at the end), then the stack on PostgreSQL
 ## (tests marked postgres; the server from Debian's packages, installed if missing). One test at a

@@ -49,7 +49,7 @@ def predict(
         )
     for failure in result["failed_rooms"]:
         typer.echo(f"room {failure['room']} set aside: {failure['reason']}", err=True)
-    typer.echo(f"floor plan: {result['floor_plan_svg']}", err=True)
+    typer.echo(f"floor plan: {result['floor_plan_svg']}; in 3D: {result['building_glb']}", err=True)
     emit(
         (
             result
@@ -58,7 +58,14 @@ def predict(
                 "rooms": len(result["rooms"]),
                 **{
                     key: result[key]
-                    for key in ("frames", "layouts", "floor_plan_geojson", "floor_plan_svg", "horizonnet")
+                    for key in (
+                        "frames",
+                        "layouts",
+                        "floor_plan_geojson",
+                        "floor_plan_svg",
+                        "building_glb",
+                        "horizonnet",
+                    )
                 },
             }
         ),

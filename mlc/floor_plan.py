@@ -2,13 +2,18 @@
 one world frame of their poses, as GeoJSON and as an SVG drawing.
 
 GeoJSON: a FeatureCollection with one ``Polygon`` per room, its ring ``[x, z]`` in the units of
-the poses (metres for metric poses), closed and counter-clockwise; ``properties.room`` is the
-room's name, with its height, area, supporting frames and what the caller adds (the model).
-The coordinates are not longitude and latitude: the collection says so in ``"frame"``.
+the poses (metres for metric poses), closed and counter-clockwise, one vertex per corner;
+``properties.room`` is the room's name, with its height, area, perimeter, corners, dimensions (the
+sides of its smallest enclosing rectangle, longer first), supporting frames and what the caller
+adds (the model). Then one ``LineString`` per wall, from corner to corner counter-clockwise, with
+``properties.room``, ``wall`` (its index from the ring's first corner) and ``length``. The
+coordinates are not longitude and latitude: the collection says so in ``"frame"``.
 
 SVG: the rooms seen from above (world y is down), world ``x`` to the right and ``z`` up, as
-:mod:`mlc.pictures` draws top views; each room filled and labelled with its name, area and
-height, with a scale bar and the axes.
+:mod:`mlc.pictures` draws top views; each room filled, its walls drawn as lines with their lengths
+written along them, labelled with its name, area and height, with a scale bar and the axes.
+
+``building.glb``: the same rooms in 3D (:mod:`mlc.building_model`).
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import shapely
 from shapely.geometry.polygon import orient
 
 from mlc.atomic import write_text_atomic
+from mlc.building_model import write_building_model
 from mlc.footprints import RoomLayout
 from mlc.layouts import read_layouts
 
@@ -50,12 +56,11 @@ FILLS = (
 
 
 def plan_geojson(rooms: Mapping[str, RoomLayout], properties: Mapping[str, Mapping[str, object]] | None = None) -> dict:
-    """The GeoJSON FeatureCollection of ``rooms`` (by name), each with its ``properties`` added."""
-    features = []
+    """The GeoJSON FeatureCollection of ``rooms`` (by name), each with its ``properties`` added, then their walls."""
+    features, walls = [], []
     for name, room in rooms.items():
-        ring = np.asarray(
-            orient(shapely.Polygon(room.polygon), 1.0).exterior.coords
-        )  # closed, counter-clockwise (RFC 7946)
+        polygon = orient(shapely.Polygon(room.polygon), 1.0)
+        ring = np.asarray(polygon.exterior.coords)  # closed, counter-clockwise (RFC 7946)
         extra = dict((properties or {}).get(name, {}))
         features.append(
             {
@@ -65,12 +70,30 @@ def plan_geojson(rooms: Mapping[str, RoomLayout], properties: Mapping[str, Mappi
                     "room": name,
                     "height": rounded(room.height),
                     "area": rounded(room.area),
+                    "perimeter": rounded(polygon.length),
+                    "corners": len(ring) - 1,
+                    "dimensions": room_dimensions(polygon),
                     "support": len(room.support),
                     **extra,
                 },
             }
         )
-    return {"type": "FeatureCollection", "frame": FRAME, "features": features}
+        walls += [
+            {
+                "type": "Feature",
+                "geometry": {"type": "LineString", "coordinates": [start.round(4).tolist(), end.round(4).tolist()]},
+                "properties": {"room": name, "wall": index, "length": rounded(float(np.linalg.norm(end - start)))},
+            }
+            for index, (start, end) in enumerate(zip(ring[:-1], ring[1:]))
+        ]
+    return {"type": "FeatureCollection", "frame": FRAME, "features": features + walls}
+
+
+def room_dimensions(polygon: shapely.Polygon) -> list[float | None]:
+    """The sides of the smallest rectangle around ``polygon``, the longer first: a room's length and width."""
+    corners = np.asarray(polygon.minimum_rotated_rectangle.exterior.coords)
+    sides = sorted(np.linalg.norm(np.diff(corners[:3], axis=0), axis=1), reverse=True)
+    return [rounded(float(side)) for side in sides]
 
 
 def rounded(value: float, digits: int = 3) -> float | None:
@@ -114,13 +137,13 @@ def plan_svg(rooms: Mapping[str, RoomLayout], title: str = "", units: str = "m")
     text_size = max(10, min(18, int(pixels * 0.35)))
     prefix = shared_prefix(list(rooms))
     title = f"{title} · rooms {prefix}*" if prefix and title else title
-    shapes, labels = [], []
+    shapes, walls, labels = [], [], []  # drawn in this order: no fill hides a wall or a length
     for index, (name, room) in enumerate(rooms.items()):
         corners = " ".join(f"{x:.1f},{y:.1f}" for x, y in place(room.polygon))
-        shapes.append(
-            f'<polygon points="{corners}" fill="{FILLS[index % len(FILLS)]}" fill-opacity="0.75" stroke="#222"'
-            ' stroke-width="2.5" stroke-linejoin="round"/>'
-        )
+        shapes.append(f'<polygon points="{corners}" fill="{FILLS[index % len(FILLS)]}" fill-opacity="0.75"/>')
+        lines, lengths = wall_lines(place(room.polygon), room.polygon, units)
+        walls += lines
+        labels += lengths
         anchor = shapely.Polygon(room.polygon).point_on_surface()
         x, y = place(np.array([[anchor.x, anchor.y]]))[0]
         details = f"{room.area:.1f} {units}²" + (
@@ -153,11 +176,36 @@ def plan_svg(rooms: Mapping[str, RoomLayout], title: str = "", units: str = "m")
     return (
         f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" viewBox="0 0 {width} {height}"'
         f' font-family="sans-serif">\n<rect width="100%" height="100%" fill="#fff"/>\n{heading}\n'
-        + "\n".join(shapes)
+        + "\n".join(shapes + walls)
         + "\n"
         + "\n".join(labels)
         + f"\n{scale}\n{axes}\n</svg>\n"
     )
+
+
+def wall_lines(drawn: np.ndarray, ring: np.ndarray, units: str) -> tuple[list[str], list[str]]:
+    """SVG lines for the walls of a room (its corners ``ring`` ``(K, 2)`` in the world, ``drawn`` on the page), and
+    each wall's length written along its middle, inside the room, where the wall is long enough to hold it."""
+    lines, lengths = [], []
+    inward = 1.0 if shapely.LinearRing(ring).is_ccw else -1.0
+    for (x1, y1), (x2, y2), start, end in zip(drawn, np.roll(drawn, -1, axis=0), ring, np.roll(ring, -1, axis=0)):
+        lines.append(
+            f'<line x1="{x1:.1f}" y1="{y1:.1f}" x2="{x2:.1f}" y2="{y2:.1f}" stroke="#222" stroke-width="3"'
+            ' stroke-linecap="round"/>'
+        )
+        pixels, length = math.hypot(x2 - x1, y2 - y1), float(np.linalg.norm(end - start))
+        if pixels < 45:
+            continue
+        angle = math.degrees(math.atan2(y2 - y1, x2 - x1))
+        # The page's y points down, so (dy, -dx) turns left on the page: into a room counter-clockwise in the world.
+        normal = inward * np.array([y2 - y1, -(x2 - x1)]) / pixels
+        x, y = (x1 + x2) / 2 + 12 * normal[0], (y1 + y2) / 2 + 12 * normal[1]
+        upright = angle + 180 if abs(angle) > 90 else angle
+        lengths.append(
+            f'<text x="{x:.1f}" y="{y:.1f}" text-anchor="middle" dominant-baseline="middle" font-size="12"'
+            f' fill="#333" transform="rotate({upright:.1f} {x:.1f} {y:.1f})">{length:.2f} {escape(units)}</text>'
+        )
+    return lines, lengths
 
 
 def write_plan(
@@ -165,19 +213,20 @@ def write_plan(
     rooms: Mapping[str, RoomLayout],
     properties: Mapping[str, Mapping[str, object]] | None = None,
     title: str = "",
-) -> tuple[Path, Path]:
-    """``out_dir/floor_plan.geojson`` and ``out_dir/floor_plan.svg`` of ``rooms``, written atomically."""
+) -> tuple[Path, Path, Path]:
+    """``out_dir/floor_plan.geojson``, ``out_dir/floor_plan.svg`` and ``out_dir/building.glb`` of ``rooms``, each
+    written atomically."""
     geojson, svg = Path(out_dir) / "floor_plan.geojson", Path(out_dir) / "floor_plan.svg"
     write_text_atomic(geojson, json.dumps(plan_geojson(rooms, properties), indent=1) + "\n")
     write_text_atomic(svg, plan_svg(rooms, title))
-    return geojson, svg
+    return geojson, svg, write_building_model(Path(out_dir) / "building.glb", rooms)
 
 
 def write_layout_files(
     out_dir: Path, tables_dir: Path, rooms: Sequence[str], properties: Mapping[str, object], title: str
 ) -> dict[str, str]:
-    """From the ``layouts`` rows of ``rooms``: the floor plan (``floor_plan.geojson``, ``floor_plan.svg``)
-    and every frame's HorizonNet JSON (``horizonnet/<frame>.json``) in ``out_dir``. ``properties``
+    """From the ``layouts`` rows of ``rooms``: the floor plan (``floor_plan.geojson``, ``floor_plan.svg``,
+    ``building.glb``) and every frame's HorizonNet JSON (``horizonnet/<frame>.json``) in ``out_dir``. ``properties``
     go into every room's GeoJSON properties, beside its scale. Returns the paths written."""
     footprints, room_properties = {}, {}
     for name in rooms:
@@ -193,9 +242,10 @@ def write_layout_files(
                 "scale": rows.scale,
                 "units": "m" if rows.scale is not None else "up to scale",
             }
-    geojson, svg = write_plan(Path(out_dir), footprints, room_properties, title)
+    geojson, svg, model = write_plan(Path(out_dir), footprints, room_properties, title)
     return {
         "floor_plan_geojson": str(geojson),
         "floor_plan_svg": str(svg),
+        "building_glb": str(model),
         "horizonnet": str(Path(out_dir) / "horizonnet"),
     }

@@ -13,9 +13,18 @@ import numpy as np
 import shapely
 from shapely.geometry.polygon import orient
 
-from mlc.geometry import FLOOR, boundaries_to_world, ceiling_heights, check_boundaries, invert_pose, longitude_to_column
+from mlc.geometry import (
+    CEILING,
+    FLOOR,
+    boundaries_to_world,
+    check_boundaries,
+    column_longitudes,
+    invert_pose,
+    longitude_to_column,
+)
 from mlc.metrics import floor_distances, floor_polygon
 from mlc.pseudo_labels import Aggregate, multiview_pseudo_labels
+from mlc.walls import fit_walls
 
 # Outlines are simplified to within this fraction of the camera height (5 cm at 1.6 m): what is
 # left are the corners, and the tolerance scales with the poses' units.
@@ -30,13 +39,15 @@ LAYOUT_AGGREGATE: Aggregate = "median"
 @dataclass(frozen=True)
 class RoomLayout:
     """A room's footprint in the world of its poses: ``polygon`` (K, 2) ``(x, z)``, counter-clockwise,
-    not closed; ``height`` floor to ceiling; ``area``; ``support``: the frames whose consensus
-    outline makes it (indices into the room's frames)."""
+    not closed, one corner per corner of its walls; ``height`` floor to ceiling; ``area``; ``support``:
+    the frames whose consensus outline makes it (indices into the room's frames); ``floor_y``: the
+    world ``y`` of its floor (y points down)."""
 
     polygon: np.ndarray
     height: float
     area: float
     support: tuple[int, ...]
+    floor_y: float
 
 
 def simplified_ring(polygon: shapely.Polygon | None, cam_h: float) -> np.ndarray:
@@ -71,17 +82,34 @@ def fuse_room(
     phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.ndarray, aggregate: Aggregate | None = LAYOUT_AGGREGATE
 ) -> RoomLayout | None:
     """The footprint of a room from its frames' boundaries ``(N, 2, W)``, poses ``(N, 4, 4)`` and
-    camera heights ``(N,)``, or None when no frame sees a floor.
-
-    The frames' boundaries (their multi-view consensus by ``aggregate``, or their own with None)
-    vote on a top-view grid: each frame counts a cell as floor when it lies before the wall in its
-    column and as outside when it lies just behind it (``WALL_BAND``); beyond that it has no say,
-    so that a wall one frame cannot see past does not hide the floor others see. The cells with
-    more floor votes than outside votes make the footprint (its largest part, holes filled),
-    simplified to its corners.
-    """
+    camera heights ``(N,)``, or None when no frame sees a floor: the walls fitted to the fused region
+    of :func:`fused_region` (:func:`mlc.walls.fit_walls`), and the height at which the frames'
+    ceiling boundaries meet those walls (:func:`height_at_walls`)."""
     phi_coords, cam_h = check_boundaries(phi_coords, cam_h)
     voting = phi_coords if aggregate is None else multiview_pseudo_labels(phi_coords, poses, cam_h, aggregate).phi
+    region = fused_region(voting, poses, cam_h)
+    if region is None:
+        return None
+    ring = fit_walls(np.asarray(region.exterior.coords), float(np.median(cam_h)))
+    polygon = shapely.Polygon(ring)
+    return RoomLayout(
+        polygon=ring,
+        height=height_at_walls(phi_coords, poses, cam_h, ring),
+        area=float(polygon.area),
+        support=supporting_frames(voting, poses, cam_h, polygon),
+        floor_y=float(np.median(poses[:, 1, 3] + cam_h)),
+    )
+
+
+def fused_region(voting: np.ndarray, poses: np.ndarray, cam_h: np.ndarray) -> shapely.Polygon | None:
+    """The floor region that the boundaries ``voting`` ``(N, 2, W)`` agree on, as raster evidence, or None
+    when no frame sees a floor.
+
+    They vote on a top-view grid: each frame counts a cell as floor when it lies before the wall
+    in its column and as outside when it lies just behind it (``WALL_BAND``); beyond that it has
+    no say, so that a wall one frame cannot see past does not hide the floor others see. The cells
+    with more floor votes than outside votes make the region (its largest part, holes filled).
+    """
     walls = np.stack([floor_distances(phi, h) for phi, h in zip(voting, cam_h)])  # (N, W)
     with np.errstate(invalid="ignore"):
         walls[~(walls <= MAX_WALL * cam_h[:, None])] = np.nan  # a wall on the horizon says nothing
@@ -91,16 +119,51 @@ def fuse_room(
     floor = np.where(np.isfinite(walls)[..., None], boundaries_to_world(voting, poses, cam_h)[:, FLOOR], np.nan)
     grid = FootprintGrid.around(floor, CELL * unit, WALL_BAND * unit)
     votes = sum(grid.frame_votes(pose, h, wall, WALL_BAND * unit) for pose, h, wall in zip(poses, cam_h, walls))
-    footprint = grid.largest_region(votes > 0)
-    if footprint is None:
-        return None
-    ring = simplified_ring(footprint, unit)
-    heights = cam_h + ceiling_heights(voting, cam_h)
-    height = float(np.nanmedian(heights)) if np.isfinite(heights).any() else float("nan")
-    polygon = shapely.Polygon(ring)
-    return RoomLayout(
-        polygon=ring, height=height, area=float(polygon.area), support=supporting_frames(voting, poses, cam_h, polygon)
-    )
+    return grid.largest_region(votes > 0)
+
+
+def wall_distances(origin: np.ndarray, directions: np.ndarray, ring: np.ndarray) -> np.ndarray:
+    """How far each ray from ``origin`` ``(2,)`` along unit ``directions`` ``(R, 2)`` runs before it meets a wall
+    of the polygon ``ring`` ``(K, 2)``; NaN for a ray that meets none."""
+    starts, ends = ring, np.roll(ring, -1, axis=0)
+    edges = ends - starts  # (K, 2)
+    to_start = starts - origin  # (K, 2)
+
+    def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+    denominator = cross(directions[:, None, :], edges[None])  # (R, K)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        along = cross(to_start[None], edges[None]) / denominator
+        on_edge = cross(to_start[None], directions[:, None, :]) / denominator
+    hit = (along > 1e-9) & (on_edge >= 0) & (on_edge <= 1)
+    nearest = np.where(hit, along, np.inf).min(axis=1)
+    return np.where(np.isfinite(nearest), nearest, np.nan)
+
+
+def height_at_walls(phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.ndarray, ring: np.ndarray) -> float:
+    """The room's floor-to-ceiling height at which its frames' ceiling boundaries ``(N, 2, W)`` meet the walls
+    ``ring`` ``(K, 2)`` (world ``(x, z)``): per column, the distance to the wall its ray meets times the
+    tangent of its ceiling boundary, plus the frame's camera height; the median over every column of every
+    frame, so that a few columns the model got wrong weigh nothing. NaN when no ceiling column meets a wall.
+
+    It trusts the fused walls rather than each frame's floor boundary, which furniture hides and the
+    model guesses; the ceiling boundary is rarely hidden."""
+    if len(ring) < 3:
+        return float("nan")
+    width = phi_coords.shape[-1]
+    theta = column_longitudes(width)
+    bearings = np.stack([np.sin(theta), np.zeros(width), np.cos(theta)], axis=1)  # (W, 3) camera frame
+    heights = []
+    for phi, pose, h in zip(phi_coords, poses, cam_h):
+        directions = (bearings @ pose[:3, :3].T)[:, [0, 2]]
+        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+        distance = wall_distances(pose[[0, 2], 3], directions, ring)
+        with np.errstate(invalid="ignore"):
+            above = distance * np.tan(-phi[CEILING])
+        heights.append(h + above[np.isfinite(above) & (phi[CEILING] < 0)])
+    heights = np.concatenate(heights)
+    return float(np.median(heights)) if len(heights) else float("nan")
 
 
 def supporting_frames(

@@ -1,13 +1,15 @@
 """Layouts as users take them: per frame its corners and metric floor outline, per room its footprint.
 
-A frame's layout comes from its boundaries alone: the floor boundary lifted with the camera height
-is the floor outline in the camera's top view, simplified to its corners; each corner has a
-ceiling and a floor point in the image, in HorizonNet's order and normalisation (``uv``: per
-corner, left to right, the ceiling point then the floor point, ``u = x / W``, ``v = y / H`` of
-pixel coordinates).
-
 A room's layout is the multi-view consensus of its frames (:func:`mlc.pseudo_labels.multiview_pseudo_labels`
-with the chosen aggregate) in the world of the poses: its footprint (:mod:`mlc.footprints`).
+with the chosen aggregate) in the world of the poses: its walls and height (:mod:`mlc.footprints`).
+
+A frame's layout is that room seen from its camera (every corner, those another wall hides from it
+included, as the room's corners are) when the camera stands inside it; otherwise (a room that could
+not be fused, a camera the fusion puts outside its room, one panorama served alone) the walls fitted
+to the frame's own floor boundary (:func:`mlc.walls.fit_walls`) and the height at which its ceiling
+boundary meets them. Each corner has a ceiling and a floor point in the image, in
+HorizonNet's order and normalisation (``uv``: per corner, left to right, the ceiling point then the
+floor point, ``u = x / W``, ``v = y / H`` of pixel coordinates).
 """
 
 from __future__ import annotations
@@ -19,15 +21,17 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
+import shapely
 
-from mlc.footprints import RoomLayout, fuse_room, simplified_ring
-from mlc.geometry import CEILING, FLOOR, ceiling_heights, latitude_rows, longitude_columns
+from mlc.footprints import RoomLayout, fuse_room, height_at_walls
+from mlc.geometry import CEILING, FLOOR, invert_pose, latitude_rows, longitude_columns, transform_points
 from mlc.inference import predict_panoramas
 from mlc.metrics import floor_polygon
 from mlc.models.horizonnet import HorizonNet
 from mlc.pseudo_labels import Aggregate
 from mlc.scenes.mvl import Room
 from mlc.tables import boundary_columns, fixed_vectors, read_partition
+from mlc.walls import fit_walls
 
 
 @dataclass(frozen=True)
@@ -67,11 +71,18 @@ def finite_or_none(value: float) -> float | None:
     return float(value) if np.isfinite(value) else None
 
 
-def frame_layout(phi: np.ndarray, cam_h: float) -> FrameLayout:
-    """The corners and floor outline of one frame's boundaries ``(2, W)`` (radians, architecture section 3)."""
+def frame_layout(phi: np.ndarray, cam_h: float, room: tuple[np.ndarray, float] | None = None) -> FrameLayout:
+    """The corners and floor outline of one frame's boundaries ``(2, W)`` (radians, architecture section 3):
+    those of ``room`` (its corners ``(K, 2)`` in this camera's top view and its height) when given, else the
+    walls fitted to the frame's own floor outline and the height where its ceiling boundary meets them."""
     phi = np.asarray(phi, dtype=np.float64)
-    ceiling = float(ceiling_heights(phi[None], np.array([cam_h]))[0])
-    outline = simplified_ring(floor_polygon(phi, cam_h), cam_h)
+    if room is None:
+        floor = floor_polygon(phi, cam_h)
+        outline = np.zeros((0, 2)) if floor is None else fit_walls(np.asarray(floor.exterior.coords), cam_h)
+        height = height_at_walls(phi[None], np.eye(4)[None], np.array([cam_h]), outline)
+    else:
+        outline, height = room
+    ceiling = height - cam_h
     if len(outline) == 0:
         return FrameLayout(
             corners=np.zeros((0, 2), np.float32), outline=outline, cam_h=float(cam_h), ceiling_height=ceiling
@@ -91,6 +102,19 @@ def frame_layout(phi: np.ndarray, cam_h: float) -> FrameLayout:
     return FrameLayout(
         corners=corners.astype(np.float32), outline=outline[order], cam_h=float(cam_h), ceiling_height=ceiling
     )
+
+
+def room_in_view(footprint: RoomLayout, pose: np.ndarray, cam_h: float) -> tuple[np.ndarray, float] | None:
+    """The fused room's corners ``(K, 2)`` in the top view of the camera at ``pose`` and its height, or None
+    when the camera stands outside the room (the fusion and this frame disagree)."""
+    floor_y = pose[1, 3] + cam_h  # world y points down
+    ring = np.asarray(footprint.polygon, dtype=np.float64)
+    world = np.stack([ring[:, 0], np.full(len(ring), floor_y), ring[:, 1]], axis=1)
+    outline = transform_points(world, invert_pose(pose))[:, [0, 2]]
+    room = shapely.Polygon(outline)
+    if not room.is_valid or not room.contains(shapely.Point(0.0, 0.0)):
+        return None
+    return outline, footprint.height
 
 
 def panorama_layouts(model: HorizonNet, images: np.ndarray, cam_h: np.ndarray) -> dict:
@@ -136,7 +160,7 @@ def layouts_table(
     """The ``layouts`` rows of one room (one model's layouts): a ``frame`` row per frame (its
     boundaries (N, 2, W), HorizonNet corners, floor outline in its camera's top view, camera and
     ceiling heights) and one ``room`` row (its footprint in the world, height, area, the frames
-    that support it, and the scale of its translations: null when they are up to scale)."""
+    that support it, the scale of its translations (null when they are up to scale), and its floor's world y)."""
     pairs = pa.list_(pa.list_(pa.float64(), 2))
     frame_rows = pa.table(
         {
@@ -165,6 +189,7 @@ def layouts_table(
                 [[] if footprint is None else [frames[i] for i in footprint.support]], pa.list_(pa.string())
             ),
             "scale": pa.array([scale], pa.float64()),
+            "floor_y": pa.array([None if footprint is None else footprint.floor_y], pa.float64()),
         }
     )
     return pa.concat_tables([frame_rows, room_row], promote_options="default")
@@ -205,6 +230,7 @@ def read_layouts(tables_dir: Path, room: str) -> RoomLayouts:
             height=room_row["height"],
             area=room_row["area"],
             support=tuple(names.index(name) for name in room_row["support"]),
+            floor_y=room_row["floor_y"],
         )
     )
     return RoomLayouts(
@@ -218,8 +244,11 @@ def room_layouts_table(
     """The ``layouts`` rows of a room from its frames' boundaries ``(N, 2, W)``: each frame's layout
     and the fused footprint. ``room``'s translations are already multiplied by ``scale`` (None:
     they are up to scale and could not be recovered, and the footprint is in their units)."""
-    frame_layouts = [frame_layout(phi, h) for phi, h in zip(phi_coords, room.cam_h)]
     footprint = fuse_room(phi_coords, room.poses, room.cam_h, aggregate)
+    frame_layouts = [
+        frame_layout(phi, h, None if footprint is None else room_in_view(footprint, pose, h))
+        for phi, pose, h in zip(phi_coords, room.poses, room.cam_h)
+    ]
     return layouts_table(
         room.name, [frame.name for frame in room.frames], phi_coords, frame_layouts, footprint, model_sha256, scale
     )

@@ -173,11 +173,15 @@ def test_predict_writes_the_layouts_the_floor_plan_and_horizonnet_json_and_sets_
     assert sorted(summary["rooms"]) == good_rooms and summary["frames"] == 6 and summary["failed_rooms"] == []
     assert {entry["frame"] for entry in summary["rejected"] if "frame" in entry} == set(scenes[broken_room])
     plan = json.loads(Path(summary["floor_plan_geojson"]).read_text())
-    assert sorted(f["properties"]["room"] for f in plan["features"]) == good_rooms
+    room_features = [f for f in plan["features"] if f["geometry"]["type"] == "Polygon"]
+    assert sorted(f["properties"]["room"] for f in room_features) == good_rooms
     assert all(
         f["properties"]["model"] == "horizonnet_cpu_source.pth" and f["properties"]["units"] == "m"
-        for f in plan["features"]
+        for f in room_features
     )
+    walls = [f for f in plan["features"] if f["geometry"]["type"] == "LineString"]
+    assert len(walls) == sum(f["properties"]["corners"] for f in room_features)
+    assert Path(summary["building_glb"]).read_bytes()[:4] == b"glTF"
     assert Path(summary["floor_plan_svg"]).read_text().count("<polygon") == 2
     documents = sorted(p.stem for p in (out / "horizonnet").glob("*.json"))
     assert documents == sorted(f for room in good_rooms for f in scenes[room])
@@ -188,7 +192,7 @@ def test_predict_writes_the_layouts_the_floor_plan_and_horizonnet_json_and_sets_
     # The rooms stand side by side (--building): their footprints do not overlap much.
     import shapely
 
-    first, second = (shapely.Polygon(f["geometry"]["coordinates"][0]) for f in plan["features"])
+    first, second = (shapely.Polygon(f["geometry"]["coordinates"][0]) for f in room_features)
     assert first.intersection(second).area < 0.2 * min(first.area, second.area)
 
 
@@ -208,7 +212,11 @@ def test_predict_marks_rooms_whose_scale_cannot_be_recovered(tmp_path):
     summary = json.loads(runner.invoke(app, ["predict", str(data), "--out", str(out), "--json"]).stdout)
     (room,) = summary["rooms"].values()
     assert room["scale"] is None
-    (feature,) = json.loads(Path(summary["floor_plan_geojson"]).read_text())["features"]
+    (feature,) = [
+        f
+        for f in json.loads(Path(summary["floor_plan_geojson"]).read_text())["features"]
+        if f["geometry"]["type"] == "Polygon"
+    ]
     assert feature["properties"]["units"] == "up to scale" and feature["properties"]["scale"] is None
 
 

@@ -61,8 +61,10 @@ def test_reruns_are_cached_and_a_new_room_is_the_only_one_computed(harness, tmp_
     }
     assert first["registered_version"] == "1" and first["champion_version"] == "1" and first["failed_rooms"] == []
     plan = json.loads(Path(first["floor_plan"]["floor_plan_geojson"]).read_text())
-    assert sorted(feature["properties"]["room"] for feature in plan["features"]) == sorted(rooms_of(data))
-    assert {feature["properties"]["model"] for feature in plan["features"]} == {"room-layout version 1"}
+    room_features = [feature for feature in plan["features"] if feature["geometry"]["type"] == "Polygon"]
+    assert sorted(feature["properties"]["room"] for feature in room_features) == sorted(rooms_of(data))
+    assert {feature["properties"]["model"] for feature in room_features} == {"room-layout version 1"}
+    assert Path(first["floor_plan"]["building_glb"]).is_file()
 
     second = run(data, work)
     assert {stage: c["cached"] for stage, c in second["stages"].items() if stage != "register"} == {
@@ -88,7 +90,8 @@ def test_reruns_are_cached_and_a_new_room_is_the_only_one_computed(harness, tmp_
         "register": 1,
         "layouts": 3,
     }  # a new winner lays out every room
-    assert len(json.loads(Path(third["floor_plan"]["floor_plan_geojson"]).read_text())["features"]) == 3
+    features = json.loads(Path(third["floor_plan"]["floor_plan_geojson"]).read_text())["features"]
+    assert sum(feature["geometry"]["type"] == "Polygon" for feature in features) == 3
     assert {stage: c["cached"] for stage, c in third["stages"].items()}["ingest"] == 2
 
     # champion moves only for a lower selection score on the same rooms: version 1 was re-scored on these three rooms.

@@ -69,7 +69,8 @@ def test_readme_commands(tmp_path):
     )
     predicted = json.loads(outputs[9])
     assert len(predicted["rooms"]) == 4 and predicted["model"] == f"room-layout version {adapted['champion_version']}"
-    assert len(json.loads(Path(predicted["floor_plan_geojson"]).read_text())["features"]) == sum(
+    features = json.loads(Path(predicted["floor_plan_geojson"]).read_text())["features"]
+    assert sum(f["geometry"]["type"] == "Polygon" for f in features) == sum(
         r["area"] is not None for r in predicted["rooms"].values()
     )
     shown = json.loads(outputs[10])
