@@ -57,7 +57,7 @@ from mlc.synth.generate import SynthConfig, generate_dataset, room_name, room_st
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 ROOMS, VIEWS, HEIGHT, EPOCHS = 8, 6, 256, 4
-# The layout aggregate was chosen on the dev seeds; the table reports the test seeds.
+# The layout aggregate and the wall fit's tolerances were chosen on the dev seeds; the tables report the test seeds.
 DEV_SEEDS, TEST_SEEDS = benchmark_seeds("dev", 3), benchmark_seeds("test", 3)
 RESULTS = Path(__file__).resolve().parent / "results"
 # True corners: the generator's footprint simplified to this (metres); corners match within these (metres), angles
@@ -90,7 +90,7 @@ def plan_scores(ring: np.ndarray, corners: np.ndarray) -> dict:
             f"corner_recall_{centimetres}cm": matches.recall,
             f"corner_f1_{centimetres}cm": matches.f1,
         }
-    scores["angle_f1"] = angle_matches(ring, corners, ANGLE_CORNER_THRESHOLD).f1 if len(ring) >= 3 else 0.0
+    scores["angle_f1"] = angle_matches(ring, corners, ANGLE_CORNER_THRESHOLD).f1
     return scores
 
 

@@ -39,9 +39,10 @@ def room_surfaces(room: RoomLayout) -> dict[str, trimesh.Trimesh]:
         return np.column_stack([points[:, 0], np.full(len(points), y), points[:, 1]])
 
     triangles = shapely.constrained_delaunay_triangles(shapely.Polygon(ring)).geoms
-    flat = np.array([np.asarray(triangle.exterior.coords)[:3] for triangle in triangles])  # (T, 3, 2)
-    floor = trimesh.Trimesh(lifted(flat.reshape(-1, 2), floor_y), np.arange(flat.size // 2).reshape(-1, 3))
-    ceiling = trimesh.Trimesh(lifted(flat.reshape(-1, 2), ceiling_y), np.arange(flat.size // 2).reshape(-1, 3)[:, ::-1])
+    flat = np.vstack([np.asarray(triangle.exterior.coords)[:3] for triangle in triangles])  # 3 points a triangle
+    flat_faces = np.arange(len(flat)).reshape(-1, 3)  # the ceiling takes them the other way round
+    floor = trimesh.Trimesh(lifted(flat, floor_y), flat_faces)
+    ceiling = trimesh.Trimesh(lifted(flat, ceiling_y), flat_faces[:, ::-1])
     count = len(ring)
     corners = np.vstack([lifted(ring, floor_y), lifted(ring, ceiling_y)])  # bottom corners, then top corners
     following = (np.arange(count) + 1) % count

@@ -72,10 +72,12 @@ class EvidenceRaster:
         return np.where(off_grid, math.inf, sums * self.size**2)
 
 
-def crossings(start: np.ndarray, end: np.ndarray, rows: int, columns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def crossings(
+    start: np.ndarray, end: np.ndarray, rows: int, columns: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Where the edges from ``start`` to ``end`` ``(E, 2)`` (in cell-centre coordinates: cell ``(c, r)``'s centre at
-    ``(c, r)``) cross the rows of cell centres: per crossing its row, how many cells of the row lie left of it, and
-    +1 for an edge going up the rows (-1 down). Rows and cells beyond the grid are clipped to its edge."""
+    ``(c, r)``) cross the rows of cell centres: per crossing its edge, its row, how many cells of the row lie left
+    of it, and +1 for an edge going up the rows (-1 down). Rows and cells beyond the grid are clipped to its edge."""
     low, high = np.minimum(start[:, 1], end[:, 1]), np.maximum(start[:, 1], end[:, 1])
     first = np.clip(np.ceil(low), 0, rows).astype(np.int64)
     counts = np.maximum(np.clip(np.ceil(high), 0, rows).astype(np.int64) - first, 0)  # rows [first, first + count)

@@ -16,6 +16,8 @@ import shapely
 from scipy.optimize import linear_sum_assignment
 from shapely.geometry.polygon import orient
 
+from mlc.walls import overlap
+
 
 @dataclass(frozen=True)
 class Matches:
@@ -67,7 +69,10 @@ def corner_matches(predicted: np.ndarray, true: np.ndarray, threshold: float) ->
 
 
 def angle_matches(predicted: np.ndarray, true: np.ndarray, threshold: float, angle_degrees: float = 5.0) -> Matches:
-    """How many matched corners (within ``threshold``) also have their interior angle within ``angle_degrees``."""
+    """How many matched corners (within ``threshold``) also have their interior angle within ``angle_degrees``; none
+    for a prediction that is no polygon."""
+    if len(predicted) < 3:
+        return Matches(0, len(predicted), len(true))
     predicted, true = counter_clockwise(predicted), counter_clockwise(true)
     ours, theirs = interior_angles(predicted), interior_angles(true)
     pairs = matched_corners(predicted, true, threshold)
@@ -79,6 +84,4 @@ def footprint_iou(predicted: np.ndarray, true: np.ndarray) -> float:
     """The 2D IoU of two polygons ``(K, 2)``; 0 for a prediction that is no polygon."""
     if len(predicted) < 3:
         return 0.0
-    ours, theirs = shapely.Polygon(predicted).buffer(0), shapely.Polygon(true)
-    union = ours.union(theirs).area
-    return float(ours.intersection(theirs).area / union) if union > 0 else 0.0
+    return float(overlap(shapely.Polygon(predicted).buffer(0), shapely.Polygon(true)))

@@ -86,6 +86,7 @@ def largest_part(polygon: shapely.Polygon) -> shapely.Polygon | None:
 
 
 def overlap(first: shapely.Polygon, second: shapely.Polygon) -> float:
+    """The IoU of two polygons; 0 when both are empty."""
     union = first.union(second).area
     return first.intersection(second).area / union if union > 0 else 0.0
 
