@@ -165,7 +165,7 @@ def quality(root: Path, seeds: tuple[int, ...]) -> list[dict]:
                     f" {summary['selected_epoch']}",
                     file=sys.stderr,
                 )
-                rows += room_rows(work / "tables", scenes, truth, "champion", name, seed)
+                rows += room_rows(Path(summary["tables"]), scenes, truth, "champion", name, seed)
     return rows
 
 

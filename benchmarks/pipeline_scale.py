@@ -179,7 +179,7 @@ def child(rooms: int, root: Path, profile: bool, labelled: bool, rooms_per_task:
             **({"hotspots": where_time_goes(samples)} if samples else {}),
         }
         print(f"[{rooms} rooms] {name}: {seconds:.1f} s", file=sys.stderr, flush=True)
-    results["tables"] = query_tables(work / "tables")
+    results["tables"] = query_tables(Path(summary["tables"]))
     return results
 
 

@@ -14,21 +14,22 @@ set aside, never retried, and does not fail the run. The tasks and their declara
 Selection (of the epoch, the learning rate and the round) uses one configured label-free score
 (:mod:`mlc.selection`); the official H_MLC is computed and logged beside it. With ``rounds``
 above 1, infer -> pseudo-label -> fine-tune repeat from the last round's selected checkpoint
-(into ``<workdir>/rounds/<k>/tables``, cached on that checkpoint's bytes) while the selection
+(into ``rounds/<k>/tables`` of the capture's folder, cached on that checkpoint's bytes) while the selection
 score improves; scoring and registration then cover every round.
 
-Results and cache records live under the work directory, next to the Parquet tables, the
-fine-tuning checkpoints and the embedded MLflow store.
+Results and cache records live under the work directory, next to the fine-tuning checkpoints and
+the embedded MLflow store; what a run derives from its capture folder (the Parquet tables, the
+floor plan) lives in that folder's own place in it (:func:`flows.keys.capture_folder`). Runs over
+one work directory take turns (:mod:`flows.work_turns`).
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from prefect import flow, get_run_logger
-from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.runtime import flow_run
 from prefect.task_runners import ThreadPoolTaskRunner
 
@@ -37,11 +38,14 @@ from flows.arguments import TASK_RUNNERS, check_arguments, check_choice, writabl
 from flows.flow_run import FlowRun
 from flows.keys import digest
 from flows.records import FineTune, RunRooms
+from flows.run_summary import finish
 from flows.tasking import ROOMS_PER_TASK
+from flows.watch import record_adapted
+from flows.work_turns import work_turn
 from mlc.models.checkpoints import file_sha256, resolve_checkpoint
-from mlc.scenes.mvl import read_scene_metadata
+from mlc.scenes.fingerprints import room_stamp
+from mlc.scenes.mvl import read_scene_list, read_scene_metadata
 from mlc.selection import DEFAULT_SELECTION
-from mlc.tables import read_partition
 from mlc.training.rounds import fine_tune_in_rounds, lowest_selection_score
 from mlc.training.self_training import ADAPT_LEARNING_RATES, ADAPT_RECIPE, SelfTrainingConfig
 
@@ -85,7 +89,7 @@ def adapt(
 
     Long because it is the pipeline: its stages in order, each one call, between the argument checks and the
     summary."""
-    scenes = check_arguments(
+    check_arguments(  # before waiting for a turn: a mistake fails at once
         data_dir,
         split,
         poses=poses,
@@ -122,9 +126,42 @@ def adapt(
         aggregate=aggregate,
         rooms_per_task=rooms_per_task,
     )
-    parent = local_checkpoint(checkpoint, uri, work)
+    with work_turn(work, f"flow run {flow_run.id} ({run.data}, {split})", waiting_for_turn):
+        return adapt_in_turn(run, checkpoint, poses, configs, rounds, model_name)
+
+
+def waiting_for_turn(holder: dict, waited: float) -> None:
+    get_run_logger().info(
+        "waiting for the work directory's turn (%.0f s so far): %s holds it (pid %s on %s)",
+        waited,
+        holder.get("who", "another run"),
+        holder.get("pid", "?"),
+        holder.get("host", "?"),
+    )
+
+
+def adapt_in_turn(
+    run: FlowRun,
+    checkpoint: str | None,
+    poses: str | None,
+    configs: list[SelfTrainingConfig],
+    rounds: int,
+    model_name: str,
+) -> dict:
+    """The stages of one run, in order, once it holds the work directory's turn; the JSON summary. The rooms and the
+    checkpoint (``models:/...@champion`` included) are read only now: a run that waited sees every room that arrived
+    meanwhile, and the champion as the run before it left it.
+
+    Long because it is the pipeline: its stages in order, each one call, and the summary between them."""
+    split, selection, uri = run.split, configs[0].selection, run.uri
+    scenes = read_scene_list(Path(run.data), split)
+    # The watcher's stamps of the rooms as this run is about to read them: a room that changes after this is new.
+    run.stamps = {room: room_stamp(Path(run.data), names) for room, names in scenes.items()}
+    parent = local_checkpoint(checkpoint, uri, run.work)
     parent_sha = file_sha256(parent)
     up_to_scale = (poses or read_scene_metadata(Path(run.data), split)["poses"]) == "up-to-scale"
+    if abandoned := tracking.close_abandoned_runs(uri, run.experiment, run.work):
+        get_run_logger().warning("fine-tune runs left RUNNING by a process that died, now KILLED: %s", abandoned)
     get_run_logger().info(
         "%d rooms in %s (split %s, %s poses); checkpoint %s",
         len(scenes),
@@ -159,7 +196,7 @@ def adapt(
     data_key = keys.data_key(
         ((room, ingested[room].images_key, ingested[room].poses_key, scales[room]) for room in rooms),
         parent_sha,
-        aggregate,
+        run.aggregate,
     )
     adapted = RunRooms(run.data, split, rooms, scales)
     finished_rounds, pseudo_label_sources = fine_tune_rounds(run, adapted, parent, data_key, configs, rounds)
@@ -189,7 +226,24 @@ def adapt(
         round=winner.round_number,
     )
     summary.update(publish(run, adapted, winner, fine_tunes, parent, parent_sha, data_key, model_name))
+    if summary.get("registered_version") is not None:
+        summary["data_key"] = data_key
+        record_adapted(run.work, Path(run.data), split, room_outcomes(run, rooms, str(flow_run.id)))
     return finish(summary, run)
+
+
+def room_outcomes(run: FlowRun, adapted: dict, flow_run_id: str) -> dict[str, dict]:
+    """What a completed run did with each room it read, under the stamp it read it with (for the watcher): adapted,
+    or set aside with the reason."""
+    return {
+        room: {"stamp": stamp, "flow_run": flow_run_id}
+        | (
+            {"status": "adapted"}
+            if room in adapted
+            else {"status": "set aside", "reason": run.progress.failed_rooms.get(room, "not adapted")}
+        )
+        for room, stamp in run.stamps.items()
+    }
 
 
 def publish(
@@ -207,7 +261,7 @@ def publish(
     registered = run.register(rooms, winner, parent, parent_sha, data_key, model_name)
     if registered is None:
         return {}
-    floor_plan = run.layouts(rooms, winner, f"{model_name} version {registered['registered_version']}")
+    floor_plan = run.layouts(rooms, winner, f"{model_name} version {registered['registered_version']}", data_key)
     return {
         **{
             key: registered[key]
@@ -225,7 +279,7 @@ def fine_tune_rounds(
     """The rounds of :func:`mlc.training.rounds.fine_tune_in_rounds`, the driver the library's
     tuning runs too. Round 1 fine-tunes every configuration from ``parent`` on the pseudo-labels of
     the run's tables; each later round re-labels every room with the last round's pick (into
-    ``<workdir>/rounds/<k>/tables``) and fine-tunes that.
+    ``rounds/<k>/tables`` in the capture's folder of the work directory) and fine-tunes that.
 
     Returns the fine-tunes of each round that ran, and per round the checkpoint that predicted its
     pseudo-labels with the tables holding them.
@@ -237,7 +291,7 @@ def fine_tune_rounds(
         if start is None:
             return run.fine_tune_round(rooms, parent, configs, number, run.tables, data_key)
         checkpoint = Path(start.selected["checkpoint"])
-        tables, sha = str(run.work / "rounds" / str(number) / "tables"), file_sha256(checkpoint)
+        tables, sha = str(run.capture / "rounds" / str(number) / "tables"), file_sha256(checkpoint)
         if not run.relabel(checkpoint, sha, tables, rooms.scales):
             logger.error(
                 "round %d: some rooms could not be re-labelled; the rounds stop at round %d", number, number - 1
@@ -277,79 +331,3 @@ def run_adapt(task_runner: str = "thread", dask_address: str | None = None, **pa
         check_choice("task runner", task_runner, TASK_RUNNERS)
         runner = ThreadPoolTaskRunner(max_workers=4)
     return adapt.with_options(task_runner=runner)(**parameters)
-
-
-def rejected_frames(tables: str, room: str) -> list[dict]:
-    """A room's rejected frames with path and reason, from its ``frames`` rows (ingest writes them even when the room
-    fails)."""
-    try:
-        rows = read_partition(Path(tables), "frames", room).to_pylist()
-    except FileNotFoundError:
-        return []
-    return [
-        {"frame": r["frame"], "path": r["img_path"], "reason": r["reason"]} for r in rows if r["status"] == "rejected"
-    ]
-
-
-def picture_lines(summary: dict, work: Path) -> str:
-    """The markdown list of the run's pictures: MLflow artifacts of the run, and files in the work directory."""
-    if not summary.get("pictures"):
-        return ""
-    folder = work / "pictures"
-    lines = "\n".join(f"- `{artifact}`" for artifact in summary["pictures"])
-    return (
-        "\n## Pictures\n\nIn the artifacts of MLflow run"
-        f" {tracking.run_link(summary['tracking_uri'], summary['experiment_id'], summary['run_id'])} (and under"
-        f" `{folder}`):\n\n{lines}\n"
-    )
-
-
-def champion_note(summary: dict) -> str:
-    """Why the champion moved or stayed: the previous champion's score on these rooms."""
-    if summary.get("previous_champion_score") is None:
-        return ""
-    return (
-        f" ({'moved' if summary['champion_moved'] else 'stayed'}: the previous champion scores"
-        f" {summary['previous_champion_score']} on these rooms)"
-    )
-
-
-def finish(summary: dict, run: FlowRun) -> dict:
-    """Complete the summary and publish the Prefect artifacts (a per-room table and a markdown summary)."""
-    progress, ingested, uri, work = run.progress, run.ingested, run.uri, run.work
-    rooms = list(ingested) + [room for room in progress.failed_rooms if room not in ingested]
-    rejected = {room: rejected_frames(run.tables, room) for room in rooms}
-    summary.update(
-        stages={stage: asdict(counts) for stage, counts in progress.stages.items()},
-        failed_rooms=[{"room": room, "reason": reason} for room, reason in progress.failed_rooms.items()],
-        failed_tasks=progress.failed_tasks,
-        rejected=[entry for entries in rejected.values() for entry in entries],
-        tracking_uri=uri,
-        workdir=str(work),
-    )
-    room_rows = [
-        {
-            "room": room,
-            "status": "failed" if room in progress.failed_rooms else "ok",
-            "frames": len(ingested[room].frames) if room in ingested else 0,
-            "rejected_frames": len(rejected[room]),
-            "reason": progress.failed_rooms.get(room, ""),
-        }
-        for room in rooms
-    ]
-    create_table_artifact(key="adapt-rooms", table=room_rows, description="Rooms of this adaptation run")
-    stage_lines = "\n".join(
-        f"| {stage} | {c['computed']} | {c['cached']} | {c['failed']} |" for stage, c in summary["stages"].items()
-    )
-    create_markdown_artifact(
-        key="adapt-summary",
-        markdown=(
-            f"# Adaptation\n\nMLflow run {tracking.run_link(uri, summary['experiment_id'], summary['run_id'])},"
-            f" selected epoch {summary['selected_epoch']}, selection score ({summary['selection']})"
-            f" {summary['selection_score']}, H_MLC {summary['h_mlc']}, registered version"
-            f" {summary['registered_version']}, champion {summary['champion_version']}{champion_note(summary)}.\n\n|"
-            f" stage | computed | cached | failed |\n|---|---:|---:|---:|\n{stage_lines}\n"
-            + picture_lines(summary, work)
-        ),
-    )
-    return summary

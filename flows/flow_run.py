@@ -16,7 +16,8 @@ from flows.stages import SCALE_STAGE, STAGE, STAGES
 from flows.tasking import CONTENT, ROOMS_PER_TASK, run_room_stage
 from mlc.footprints import LAYOUT_AGGREGATE
 from mlc.models.checkpoints import file_sha256
-from mlc.scenes.mvl import first_listing, listed_elsewhere, owned_by, room_fingerprint
+from mlc.scenes.fingerprints import room_fingerprint
+from mlc.scenes.mvl import first_listing, listed_elsewhere, owned_by
 from mlc.training.self_training import SelfTrainingConfig
 
 
@@ -35,6 +36,7 @@ class FlowRun:
     rooms_per_task: int = ROOMS_PER_TASK
     progress: Progress = field(default_factory=Progress)
     ingested: dict[str, IngestedRoom] = field(default_factory=dict)
+    stamps: dict[str, str] = field(default_factory=dict)  # the rooms' stamps as the run read them (flows.watch)
     tasks: dict[str, Any] = field(init=False)
 
     def __post_init__(self) -> None:
@@ -47,8 +49,13 @@ class FlowRun:
         }
 
     @property
+    def capture(self) -> Path:
+        """The work directory's folder for this run's capture folder and split (:func:`flows.keys.capture_folder`)."""
+        return keys.capture_folder(self.work, Path(self.data), self.split)
+
+    @property
     def tables(self) -> str:
-        return str(self.work / "tables")
+        return str(self.capture / "tables")
 
     def room_stage(
         self, stage: str, tables: str, inputs: StageInputs, jobs: dict[str, tuple[RoomInputs, str]]
@@ -218,12 +225,19 @@ class FlowRun:
         )
         return self.progress.settle("register", {"register": self.tasks["register"].submit(*arguments)}).get("register")
 
-    def layouts(self, rooms: RunRooms, winner: FineTune, model: str) -> dict[str, str]:
+    def layouts(self, rooms: RunRooms, winner: FineTune, model: str, data_key: str) -> dict[str, str]:
         """The registered winner's layouts of every room (the ``layouts`` table; footprints from the
         consensus :data:`mlc.footprints.LAYOUT_AGGREGATE`, whatever the run's pseudo-labels used) and
-        the floor plan of those that have one (``<workdir>/floor_plan``); ``model`` names the version."""
+        the floor plan of those that have one (``floor_plan`` in the capture's folder, with the rooms, data and
+        model it covers); ``model`` names the version."""
         checkpoint = Path(winner.selected["checkpoint"])
         sha = file_sha256(checkpoint)
+        layout_keys = {
+            room: keys.layouts_key(
+                self.ingested[room].images_key, self.ingested[room].poses_key, rooms.scales[room], sha, LAYOUT_AGGREGATE
+            )
+            for room in rooms.frames
+        }
         laid_out = self.room_stage(
             "layouts",
             self.tables,
@@ -231,22 +245,22 @@ class FlowRun:
                 self.data, self.split, checkpoint=str(checkpoint), checkpoint_sha=sha, aggregate=LAYOUT_AGGREGATE
             ),
             {
-                room: (
-                    RoomInputs(frames, rooms.scales[room]),
-                    keys.layouts_key(
-                        self.ingested[room].images_key,
-                        self.ingested[room].poses_key,
-                        rooms.scales[room],
-                        sha,
-                        LAYOUT_AGGREGATE,
-                    ),
-                )
+                room: (RoomInputs(frames, rooms.scales[room]), layout_keys[room])
                 for room, frames in rooms.frames.items()
             },
         )
         title = f"{Path(self.data).name} ({self.split}): {len(laid_out)} rooms, {model}"
+        coverage = {
+            "data_dir": self.data,
+            "split": self.split,
+            "rooms": sorted(laid_out),
+            "data_key": data_key,
+            "model": model,
+            "model_sha256": sha,
+            "plan_key": keys.digest(*(layout_keys[room] for room in sorted(laid_out)), STAGE["floor_plan"].code),
+        }
         future = self.tasks["floor_plan"].submit(
-            self.tables, sorted(laid_out), str(self.work / "floor_plan"), {"model": model, "model_sha256": sha}, title
+            self.tables, sorted(laid_out), str(self.capture / "floor_plan"), coverage, title
         )
         return self.progress.settle("floor_plan", {"floor_plan": future}).get("floor_plan", {})
 

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
+from pathlib import Path
 from typing import Iterable
 
 
@@ -81,6 +83,20 @@ def fine_tune_key(round_data: str, settings: dict, code: str) -> str:
     """One fine-tune: its round's data, every training setting (the fields of its ``SelfTrainingConfig``, learning rate
     included) and the code it runs."""
     return digest("fine_tune", round_data, settings, code)
+
+
+def capture_key(data_dir: Path, split: str) -> str:
+    """The key of one capture folder's split (its absolute path): its Prefect resource, and its folder in the work
+    directory."""
+    return digest(str(data_dir), split)[:16]
+
+
+def capture_folder(workdir: Path, data_dir: Path, split: str) -> Path:
+    """Where a work directory keeps what it derives from one capture folder's split: its tables, its rounds' tables,
+    its floor plan and its watcher's records, ``<workdir>/captures/<folder name>-<split>-<key>``. Two folders whose
+    rooms share names never share rows."""
+    readable = re.sub(r"[^\w.-]+", "_", Path(data_dir).name) or "captures"
+    return Path(workdir) / "captures" / f"{readable}-{split}-{capture_key(data_dir, split)[:8]}"
 
 
 def run_folder(round_data: str, settings: dict, code: str) -> str:

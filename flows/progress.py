@@ -36,6 +36,7 @@ class Progress:
         default_factory=lambda: {s.name: StageCounts() for s in STAGES if s.summary == "always"}
     )
     failures: list[dict] = field(default_factory=list)
+    computed_rooms: dict[str, list[str]] = field(default_factory=dict)  # per room, the stages that computed it
 
     @property
     def failed_rooms(self) -> dict[str, str]:
@@ -69,6 +70,9 @@ class Progress:
         reasons = failed | {room: outcome.error for room, outcome in outcomes.items() if outcome.error is not None}
         self.failures.extend({"stage": stage, "name": room, "reason": reason} for room, reason in reasons.items())
         succeeded = {room: outcome for room, outcome in outcomes.items() if outcome.error is None}
+        for room, outcome in succeeded.items():
+            if not outcome.reused:
+                self.computed_rooms.setdefault(room, []).append(stage)
         if counts := self.stages.get(stage):
             counts.failed += len(reasons)
             counts.cached += sum(outcome.reused for outcome in succeeded.values())

@@ -173,7 +173,7 @@ def read_boundaries(tables: str, room: str) -> np.ndarray:
 
 def scale_room(inputs: StageInputs, tables: str, job: RoomJob) -> float:
     """Recover an up-to-scale room's scale from its boundaries; record it in the room's
-    ``frames`` rows."""
+    ``frames`` rows, and under its key (:func:`scale_note`) beside the scales of other keys."""
     loaded = reload_room(inputs.data_dir, inputs.split, job.room, job.inputs.frames)
     estimate = recover_scale(read_boundaries(tables, job.room), loaded.poses, loaded.cam_h)
     if estimate.scale is None:
@@ -185,14 +185,32 @@ def scale_room(inputs: StageInputs, tables: str, job: RoomJob) -> float:
         job.room,
         frames_with_scale(previous, estimate.scale),
         provenance=[*partition_provenance(Path(tables), "frames", job.room), job.key],
+        notes={scale_note(job.key): repr(estimate.scale)},
     )
     get_run_logger().info("room %s: scale %.4g", job.room, estimate.scale)
     return estimate.scale
 
 
+def scale_note(key: str) -> str:
+    """The note of a room's ``frames`` file that holds the scale recovered under ``key``: the provenance keeps every
+    key that scaled the room (checkpoint A, then B, then A again), so each key's scale is kept apart."""
+    return f"scale {key}"
+
+
 def reuse_scale(tables: str, job: RoomJob) -> RoomOutcome:
-    scales = {s for s in read_partition(Path(tables), "frames", job.room).column("scale").to_pylist() if s is not None}
-    return RoomOutcome(result=scales.pop(), reused=True)
+    """The scale recovered under this job's key; the ``frames`` rows say it again if another key's scale was
+    written since."""
+    scale = float(partition_notes(Path(tables), "frames", job.room)[scale_note(job.key)])
+    rows = read_partition(Path(tables), "frames", job.room)
+    if {s for s in rows.column("scale").to_pylist() if s is not None} != {scale}:
+        write_partition(
+            Path(tables),
+            "frames",
+            job.room,
+            frames_with_scale(rows, scale),
+            provenance=partition_provenance(Path(tables), "frames", job.room),
+        )
+    return RoomOutcome(result=scale, reused=True)
 
 
 @task(task_run_name="scale-{label}", cache_policy=CONTENT, **RETRIES)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import json
 import threading
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
@@ -41,7 +42,8 @@ from flows.room_stages import (
     score_rooms,
 )
 from flows.tasking import CONTENT, RETRIES
-from mlc.floor_plan import write_layout_files
+from mlc.atomic import publish_folder, write_text_atomic
+from mlc.floor_plan import layout_file_paths, write_layout_files
 from mlc.inference import best_device, predict_boundaries, room_predictions
 from mlc.models.checkpoints import file_sha256, load_horizonnet
 from mlc.pictures import room_pictures
@@ -53,6 +55,9 @@ SCALE_STAGE = "scale"
 PICTURED_ROOMS = 3  # rooms drawn per run: the first names in sorted order
 FINE_TUNE_LIMIT = "mlc-fine-tune"  # Prefect global concurrency limits
 REGISTRY_LIMIT = "mlc-registry"
+# A held slot is a lease the holder renews; a holder that died (a killed worker) frees its slot when the lease ends,
+# after this long instead of Prefect's 300 s, in which every other fine-tune would wait.
+SLOT_LEASE_S = 60.0
 
 
 class ProcessTurns:
@@ -90,7 +95,7 @@ def defined_limit(name: str) -> Iterator[None]:
     except ObjectNotFound:
         yield
         return
-    with concurrency(name, occupy=1, strict=False):
+    with concurrency(name, occupy=1, strict=False, lease_duration=SLOT_LEASE_S):
         yield
 
 
@@ -126,7 +131,7 @@ def fine_tune(
     }
     run_name = f"adapt-lr{config.lr:g}" if round_number == 1 else f"adapt-round{round_number}-lr{config.lr:g}"
     run_id = tracking.open_run(
-        uri, experiment, content_key, run_name, {"data_dir": rooms.data_dir, "split": rooms.split}
+        uri, experiment, content_key, run_name, {"data_dir": rooms.data_dir, "split": rooms.split}, out_dir
     )
     settings = {k: v for k, v in asdict(config).items() if k != "augmentation"}
     tracking.log_params(
@@ -306,10 +311,27 @@ def picture_rooms(
     return artifacts
 
 
+COVERAGE_FILE = "coverage.json"
+
+
 @task(task_run_name="floor-plan", **RETRIES)
-def floor_plan(tables: str, rooms: list[str], out_dir: str, properties: dict, title: str) -> dict[str, str]:
-    """The floor plan (GeoJSON, SVG) and the HorizonNet JSON of the rooms' ``layouts`` rows, into ``out_dir``."""
-    return write_layout_files(Path(out_dir), Path(tables), rooms, properties, title)
+def floor_plan(tables: str, rooms: list[str], out_dir: str, coverage: dict, title: str) -> dict[str, str]:
+    """The floor plan (GeoJSON, SVG, glTF) and the HorizonNet JSON of the rooms' ``layouts`` rows, with
+    ``coverage.json`` (``coverage``: the rooms, the data's key and the model they cover), published as one folder at
+    ``out_dir`` (:func:`mlc.atomic.publish_folder`). A folder that already covers the same layouts (its
+    ``plan_key``) is kept as it is."""
+    link = Path(out_dir)
+    with contextlib.suppress(OSError, ValueError):
+        if json.loads((link / COVERAGE_FILE).read_text())["plan_key"] == coverage["plan_key"]:
+            return layout_file_paths(link)
+
+    def fill(folder: Path) -> None:
+        properties = {"model": coverage["model"], "model_sha256": coverage["model_sha256"]}
+        write_layout_files(folder, Path(tables), rooms, properties, title)
+        write_text_atomic(folder / COVERAGE_FILE, json.dumps(coverage, indent=1, sort_keys=True) + "\n")
+
+    publish_folder(link, fill)
+    return layout_file_paths(link)
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ from mlflow.artifacts import download_artifacts, list_artifacts
 from mlflow.entities import Param
 from mlflow.entities.model_registry import ModelVersion
 from mlflow.exceptions import MlflowException
+from mlflow.protos.databricks_pb2 import RESOURCE_DOES_NOT_EXIST
 
 from flows.serving import CHECKPOINT_FILE, save_layout_model
 from mlc.models.checkpoints import file_sha256
@@ -37,6 +38,11 @@ BARE_MODEL_FILE = "model.pth"  # what a version's model artifact was before it w
 def tracking_uri(workdir: Path) -> str:
     """``MLFLOW_TRACKING_URI`` when set, else the embedded SQLite store in the work directory."""
     return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{(Path(workdir) / 'mlflow.db').resolve()}"
+
+
+def embedded_store(uri: str) -> Path | None:
+    """The file of an embedded SQLite store; None for a tracking server."""
+    return Path(uri.removeprefix("sqlite:///")) if uri.startswith("sqlite:///") else None
 
 
 def is_unreachable(error: BaseException | None) -> bool:
@@ -91,13 +97,18 @@ def experiment_id(uri: str, workdir: Path) -> str:
         return mlflow.create_experiment(EXPERIMENT, artifact_location=location)
 
 
-def open_run(uri: str, experiment: str, key: str, name: str, tags: dict[str, str]) -> str:
-    """The run of the fine-tune with content key ``key``: an interrupted one (killed, failed) is reopened
-    and continued, so a resumed fine-tune keeps one run; otherwise a new run."""
+def open_run(uri: str, experiment: str, key: str, name: str, tags: dict[str, str], folder: str) -> str:
+    """The run of the fine-tune with content key ``key`` whose checkpoints are in ``folder``: one interrupted
+    there (killed, failed, or left RUNNING by a killed process) is reopened and continued, so a resumed fine-tune
+    keeps one run; otherwise a new run. Runs of one work directory take turns (:mod:`flows.work_turns`), so an
+    unfinished run of the folder is never one still training; a fine-tune of the same key in another work
+    directory has its own folder and its own run."""
     mlflow = client(uri)
     unfinished = mlflow.search_runs(
         [experiment],
-        filter_string=f"tags.fine_tune_key = '{key}' and attributes.status != 'FINISHED'",
+        filter_string=(
+            f"tags.fine_tune_key = '{key}' and tags.run_folder = '{folder}' and attributes.status != 'FINISHED'"
+        ),
         order_by=["attributes.start_time DESC"],
         max_results=1,
     )
@@ -105,7 +116,23 @@ def open_run(uri: str, experiment: str, key: str, name: str, tags: dict[str, str
         run_id = unfinished[0].info.run_id
         mlflow.update_run(run_id, status="RUNNING")
         return run_id
-    return mlflow.create_run(experiment, tags={**tags, "fine_tune_key": key, "mlflow.runName": name}).info.run_id
+    return mlflow.create_run(
+        experiment, tags={**tags, "fine_tune_key": key, "run_folder": folder, "mlflow.runName": name}
+    ).info.run_id
+
+
+def close_abandoned_runs(uri: str, experiment: str, workdir: Path) -> list[str]:
+    """Mark KILLED the fine-tune runs of ``workdir`` left RUNNING by a process that died (a killed worker): called by a
+    run that holds the work directory's turn, when no fine-tune of it can be running. A later fine-tune of the same
+    key still reopens and continues its run (:func:`open_run`). Returns their ids."""
+    mlflow = client(uri)
+    abandoned = mlflow.search_runs(
+        [experiment],
+        filter_string=f"attributes.status = 'RUNNING' and tags.run_folder LIKE '{Path(workdir) / 'runs'}/%'",
+    )
+    for run in abandoned:
+        mlflow.set_terminated(run.info.run_id, status="KILLED")
+    return [run.info.run_id for run in abandoned]
 
 
 def log_params(uri: str, run_id: str, params: Mapping[str, object]) -> None:
@@ -245,6 +272,13 @@ def model_version(uri: str, model_uri: str) -> ModelVersion:
     """The registered version a ``models:/name@alias`` or ``models:/name/version`` URI names."""
     if not model_uri.startswith("models:/"):
         raise ValueError(f"not a registry URI: {model_uri}")
+    store = embedded_store(uri)
+    if store is not None and not store.is_file():  # opening it would create an empty store
+        raise MlflowException(
+            f"{model_uri}: no model is registered in this work directory yet ({store} does not exist;"
+            " mlc adapt registers one)",
+            error_code=RESOURCE_DOES_NOT_EXIST,
+        )
     reference = model_uri.removeprefix("models:/")
     if "@" in reference:
         name, alias = reference.split("@", 1)

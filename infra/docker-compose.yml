@@ -2,7 +2,7 @@
 # artifacts in MinIO (S3), a process worker running the flow `adapt`.
 #
 #   docker compose -f infra/docker-compose.yml up -d
-#   docker compose -f infra/docker-compose.yml run --rm worker prefect --no-prompt deploy --all --prefect-file infra/prefect.yaml
+#   docker compose -f infra/docker-compose.yml run --rm worker sh -c "prefect --no-prompt deploy --all --prefect-file infra/prefect.yaml && python -m flows.zombies"
 #   PREFECT_API_URL=http://HOST:4200/api prefect deployment run 'adapt/on-demand' -p data_dir=/data/<capture>
 #
 # Captures are mounted at /data (MLC_DATA_HOST); the work directory of the runs (tables, caches,
@@ -62,6 +62,22 @@ services:
     ports: ["4200:4200"]
     depends_on:
       postgres: {condition: service_healthy}
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:4200/api/health', timeout=2)"]
+      interval: 5s
+      retries: 30
+
+  # The global concurrency limits the flow takes its turns on (flows/stages.py), as infra/stack.sh creates them:
+  # one fine-tune at a time per GPU (MLC_FINE_TUNE_LIMIT), one registration at a time.
+  prefect-limits:
+    image: prefecthq/prefect:3.9.8-python3.11
+    command: >-
+      sh -c "(prefect gcl inspect mlc-fine-tune >/dev/null 2>&1 || prefect gcl create mlc-fine-tune --limit ${MLC_FINE_TUNE_LIMIT:-1})
+      && (prefect gcl inspect mlc-registry >/dev/null 2>&1 || prefect gcl create mlc-registry --limit 1)"
+    environment:
+      PREFECT_API_URL: http://prefect-server:4200/api
+    depends_on:
+      prefect-server: {condition: service_healthy}
 
   mlflow:
     image: ghcr.io/mlflow/mlflow:v3.18.0  # the version of constraints.txt
@@ -91,10 +107,21 @@ services:
       MLC_WORK_POOL: mlc-process
       MLC_WORKDIR: /work
       MLC_NIGHTLY_DATA_DIR: /data/nightly
+      # The capture folder the watcher looks at and the runs its arrivals trigger (docs/scheduling.md).
+      MLC_WATCH_DATA_DIR: ${MLC_WATCH_DATA_DIR:-/data/nightly}
+      MLC_ARRIVAL_QUIET: ${MLC_ARRIVAL_QUIET:-PT60S}
+      MLC_ARRIVAL_EPOCHS: ${MLC_ARRIVAL_EPOCHS:-10}
+      MLC_ANNOUNCE_AGAIN_AFTER_S: ${MLC_ANNOUNCE_AGAIN_AFTER_S:-3600}
+      # Heartbeats of the flow runs, and how long a silent one lives before it is marked Crashed (flows/zombies.py).
+      PREFECT_FLOWS_HEARTBEAT_FREQUENCY: ${PREFECT_FLOWS_HEARTBEAT_FREQUENCY:-30}
+      MLC_ZOMBIE_AFTER_S: ${MLC_ZOMBIE_AFTER_S:-120}
     volumes:
       - ${MLC_DATA_HOST:-./data}:/data:ro
-      - mlc-work:/work
-    depends_on: [prefect-server, mlflow]
+      - mlc-work:/work  # a local volume: runs take turns on a file lock in it (flows/work_turns.py)
+    depends_on:
+      prefect-server: {condition: service_healthy}
+      prefect-limits: {condition: service_completed_successfully}
+      mlflow: {condition: service_started}
 
 volumes:
   postgres:

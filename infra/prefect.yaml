@@ -12,12 +12,20 @@ pull:
   - prefect.deployments.steps.set_working_directory:
       directory: "{{ $MLC_REPO }}"
 
+# Runs of one deployment queue (the later ones wait, AwaitingConcurrencySlot in the UI); runs of any
+# deployments over one work directory also take turns in the flow itself (flows/work_turns.py).
+definitions:
+  one_at_a_time: &one_at_a_time
+    limit: 1
+    collision_strategy: ENQUEUE
+
 deployments:
   - name: on-demand
     description: Adapt the layout model to the rooms of one data directory, when asked.
     entrypoint: flows/adapt.py:adapt
     work_pool:
       name: "{{ $MLC_WORK_POOL }}"
+    concurrency_limit: *one_at_a_time
     parameters:
       workdir: "{{ $MLC_WORKDIR }}"
 
@@ -28,6 +36,7 @@ deployments:
     entrypoint: flows/adapt.py:adapt
     work_pool:
       name: "{{ $MLC_WORK_POOL }}"
+    concurrency_limit: *one_at_a_time
     schedules:
       - cron: "0 2 * * *"
         timezone: UTC
@@ -57,6 +66,7 @@ deployments:
     entrypoint: flows/adapt.py:adapt
     work_pool:
       name: "{{ $MLC_WORK_POOL }}"
+    concurrency_limit: *one_at_a_time
     parameters:
       workdir: "{{ $MLC_WORKDIR }}"
     triggers:

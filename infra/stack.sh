@@ -12,7 +12,9 @@
 # MLC_NIGHTLY_DATA_DIR (what the nightly deployment adapts on, .mlc/demo/data), MLC_FINE_TUNE_LIMIT
 # (fine-tunes at once, 1); MLC_WATCH_DATA_DIR (the capture folder the watcher looks at, the nightly
 # one; it looks every 30 s), MLC_ARRIVAL_QUIET (a burst's window, an ISO 8601 duration: PT60S),
-# MLC_ARRIVAL_EPOCHS (the fine-tuning epochs of the runs it triggers, 10).
+# MLC_ARRIVAL_EPOCHS (the fine-tuning epochs of the runs it triggers, 10), MLC_ANNOUNCE_AGAIN_AFTER_S (when a
+# room announced without a completed run is announced again, 3600); PREFECT_FLOWS_HEARTBEAT_FREQUENCY (30) and
+# MLC_ZOMBIE_AFTER_S (120): a flow run without a heartbeat for that long is marked Crashed (flows/zombies.py).
 #
 # MLC_STACK_DB=postgres (default sqlite) puts both servers' stores on PostgreSQL, as in
 # docker-compose.yml: a server from the Debian packages (apt-get install postgresql) started by this
@@ -39,6 +41,10 @@ export MLC_NIGHTLY_DATA_DIR="${MLC_NIGHTLY_DATA_DIR:-$MLC_REPO/.mlc/demo/data}"
 export MLC_WATCH_DATA_DIR="${MLC_WATCH_DATA_DIR:-$MLC_NIGHTLY_DATA_DIR}"
 export MLC_ARRIVAL_QUIET="${MLC_ARRIVAL_QUIET:-PT60S}"
 export MLC_ARRIVAL_EPOCHS="${MLC_ARRIVAL_EPOCHS:-10}"
+export MLC_ANNOUNCE_AGAIN_AFTER_S="${MLC_ANNOUNCE_AGAIN_AFTER_S:-3600}"
+# A flow run's heartbeat (seconds); a run silent for MLC_ZOMBIE_AFTER_S (its process died) is marked Crashed.
+export PREFECT_FLOWS_HEARTBEAT_FREQUENCY="${PREFECT_FLOWS_HEARTBEAT_FREQUENCY:-30}"
+export MLC_ZOMBIE_AFTER_S="${MLC_ZOMBIE_AFTER_S:-120}"
 export PREFECT_HOME="$STACK/prefect-home"
 export PREFECT_API_URL="http://127.0.0.1:$PREFECT_PORT/api"
 export PREFECT_SERVER_ANALYTICS_ENABLED=false
@@ -150,6 +156,7 @@ start() {
 deploy() {
   cd "$MLC_REPO"
   "$BIN/prefect" --no-prompt deploy --all --prefect-file infra/prefect.yaml
+  "$BIN/python" -m flows.zombies
 }
 
 # Stop the named services together: SIGTERM to each process group (SIGINT for PostgreSQL, its fast

@@ -217,7 +217,7 @@ def write_plan(
     """``out_dir/floor_plan.geojson``, ``out_dir/floor_plan.svg`` and ``out_dir/building.glb`` of ``rooms``, each
     written atomically."""
     geojson, svg = Path(out_dir) / "floor_plan.geojson", Path(out_dir) / "floor_plan.svg"
-    write_text_atomic(geojson, json.dumps(plan_geojson(rooms, properties), indent=1) + "\n")
+    write_text_atomic(geojson, json.dumps(plan_geojson(rooms, properties), indent=1, allow_nan=False) + "\n")
     write_text_atomic(svg, plan_svg(rooms, title))
     return geojson, svg, write_building_model(Path(out_dir) / "building.glb", rooms)
 
@@ -233,7 +233,8 @@ def write_layout_files(
         rows = read_layouts(tables_dir, name)
         for frame, layout in rows.frames.items():
             write_text_atomic(
-                Path(out_dir) / "horizonnet" / f"{frame}.json", json.dumps(layout.horizonnet_json()) + "\n"
+                Path(out_dir) / "horizonnet" / f"{frame}.json",
+                json.dumps(layout.horizonnet_json(), allow_nan=False) + "\n",
             )
         if rows.footprint is not None:
             footprints[name] = rows.footprint
@@ -242,10 +243,15 @@ def write_layout_files(
                 "scale": rows.scale,
                 "units": "m" if rows.scale is not None else "up to scale",
             }
-    geojson, svg, model = write_plan(Path(out_dir), footprints, room_properties, title)
+    write_plan(Path(out_dir), footprints, room_properties, title)
+    return layout_file_paths(Path(out_dir))
+
+
+def layout_file_paths(out_dir: Path) -> dict[str, str]:
+    """Where :func:`write_layout_files` writes, by kind."""
     return {
-        "floor_plan_geojson": str(geojson),
-        "floor_plan_svg": str(svg),
-        "building_glb": str(model),
+        "floor_plan_geojson": str(Path(out_dir) / "floor_plan.geojson"),
+        "floor_plan_svg": str(Path(out_dir) / "floor_plan.svg"),
+        "building_glb": str(Path(out_dir) / "building.glb"),
         "horizonnet": str(Path(out_dir) / "horizonnet"),
     }

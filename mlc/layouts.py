@@ -60,7 +60,7 @@ class FrameLayout:
         return {
             "z0": 50.0,
             "z1": z1,
-            "uv": self.corners.tolist(),
+            "uv": json_pairs(self.corners),
             "cam_h": self.cam_h,
             "ceiling_height": finite_or_none(self.ceiling_height),
             "floor_outline_xz": self.outline.tolist(),
@@ -68,7 +68,14 @@ class FrameLayout:
 
 
 def finite_or_none(value: float) -> float | None:
+    """A number for JSON: None where it is not finite (NaN is not JSON)."""
     return float(value) if np.isfinite(value) else None
+
+
+def json_pairs(points: np.ndarray) -> list[list[float | None]]:
+    """``(K, 2)`` points for JSON, None where a value is not finite (a corner's ceiling point where the ceiling is
+    not seen)."""
+    return [[finite_or_none(value) for value in point] for point in np.asarray(points)]
 
 
 def frame_layout(phi: np.ndarray, cam_h: float, room: tuple[np.ndarray, float] | None = None) -> FrameLayout:
@@ -124,7 +131,8 @@ def panorama_layouts(model: HorizonNet, images: np.ndarray, cam_h: np.ndarray) -
     ``phi_coords`` (N, 2, W) float32 radians at the input's width (row 0 ceiling, row 1 floor);
     per image ``corners`` (HorizonNet ``uv`` pairs) and ``floor_polygon`` (the corners' ``[x, z]``
     in metres in the camera's top view, x right, z forward); ``room_height`` and
-    ``ceiling_height`` (above the camera) in metres (NaN where the ceiling is not seen), ``cam_h``.
+    ``ceiling_height`` (above the camera) in metres, None where the ceiling is not seen (NaN is not JSON,
+    and the served answer is JSON), ``cam_h``.
     """
     images = np.asarray(images)
     if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
@@ -140,10 +148,10 @@ def panorama_layouts(model: HorizonNet, images: np.ndarray, cam_h: np.ndarray) -
     layouts = [frame_layout(boundaries, height) for boundaries, height in zip(phi, cam_h)]
     return {
         "phi_coords": phi,
-        "corners": [layout.corners.tolist() for layout in layouts],
+        "corners": [json_pairs(layout.corners) for layout in layouts],
         "floor_polygon": [layout.outline.tolist() for layout in layouts],
-        "room_height": np.array([layout.room_height for layout in layouts]),
-        "ceiling_height": np.array([layout.ceiling_height for layout in layouts]),
+        "room_height": [finite_or_none(layout.room_height) for layout in layouts],
+        "ceiling_height": [finite_or_none(layout.ceiling_height) for layout in layouts],
         "cam_h": cam_h.copy(),
     }
 

@@ -220,14 +220,34 @@ def test_predict_marks_rooms_whose_scale_cannot_be_recovered(tmp_path):
     assert feature["properties"]["units"] == "up to scale" and feature["properties"]["scale"] is None
 
 
-@pytest.mark.slow  # MLflow creates its store (about 20 s)
-def test_a_registry_model_that_does_not_exist_is_a_clear_error(tmp_path):
-
+def test_a_registry_model_that_does_not_exist_is_a_clear_error_and_creates_no_store(tmp_path):
     synthesised = CliRunner().invoke(
         app, ["synth", str(tmp_path / "data"), "--rooms", "1", "--views", "2", "--height", "16"]
     )
     assert synthesised.exit_code == 0, synthesised.output
     arguments = ["--checkpoint", "models:/room-layout@champion", "--workdir", str(tmp_path / "empty")]
+    result = CliRunner().invoke(app, ["evaluate", str(tmp_path / "data"), "--split", "training", *arguments])
+    assert result.exit_code == 2, result.output
+    store = (tmp_path / "empty" / "mlflow.db").resolve()
+    assert result.stderr.strip().splitlines()[-1] == (
+        f"error: cannot load models:/room-layout@champion: models:/room-layout@champion: no model is registered"
+        f" in this work directory yet ({store} does not exist; mlc adapt registers one)"
+    )
+    assert not store.exists()
+
+
+@pytest.mark.slow  # MLflow creates its store (about 20 s)
+def test_a_registry_model_that_a_store_lacks_is_a_clear_error(tmp_path):
+    from flows.tracking import experiment_id, tracking_uri
+
+    synthesised = CliRunner().invoke(
+        app, ["synth", str(tmp_path / "data"), "--rooms", "1", "--views", "2", "--height", "16"]
+    )
+    assert synthesised.exit_code == 0, synthesised.output
+    work = tmp_path / "work"
+    work.mkdir()
+    experiment_id(tracking_uri(work), work)  # a store with an experiment and no registered model
+    arguments = ["--checkpoint", "models:/room-layout@champion", "--workdir", str(work)]
     result = CliRunner().invoke(app, ["evaluate", str(tmp_path / "data"), "--split", "training", *arguments])
     assert result.exit_code == 2, result.output
     line = result.stderr.strip().splitlines()[-1]  # after MLflow's own lines on creating its store

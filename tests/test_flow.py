@@ -14,6 +14,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pytest
 
+from flows.watch import read_record, record_path
+from mlc.scenes.fingerprints import room_stamp
 from mlc.synth.generate import SynthConfig, generate_dataset
 
 if TYPE_CHECKING:
@@ -65,6 +67,18 @@ def test_reruns_are_cached_and_a_new_room_is_the_only_one_computed(harness, tmp_
     assert sorted(feature["properties"]["room"] for feature in room_features) == sorted(rooms_of(data))
     assert {feature["properties"]["model"] for feature in room_features} == {"room-layout version 1"}
     assert Path(first["floor_plan"]["building_glb"]).is_file()
+    plan_folder = Path(first["floor_plan"]["floor_plan_geojson"]).parent
+    assert plan_folder == Path(first["tables"]).parent / "floor_plan"
+    coverage = json.loads((plan_folder / "coverage.json").read_text())
+    assert coverage["rooms"] == sorted(rooms_of(data)) and coverage["data_key"] == first["data_key"]
+    assert coverage["model"] == "room-layout version 1" and (plan_folder).is_symlink()
+    adapted = read_record(record_path(work, data.resolve(), "training", "adapted"))
+    assert {room: entry["status"] for room, entry in adapted.items()} == dict.fromkeys(rooms_of(data), "adapted")
+    scenes = json.loads((data / "scene_list__training.json").read_text())
+    assert {room: entry["stamp"] for room, entry in adapted.items()} == {
+        room: room_stamp(data, scenes[room]) for room in rooms_of(data)
+    }
+    published = os.readlink(plan_folder)
 
     second = run(data, work)
     assert {stage: c["cached"] for stage, c in second["stages"].items() if stage != "register"} == {
@@ -78,6 +92,7 @@ def test_reruns_are_cached_and_a_new_room_is_the_only_one_computed(harness, tmp_
     assert (
         computed(second)["register"] == 1 and second["registered_version"] == "1" and second["champion_moved"] is False
     )
+    assert os.readlink(plan_folder) == published  # the same layouts: the plan is not written again
 
     generate_dataset(data, SynthConfig(rooms=1, seed=7, **TINY))
     third = run(data, work)
@@ -92,6 +107,8 @@ def test_reruns_are_cached_and_a_new_room_is_the_only_one_computed(harness, tmp_
     }  # a new winner lays out every room
     features = json.loads(Path(third["floor_plan"]["floor_plan_geojson"]).read_text())["features"]
     assert sum(feature["geometry"]["type"] == "Polygon" for feature in features) == 3
+    assert json.loads((plan_folder / "coverage.json").read_text())["rooms"] == sorted(rooms_of(data))
+    assert os.readlink(plan_folder) != published
     assert {stage: c["cached"] for stage, c in third["stages"].items()}["ingest"] == 2
 
     # champion moves only for a lower selection score on the same rooms: version 1 was re-scored on these three rooms.
@@ -120,6 +137,34 @@ def test_reruns_are_cached_and_a_new_room_is_the_only_one_computed(harness, tmp_
     local = Path(client.download_artifacts(third["run_id"], expected[0], str(tmp_path / "downloaded")))
     assert local.read_bytes().startswith(b"\x89PNG\r\n\x1a\n")
     assert first["pictures"] and second["pictures"] == first["pictures"]  # the cached re-run draws nothing new
+
+
+def test_two_capture_folders_with_the_same_room_names_share_a_work_directory_without_sharing_rows(harness, tmp_path):
+    import cv2
+
+    from mlc.tables import read_partition
+
+    site_a, site_b, work = tmp_path / "site-a", tmp_path / "site-b", tmp_path / "work"
+    generate_dataset(site_a, SynthConfig(rooms=1, seed=3, **TINY))
+    shutil.copytree(site_a, site_b)
+    for image in (site_b / "img").glob("*"):  # the same room names, other pictures
+        cv2.imwrite(str(image), cv2.flip(cv2.imread(str(image)), 1))
+    (room,) = rooms_of(site_a)
+
+    first_a, first_b = run(site_a, work), run(site_b, work)
+    assert computed(first_b)["ingest"] == 1 and first_a["tables"] != first_b["tables"]
+    a_rows = read_partition(Path(first_a["tables"]), "frames", room).to_pydict()
+    b_rows = read_partition(Path(first_b["tables"]), "frames", room).to_pydict()
+    assert a_rows["img_sha256"] != b_rows["img_sha256"] and all(str(site_a) in path for path in a_rows["img_path"])
+    # Site A's rows were left alone by site B's run: A's next run is answered from its own tables.
+    again = run(site_a, work)
+    assert {stage: c["computed"] for stage, c in again["stages"].items() if stage != "register"} == dict.fromkeys(
+        ("ingest", "infer", "pseudo_labels", "fine_tune", "score", "layouts"), 0
+    )
+    assert (
+        Path(first_a["floor_plan"]["floor_plan_geojson"]).parent
+        != Path(first_b["floor_plan"]["floor_plan_geojson"]).parent
+    )
 
 
 def rooms_of(data: Path) -> list[str]:
@@ -163,7 +208,7 @@ def test_no_ground_truth_is_needed_and_the_tables_round_trip(harness, tmp_path):
     summary = run(data, work)
     assert summary["registered_version"] == "1"
 
-    tables = work / "tables"
+    tables = Path(summary["tables"])
     scores = pd.read_parquet(tables / "scores", dtype_backend="pyarrow")
     assert len(scores) == 2 * 2 and scores["iou_2d"].isna().all() and scores["h_mlc"].notna().all()
     boundaries = read_table(tables, "boundaries")
@@ -226,10 +271,12 @@ def test_up_to_scale_poses_get_their_scale_recovered_cached_and_recorded(harness
     assert len(recovered) == 2 and summary["scales"]["source-training-s9_0_room0"] is None
     for room, scale in recovered.items():
         assert 1 / scale == pytest.approx(pose_scale, rel=0.05)
-        rows = read_partition(work / "tables", "frames", room).to_pydict()
+        rows = read_partition(Path(summary["tables"]), "frames", room).to_pydict()
         assert rows["scale"] == [scale] * 6  # recorded for every frame
     # The unscalable room's frames keep a null scale.
-    assert set(read_partition(work / "tables", "frames", "source-training-s9_0_room0").to_pydict()["scale"]) == {None}
+    assert set(
+        read_partition(Path(summary["tables"]), "frames", "source-training-s9_0_room0").to_pydict()["scale"]
+    ) == {None}
 
     again = run(data, work)
     assert again["stages"]["scale"]["cached"] == 2 and again["stages"]["fine_tune"]["cached"] == 1
@@ -281,7 +328,7 @@ def test_a_table_replaced_or_removed_behind_the_cache_is_written_again(harness, 
     generate_dataset(data, SynthConfig(rooms=2, seed=4, **TINY))
     first = run(data, work)
     room_a, room_b = sorted(rooms_of(data))
-    tables = work / "tables"
+    tables = Path(first["tables"])
     pseudo_b = read_partition(tables, "pseudo_labels", room_b)
     partition_path(tables, "boundaries", room_a).unlink()  # removed by hand
     write_partition(
@@ -346,7 +393,7 @@ def test_the_configured_selection_score_picks_the_epoch_the_version_and_the_cham
     data, work = tmp_path / "data", tmp_path / "work"
     generate_dataset(data, SynthConfig(rooms=2, seed=1, **TINY))
     scale_free = run(data, work, epochs=3, selection="scale_free")
-    per_epoch = epoch_scores(work / "tables", scale_free["run_id"])
+    per_epoch = epoch_scores(Path(scale_free["tables"]), scale_free["run_id"])
     assert list(per_epoch.index) == [0, 1, 2, 3]
     by_official, by_scale_free = int(per_epoch["h_mlc"].idxmin()), int(per_epoch["selection_score"].idxmin())
     assert by_official != by_scale_free, "precondition: on these rooms the two scores pick different epochs"
@@ -387,13 +434,13 @@ def test_pseudo_label_metrics_are_scored_only_where_labels_exist_and_never_selec
     with_labels = run(labelled, tmp_path / "work-labelled", aggregate="ray_casting")
     without = run(unlabelled, tmp_path / "work-unlabelled", aggregate="ray_casting")
 
-    scores = pd.read_parquet(tmp_path / "work-labelled" / "tables" / "scores")
+    scores = pd.read_parquet(Path(with_labels["tables"]) / "scores")
     assert set(scores["kind"]) == {"checkpoint", "pseudo_labels:ray_casting"}
     pseudo_rows = scores[scores["kind"] == "pseudo_labels:ray_casting"]
     assert sorted(pseudo_rows["room"]) == sorted(rooms_of(labelled)) and pseudo_rows["run_id"].isna().all()
     rooms = load_split(labelled, "training").rooms
     for row in pseudo_rows.itertuples():
-        tables = tmp_path / "work-labelled" / "tables"
+        tables = Path(with_labels["tables"])
         phi = boundary_columns(read_partition(tables, "pseudo_labels", row.room), "phi")
         assert row.iou_2d == pytest.approx(score_predictions({row.room: rooms[row.room]}, {row.room: phi}).iou_2d)
         predicted = boundary_columns(read_partition(tables, "boundaries", row.room), "phi")
@@ -401,7 +448,7 @@ def test_pseudo_label_metrics_are_scored_only_where_labels_exist_and_never_selec
         np.testing.assert_allclose(
             phi, multiview_pseudo_labels(predicted, room.poses, room.cam_h, "ray_casting").phi, atol=1e-6
         )
-    unlabelled_scores = pd.read_parquet(tmp_path / "work-unlabelled" / "tables" / "scores")
+    unlabelled_scores = pd.read_parquet(Path(without["tables"]) / "scores")
     assert (unlabelled_scores["kind"] == "checkpoint").all() and unlabelled_scores["iou_2d"].isna().all()
 
     # The labels change nothing upstream of scoring: the same selection, the same scores.
@@ -442,7 +489,7 @@ def test_two_rounds_relabel_with_the_selected_checkpoint_and_are_cached_on_rerun
     round1 = first["rounds"][0]
     assert round1["selected_epoch"] > 0  # the precondition of a second round: round 1 chose a new model
     # Round 2 starts from round 1's selected checkpoint: its epoch 0 scores what round 1 selected.
-    per_epoch = epoch_scores(work / "tables", first["rounds"][1]["run_id"])
+    per_epoch = epoch_scores(Path(first["tables"]), first["rounds"][1]["run_id"])
     assert per_epoch["selection_score"][0] == pytest.approx(round1["selection_score"], abs=1e-9)
 
     client = MlflowClient(tracking_uri=first["tracking_uri"], registry_uri=first["tracking_uri"])
@@ -452,7 +499,9 @@ def test_two_rounds_relabel_with_the_selected_checkpoint_and_are_cached_on_rerun
     predicted = room_predictions(load_horizonnet(parent), rooms)
     for name, room in rooms.items():
         expected = multiview_pseudo_labels(predicted[name], room.poses, room.cam_h).phi
-        trained_on = boundary_columns(read_partition(work / "rounds" / "2" / "tables", "pseudo_labels", name), "phi")
+        trained_on = boundary_columns(
+            read_partition(Path(first["tables"]).parent / "rounds" / "2" / "tables", "pseudo_labels", name), "phi"
+        )
         np.testing.assert_allclose(trained_on, expected, atol=1e-6)
     winner = min(first["rounds"], key=lambda r: r["selection_score"])
     assert first["round"] == winner["round"] and first["selection_score"] == winner["selection_score"]
@@ -469,7 +518,7 @@ def test_two_rounds_relabel_with_the_selected_checkpoint_and_are_cached_on_rerun
     )
     assert len(tuned.rounds) == len(first["rounds"])
     for records, flow_round in zip(tuned.rounds, first["rounds"]):
-        flow_scores = epoch_scores(work / "tables", flow_round["run_id"])["selection_score"]
+        flow_scores = epoch_scores(Path(first["tables"]), flow_round["run_id"])["selection_score"]
         assert [e.selection_score for e in records["lr"].epochs] == pytest.approx(list(flow_scores), abs=1e-6)
     assert (tuned.best_round, tuned.best_epoch) == (first["round"], first["selected_epoch"])
     version = client.get_model_version("room-layout", first["registered_version"])
@@ -495,7 +544,7 @@ def test_fine_tunes_run_side_by_side_are_reproducible(harness, tmp_path):
     # No warm-up run: the first fine-tune of this process must agree with the second. (The
     # first used to differ: the thread that first ran a numba kernel trained on every core, see mlc.threads.)
     runs = [run(data, tmp_path / f"work{k}", learning_rates=[5e-5, 3e-4]) for k in (1, 2)]
-    scores = [epoch_scores(tmp_path / f"work{k}" / "tables", None) for k in (1, 2)]
+    scores = [epoch_scores(Path(summary["tables"]), None) for summary in runs]
     assert scores[0].equals(scores[1]) and len(scores[0]) == 4  # 2 learning rates x epochs 0-1
     assert runs[0]["selection_score"] == runs[1]["selection_score"] and runs[0]["lr"] == runs[1]["lr"]
 

@@ -50,6 +50,29 @@ def test_compose_and_stack_script_agree():
         assert (INFRA.parent / copied).exists(), copied
 
 
+def test_the_compose_worker_gets_every_variable_the_deployments_read_and_the_stack_s_limits():
+    compose = yaml.safe_load((INFRA / "docker-compose.yml").read_text())
+    dockerfile = (INFRA / "Dockerfile").read_text()
+    lines = [line for line in (INFRA / "prefect.yaml").read_text().splitlines() if not line.lstrip().startswith("#")]
+    read_at_deploy = set(re.findall(r"\{\{ \$(\w+) \}\}", "\n".join(lines)))
+    given = set(compose["services"]["worker"]["environment"]) | set(re.findall(r"^ENV (\w+)=", dockerfile, re.M))
+    assert read_at_deploy and read_at_deploy <= given, read_at_deploy - given
+    limits = re.compile(r"gcl create ([\w-]+) --limit")
+    stack_limits = set(limits.findall((INFRA / "stack.sh").read_text()))
+    assert stack_limits == {"mlc-fine-tune", "mlc-registry"}
+    assert set(limits.findall(compose["services"]["prefect-limits"]["command"])) == stack_limits
+    assert compose["services"]["worker"]["depends_on"]["prefect-limits"] == {
+        "condition": "service_completed_successfully"
+    }
+
+
+def test_adapt_runs_of_a_deployment_queue_one_at_a_time():
+    config = yaml.safe_load((INFRA / "prefect.yaml").read_text())
+    for deployment in config["deployments"]:
+        if deployment["entrypoint"].endswith(":adapt"):
+            assert deployment["concurrency_limit"] == {"limit": 1, "collision_strategy": "ENQUEUE"}, deployment["name"]
+
+
 def locked_version(package: str) -> str:
     lock = (INFRA.parent / "constraints.txt").read_text()
     return re.search(rf"^{re.escape(package)}==(\S+)$", lock, re.MULTILINE).group(1)
@@ -100,3 +123,19 @@ def test_compose_runs_what_the_stack_test_runs():
         "MINIO_ROOT_PASSWORD:-change-me-too" in environment["AWS_SECRET_ACCESS_KEY"]
         and "AWS_SECRET_ACCESS_KEY:-change-me-too}" in stack
     )
+
+
+def test_a_flow_run_silent_after_running_or_a_heartbeat_is_marked_crashed():
+    from prefect.client.schemas.objects import StateType
+
+    from flows.zombies import zombie_automation
+
+    automation = zombie_automation(75)
+    trigger = automation.trigger
+    assert trigger.after == {"prefect.flow-run.Running", "prefect.flow-run.heartbeat"}
+    assert {"prefect.flow-run.heartbeat", "prefect.flow-run.Completed", "prefect.flow-run.Crashed"} <= trigger.expect
+    assert trigger.posture == "Proactive" and trigger.within.total_seconds() == 75
+    assert [action.state for action in automation.actions] == [StateType.CRASHED]
+    stack = (INFRA / "stack.sh").read_text()
+    heartbeat = int(re.search(r"PREFECT_FLOWS_HEARTBEAT_FREQUENCY:-(\d+)", stack).group(1))
+    assert int(re.search(r"MLC_ZOMBIE_AFTER_S:-(\d+)", stack).group(1)) > 2 * heartbeat

@@ -3,9 +3,12 @@ answer."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import shapely
+import torch
 
 from conftest import BOX, L_SHAPE, room
 from mlc.footprints import MAX_CELLS, FootprintGrid, fuse_room
@@ -104,12 +107,28 @@ def test_the_layouts_rows_round_trip(tmp_path, box_room):
     assert rows.footprint.support == footprint.support and rows.footprint.area == footprint.area
 
 
+def test_a_ceiling_the_model_does_not_see_is_null_in_the_served_answer_not_nan():
+    model = HorizonNet(CPU_CONFIG).eval()
+    head = model.linear if isinstance(model.linear, torch.nn.Linear) else model.linear[-1]
+    with torch.no_grad():
+        head.weight.zero_()
+        head.bias[4:8] = 0.2  # the ceiling boundary below the horizon in every column: no ceiling
+    images = np.random.default_rng(0).integers(0, 255, (2, 64, 128, 3), dtype=np.uint8)
+    answer = panorama_layouts(model, images, np.array([1.5, 1.7]))
+    assert answer["room_height"] == [None, None] and answer["ceiling_height"] == [None, None]
+    json.dumps(
+        {key: np.asarray(value).tolist() if key == "phi_coords" else value for key, value in answer.items()}
+        | {"cam_h": answer["cam_h"].tolist()},
+        allow_nan=False,
+    )
+
+
 def test_the_served_answer_has_the_contract_shapes():
     model = HorizonNet(CPU_CONFIG).eval()
     images = np.random.default_rng(0).integers(0, 255, (2, 64, 128, 3), dtype=np.uint8)
     answer = panorama_layouts(model, images, np.array([1.5, 1.7]))
     assert answer["phi_coords"].shape == (2, 2, 128) and answer["phi_coords"].dtype == np.float32
-    assert len(answer["corners"]) == len(answer["floor_polygon"]) == 2 and answer["room_height"].shape == (2,)
+    assert len(answer["corners"]) == len(answer["floor_polygon"]) == 2 and len(answer["room_height"]) == 2
     assert answer["cam_h"].tolist() == [1.5, 1.7]
     with pytest.raises(ValueError, match="uint8"):
         panorama_layouts(model, images.astype(np.float32), np.array([1.6, 1.6]))

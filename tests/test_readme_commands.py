@@ -59,7 +59,7 @@ def test_readme_commands(tmp_path):
     adapted = json.loads(outputs[7])
     assert adapted["registered_version"] == "1" and adapted["stages"]["fine_tune"]["computed"] == 2
     # The champion is the checkpoint the flow selected: the scores table names its file.
-    scores = pd.read_parquet(tmp_path / "data" / "work" / "tables" / "scores")
+    scores = pd.read_parquet(Path(adapted["tables"]) / "scores")
     (selected,) = set(
         scores[(scores["run_id"] == adapted["run_id"]) & (scores["epoch"] == adapted["selected_epoch"])]["checkpoint"]
     )

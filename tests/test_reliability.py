@@ -215,7 +215,7 @@ def test_the_tracking_server_going_away_before_registration_loses_no_training(tm
     assert {p: p.stat().st_mtime_ns for p in work.glob("runs/*/epoch_*.pth")} == checkpoints  # nothing retrained
 
 
-def test_two_runs_at_once_on_one_registry_leave_the_lowest_selection_score_champion(tmp_path):
+def test_two_runs_at_once_on_one_work_directory_take_turns_and_leave_the_lowest_selection_score_champion(tmp_path):
     from mlflow import MlflowClient
 
     data, work = tmp_path / "data", tmp_path / "work"
@@ -238,6 +238,11 @@ def test_two_runs_at_once_on_one_registry_leave_the_lowest_selection_score_champ
     # first).
     champion = client.get_model_version_by_alias("room-layout", "champion")
     assert float(champion.tags["selection_score"]) == float(best.tags["selection_score"])
+    # The work directory's turns (flows.work_turns): one fine-tune ended before the other began.
+    fine_tunes = sorted(
+        (run.info.start_time, run.info.end_time) for run in client.search_runs([summaries[0]["experiment_id"]])
+    )
+    assert len(fine_tunes) == 2 and fine_tunes[0][1] <= fine_tunes[1][0], fine_tunes
 
 
 def test_an_unusable_work_directory_is_a_clear_error(tmp_path):

@@ -314,7 +314,7 @@ def test_rooms_arriving_in_a_burst_make_one_adapt_run_of_the_new_rooms(stack):
     for seed in (16, 17, 18):  # three rooms in a burst, one after another
         generate_dataset(arrivals, SynthConfig(rooms=1, seed=seed, **TINY))
     runs = arrival_runs(stack, completed=2)
-    time.sleep(ARRIVAL_QUIET_S + 40)  # past the window and the watcher's next looks: no run follows
+    time.sleep(ARRIVAL_QUIET_S + 35)  # past the window and the watcher's next look: no run follows
     assert [run.id for run in arrival_runs(stack, completed=2)] == [run.id for run in runs] and len(runs) == 2
     stages, champion = run_summary(stack, runs[1].id)
     assert {stage: stages[stage] for stage in ("ingest", "infer", "pseudo_labels")} == {

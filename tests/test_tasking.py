@@ -6,6 +6,9 @@ again room by room. tests/test_flow.py runs both through Prefect."""
 
 from __future__ import annotations
 
+import json
+
+import numpy as np
 import pyarrow as pa
 import pytest
 
@@ -94,3 +97,37 @@ def test_a_room_is_stale_when_its_rows_are_missing_or_carry_another_key(tmp_path
     write_partition(tmp_path / "tables", TABLE, "kept", pa.table({"x": [1]}), provenance=("key-kept", "other"))
     write_partition(tmp_path / "tables", TABLE, "replaced", pa.table({"x": [1]}), provenance=("key-kept",))
     assert [carries_key(tables, TABLE, job) for job in (kept, replaced, missing)] == [True, False, False]
+
+
+def test_a_room_scaled_under_checkpoint_a_then_b_gets_a_s_scale_back_under_a(tmp_path, monkeypatch):
+    """Keys of the scale stage accumulate in a room's ``frames`` provenance (A, then B): reusing A must answer
+    with A's scale, not the last one written (B's)."""
+    from prefect.logging import disable_run_logger
+
+    from flows import room_stages
+    from flows.records import StageInputs
+    from mlc.scale import ScaleEstimate
+    from mlc.scenes.mvl import load_room
+    from mlc.synth.generate import SynthConfig, generate_dataset
+    from mlc.tables import boundaries_table, frames_table, read_partition
+
+    generate_dataset(tmp_path / "data", SynthConfig(rooms=1, views=2, height=32))
+    scenes = json.loads((tmp_path / "data" / "scene_list__training.json").read_text())
+    ((room, names),) = scenes.items()
+    loaded, _ = load_room(tmp_path / "data", "training", room, names, {name: room for name in names})
+    tables = tmp_path / "tables"
+    write_partition(tables, "frames", room, frames_table(room, list(loaded.frames), [], {}, scale=None), ("ingest",))
+    write_partition(tables, "boundaries", room, boundaries_table(room, names, np.zeros((2, 2, 64)), "sha"))
+    recovered = {"A": 1.25, "B": 0.8}
+    checkpoint = "A"
+    monkeypatch.setattr(
+        room_stages, "recover_scale", lambda *_: ScaleEstimate(recovered[checkpoint], "ok", "", np.ones(1), np.ones(1))
+    )
+    inputs = StageInputs(str(tmp_path / "data"), "training")
+    with disable_run_logger():
+        for checkpoint in ("A", "B"):
+            room_stages.scale_room(inputs, str(tables), RoomJob(room, f"scale-{checkpoint}", RoomInputs(tuple(names))))
+    again = room_stages.reuse_scale(str(tables), RoomJob(room, "scale-A", RoomInputs(tuple(names))))
+    assert again == RoomOutcome(result=1.25, reused=True)
+    assert set(read_partition(tables, "frames", room).column("scale").to_pylist()) == {1.25}
+    assert room_stages.reuse_scale(str(tables), RoomJob(room, "scale-B", RoomInputs(tuple(names)))).result == 0.8

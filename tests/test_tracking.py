@@ -68,3 +68,29 @@ def test_the_same_checkpoint_is_registered_once_and_downloads_back(store, tmp_pa
         assert fetched.read_bytes() == path.read_bytes()
     with pytest.raises(ValueError, match="name a version"):
         tracking.download_model(uri, "models:/room-layout", tmp_path / "nowhere")
+
+
+def test_an_interrupted_fine_tune_reopens_its_own_run_and_never_one_of_another_folder(store):
+    uri, experiment = store
+    key, tags = "fine-tune-key", {"data_dir": "/captures/a", "split": "training"}
+    killed = tracking.open_run(uri, experiment, key, "adapt-lr0.0003", tags, "/work/one/runs/x")
+    assert tracking.client(uri).get_run(killed).info.status == "RUNNING"  # its process died without closing it
+    # Another work directory fine-tunes the same rooms with the same settings: its own folder, its own run.
+    beside = tracking.open_run(uri, experiment, key, "adapt-lr0.0003", tags, "/work/two/runs/x")
+    assert beside != killed
+    resumed = tracking.open_run(uri, experiment, key, "adapt-lr0.0003", tags, "/work/one/runs/x")
+    assert resumed == killed
+    tracking.client(uri).set_terminated(resumed)
+    fresh = tracking.open_run(uri, experiment, key, "adapt-lr0.0003", tags, "/work/one/runs/x")
+    assert fresh not in (killed, beside)  # a finished run is never reopened
+
+
+def test_runs_left_running_by_a_dead_process_are_closed_and_still_resume(store, tmp_path):
+    uri, experiment = store
+    mine, other = tmp_path / "work", tmp_path / "elsewhere"
+    left = tracking.open_run(uri, experiment, "key", "adapt-lr0.0003", {}, str(mine / "runs" / "a"))
+    theirs = tracking.open_run(uri, experiment, "key", "adapt-lr0.0003", {}, str(other / "runs" / "a"))
+    assert tracking.close_abandoned_runs(uri, experiment, mine) == [left]
+    assert tracking.client(uri).get_run(left).info.status == "KILLED"
+    assert tracking.client(uri).get_run(theirs).info.status == "RUNNING"  # another work directory's: not ours to close
+    assert tracking.open_run(uri, experiment, "key", "adapt-lr0.0003", {}, str(mine / "runs" / "a")) == left

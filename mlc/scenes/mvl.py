@@ -22,7 +22,6 @@ frame's files (geometry in the MVL or ZInD-style keys, label) are read by :mod:`
 
 from __future__ import annotations
 
-import hashlib
 import json
 import re
 from dataclasses import dataclass, field, replace
@@ -330,27 +329,6 @@ def load_split(data_dir: Path, split: str = "training", decode_images: bool = Tr
         if room is not None:
             result.rooms[room_name] = room
     return result
-
-
-def room_fingerprint(data_dir: Path, names: object) -> str:
-    """SHA-256 of everything validation reads for a room: the names and each frame's image, geometry and label bytes.
-
-    A file that is missing or unreadable contributes a marker instead, so the fingerprint is
-    defined for any scene-list entry (and changes when the file appears).
-    """
-    root = Path(data_dir)
-    digest = hashlib.sha256(json.dumps(names, sort_keys=True).encode())
-    for name in names if isinstance(names, list) else []:
-        if not usable_frame_name(name):
-            continue
-        candidates = [root / "img" / f"{name}{suffix}" for suffix in IMAGE_SUFFIXES]
-        for path in [*candidates, root / "geometry_info" / f"{name}.json", root / "labels" / "gt" / f"{name}.npz"]:
-            digest.update(str(path.relative_to(root)).encode())
-            try:
-                digest.update(hashlib.sha256(path.read_bytes()).digest())
-            except OSError:
-                digest.update(b"missing")
-    return digest.hexdigest()
 
 
 def write_frame(
