@@ -54,7 +54,7 @@ SETTINGS = {
     "MLC_ARRIVAL_EPOCHS": "3",  # a fine-tune long enough to be killed in
     "MLC_ANNOUNCE_AGAIN_AFTER_S": "150",
     "PREFECT_FLOWS_HEARTBEAT_FREQUENCY": "30",
-    "MLC_ZOMBIE_AFTER_S": "75",
+    "MLC_ZOMBIE_AFTER_S": "65",
 }
 
 

@@ -189,7 +189,7 @@ def test_the_tracking_server_going_away_before_registration_loses_no_training(tm
             start_new_session=True,
         )
         wait_for(
-            "tables/scores/*/part-0.parquet", work, process
+            "captures/*/tables/scores/*/part-0.parquet", work, process
         )  # fine-tuning is over; registration comes after scoring
         os.killpg(server.pid, signal.SIGKILL)
         server.wait()
@@ -428,7 +428,7 @@ def test_no_room_to_write_is_a_clear_failure_that_loses_nothing(tmp_path):
         assert not [p for p in work.rglob("*.pth")] and not [
             p for p in work.rglob("*.tmp")
         ]  # nothing half-written is left
-        for table in work.glob("tables/*/*/*.parquet"):
+        for table in work.glob("captures/*/tables/*/*/*.parquet"):
             pq.read_table(table)  # whatever was written reads whole
 
         if mounted:

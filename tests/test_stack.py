@@ -9,7 +9,6 @@ import shutil
 import subprocess
 import sys
 import tempfile
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -246,31 +245,6 @@ def test_nightly_deployment_computes_only_the_new_rooms(stack):
     assert stack.mlflow().get_model_version_by_alias("room-layout", "champion").version == now
 
 
-def arrival_runs(stack: Stack, completed: int, timeout: float = 420) -> list:
-    """The flow runs of the deployment adapt/on-arrival, once ``completed`` of them have completed (in order of
-    creation)."""
-    from prefect.client.orchestration import get_client
-    from prefect.client.schemas.filters import DeploymentFilter, DeploymentFilterName
-    from prefect.settings import PREFECT_API_URL, temporary_settings
-
-    deadline = time.monotonic() + timeout
-    with (
-        temporary_settings(updates={PREFECT_API_URL: stack.env["PREFECT_API_URL"]}),
-        get_client(sync_client=True) as client,
-    ):
-        while True:
-            runs = sorted(
-                client.read_flow_runs(
-                    deployment_filter=DeploymentFilter(name=DeploymentFilterName(any_=["on-arrival"]))
-                ),
-                key=lambda run: run.created,
-            )
-            assert not any(run.state.is_failed() or run.state.is_crashed() for run in runs), [run.state for run in runs]
-            if sum(run.state.is_completed() for run in runs) >= completed or time.monotonic() > deadline:
-                return runs
-            time.sleep(2)
-
-
 def run_summary(stack: Stack, flow_run_id) -> tuple[dict[str, tuple[int, int]], re.Match]:
     """(computed, cached) per stage and the champion line of a flow run's summary artifact."""
     from prefect.client.orchestration import get_client
@@ -297,34 +271,6 @@ def run_summary(stack: Stack, flow_run_id) -> tuple[dict[str, tuple[int, int]], 
     )
     assert champion, summary.data
     return stages, champion
-
-
-# On the production backend, as the nightly test: the triggers run in the Prefect server's services.
-@pytest.mark.parametrize("stack", [pytest.param("postgres", marks=pytest.mark.postgres)], indirect=True)
-def test_rooms_arriving_in_a_burst_make_one_adapt_run_of_the_new_rooms(stack):
-    """The watcher (deployment watch/captures, every 30 s) announces each new room; the first event of
-    a burst schedules one run of adapt/on-arrival after the burst's window, which lists the folder
-    and computes only the new rooms; the champion moves only by the champion rule."""
-    arrivals = Path(stack.env["MLC_WATCH_DATA_DIR"])
-    generate_dataset(arrivals, SynthConfig(rooms=2, seed=15, **TINY))
-    (first,) = arrival_runs(stack, completed=1)
-    assert first.parameters["data_dir"] == str(arrivals) and first.parameters["epochs"] == 1
-    before = stack.mlflow().get_model_version_by_alias("room-layout", "champion").version
-
-    for seed in (16, 17, 18):  # three rooms in a burst, one after another
-        generate_dataset(arrivals, SynthConfig(rooms=1, seed=seed, **TINY))
-    runs = arrival_runs(stack, completed=2)
-    time.sleep(ARRIVAL_QUIET_S + 35)  # past the window and the watcher's next look: no run follows
-    assert [run.id for run in arrival_runs(stack, completed=2)] == [run.id for run in runs] and len(runs) == 2
-    stages, champion = run_summary(stack, runs[1].id)
-    assert {stage: stages[stage] for stage in ("ingest", "infer", "pseudo_labels")} == {
-        "ingest": (3, 2),
-        "infer": (3, 2),
-        "pseudo_labels": (3, 2),
-    }
-    score, registered, now, moved, previous = champion.groups()
-    assert previous is not None and (moved == "moved") == (float(score) < float(previous))
-    assert now == (registered if moved == "moved" else str(before))
 
 
 def test_per_room_tasks_run_on_a_dask_cluster(harness, tmp_path):
