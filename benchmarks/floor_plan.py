@@ -43,14 +43,13 @@ import shapely
 from benchmarks.common import machine, write_section
 from benchmarks.protocol import benchmark_seeds
 from flows.servers import model_server
-from mlc.footprints import LAYOUT_AGGREGATE, fused_region, simplified_ring
+from mlc.footprints import LAYOUT_AGGREGATE, fused_region, simplified_ring, voting_boundaries
 from mlc.inference import predict_boundaries
 from mlc.layouts import read_layouts
 from mlc.metrics import layout_metrics
 from mlc.models.checkpoints import SHIPPED_CHECKPOINT, load_horizonnet
 from mlc.plan_metrics import angle_matches, corner_matches, counter_clockwise, footprint_iou
 from mlc.predict import PREDICT_BATCH, predict_split
-from mlc.pseudo_labels import multiview_pseudo_labels
 from mlc.scenes import load_split
 from mlc.scenes.files import read_label
 from mlc.synth.generate import SynthConfig, generate_dataset, room_name, room_stream, room_with_cameras, with_preset
@@ -96,7 +95,7 @@ def plan_scores(ring: np.ndarray, corners: np.ndarray) -> dict:
 
 def raster_outline(laid_out, room) -> np.ndarray:
     """The room's outline as the layouts stage wrote it before walls: its fused raster region, simplified."""
-    voting = multiview_pseudo_labels(laid_out.phi_coords, room.poses, room.cam_h, LAYOUT_AGGREGATE).phi
+    voting = voting_boundaries(laid_out.phi_coords, room.poses, room.cam_h, LAYOUT_AGGREGATE)
     return simplified_ring(fused_region(voting, room.poses, room.cam_h), float(np.median(room.cam_h)))
 
 
@@ -336,10 +335,12 @@ def target_lines(rows: list[dict]) -> list[str]:
 def quality_section(dev: bool, lines: list[str], targets: list[str]) -> str:
     seeds = DEV_SEEDS if dev else TEST_SEEDS
     what = (
-        "the dev seeds, on which the wall fit's tolerances (`mlc.walls.WallFit`) were chosen"
+        "the dev seeds, on which the wall fit's tolerances (`mlc.walls.WallFit`), the frames' votes"
+        " (`mlc.footprints.voting_boundaries`) and the ceiling edges' smoothing and prominence (`mlc.ceiling_edges`)"
+        " were chosen"
         if dev
-        else f"test seeds; the layout aggregate ({LAYOUT_AGGREGATE}) and the wall fit's tolerances were chosen on the"
-        f" dev seeds {', '.join(map(str, DEV_SEEDS))}"
+        else f"test seeds; the layout aggregate ({LAYOUT_AGGREGATE}), the frames' votes, the wall fit's tolerances and"
+        f" the ceiling edges' smoothing and prominence were chosen on the dev seeds {', '.join(map(str, DEV_SEEDS))}"
     )
     return "\n".join(
         [
@@ -353,8 +354,9 @@ def quality_section(dev: bool, lines: list[str], targets: list[str]) -> str:
             " raster region the walls are fitted to, simplified to 3% of the camera height (the plan before walls)."
             " True corners: the generator's footprint simplified to 2 cm; scores as MonteFloor's evaluator in metres"
             " (`mlc.plan_metrics`: one-to-one corner matches within 10 or 15 cm, angles within 5° at corners matched"
-            " within 15 cm, means over rooms); heights: the room's height against the generator's (both plans carry"
-            " the same). Per-room rows: `benchmarks/results/floor_plan_rooms"
+            " within 15 cm, means over rooms); heights: the room's height (from the images' ceiling edges along the"
+            " walls, `mlc.ceiling_edges`) against the generator's (both plans carry the same). Per-room rows:"
+            " `benchmarks/results/floor_plan_rooms"
             f"{'_dev' if dev else ''}.csv`. Command: `.venv/bin/python -m benchmarks.floor_plan --part quality"
             f"{' --dev' if dev else ''} --write`.",
             "",

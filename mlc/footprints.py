@@ -6,6 +6,7 @@ frame sees whole come out whole (architecture section 10).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -13,6 +14,7 @@ import numpy as np
 import shapely
 from shapely.geometry.polygon import orient
 
+from mlc.ceiling_edges import EdgeMap, height_from_edges
 from mlc.geometry import (
     CEILING,
     FLOOR,
@@ -21,6 +23,7 @@ from mlc.geometry import (
     column_longitudes,
     invert_pose,
     longitude_to_column,
+    longitude_wall_distances,
 )
 from mlc.metrics import floor_distances, floor_polygon
 from mlc.pseudo_labels import Aggregate, multiview_pseudo_labels
@@ -29,7 +32,8 @@ from mlc.walls import fit_walls
 # Outlines are simplified to within this fraction of the camera height (5 cm at 1.6 m): what is
 # left are the corners, and the tolerance scales with the poses' units.
 CORNER_TOLERANCE = 0.03
-# The consensus whose votes make a room's footprint. Measured on the champions of the target domain
+# The consensus whose votes, with each frame's own walls (voting_boundaries), make a room's footprint. Measured,
+# before the frames' own walls joined it, on the champions of the target domain
 # (BENCHMARKS.md, floor plans; dev seeds 0-2): mean footprint 2D IoU 70.3% with the median, 70.2
 # ray casting, 70.1 the mean, 69.8 the frames' own boundaries, 68.0 the mode (adaptation's
 # default, whose row-resolution histogram costs a footprint most where views disagree).
@@ -79,14 +83,18 @@ MAX_WALL = 50.0
 
 
 def fuse_room(
-    phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.ndarray, aggregate: Aggregate | None = LAYOUT_AGGREGATE
+    phi_coords: np.ndarray,
+    poses: np.ndarray,
+    cam_h: np.ndarray,
+    aggregate: Aggregate | None = LAYOUT_AGGREGATE,
+    edges: Sequence[EdgeMap] = (),
 ) -> RoomLayout | None:
     """The footprint of a room from its frames' boundaries ``(N, 2, W)``, poses ``(N, 4, 4)`` and
     camera heights ``(N,)``, or None when no frame sees a floor: the walls fitted to the fused region
-    of :func:`fused_region` (:func:`mlc.walls.fit_walls`), and the height at which the frames'
-    ceiling boundaries meet those walls (:func:`height_at_walls`)."""
+    of :func:`fused_region` (:func:`mlc.walls.fit_walls`), and its height (:func:`room_height`, from the frames'
+    image ``edges`` where given)."""
     phi_coords, cam_h = check_boundaries(phi_coords, cam_h)
-    voting = phi_coords if aggregate is None else multiview_pseudo_labels(phi_coords, poses, cam_h, aggregate).phi
+    voting = voting_boundaries(phi_coords, poses, cam_h, aggregate)
     region = fused_region(voting, poses, cam_h)
     if region is None:
         return None
@@ -94,11 +102,29 @@ def fuse_room(
     polygon = shapely.Polygon(ring)
     return RoomLayout(
         polygon=ring,
-        height=height_at_walls(phi_coords, poses, cam_h, ring),
+        height=room_height(phi_coords, poses, cam_h, ring, edges),
         area=float(polygon.area),
         support=supporting_frames(voting, poses, cam_h, polygon),
         floor_y=float(np.median(poses[:, 1, 3] + cam_h)),
     )
+
+
+def voting_boundaries(
+    phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.ndarray, aggregate: Aggregate | None
+) -> np.ndarray:
+    """The boundaries ``(N, 2, W)`` each frame votes with: per column the nearer floor boundary of its own and of
+    the frames' consensus (``aggregate``; None: its own alone).
+
+    The consensus brings in walls a frame cannot see behind its furniture, but where other frames cannot see a
+    wall this one sees (the inner walls of a U room's notch, seen from one arm) their re-projected walls lie
+    beyond it and pull the consensus out; a wall a frame sees in front of it stands. Chosen on the dev seeds
+    (BENCHMARKS.md, floor plans): corner F1 within 15 cm 0.94 against the consensus's 0.84 on source rooms, median
+    footprint IoU 0.685 against 0.669 on the target champions."""
+    if aggregate is None:
+        return phi_coords
+    voting = multiview_pseudo_labels(phi_coords, poses, cam_h, aggregate).phi.copy()
+    voting[:, FLOOR] = np.fmax(voting[:, FLOOR], phi_coords[:, FLOOR])  # below the horizon nearer is lower
+    return voting
 
 
 def fused_region(voting: np.ndarray, poses: np.ndarray, cam_h: np.ndarray) -> shapely.Polygon | None:
@@ -122,23 +148,15 @@ def fused_region(voting: np.ndarray, poses: np.ndarray, cam_h: np.ndarray) -> sh
     return grid.largest_region(votes > 0)
 
 
-def wall_distances(origin: np.ndarray, directions: np.ndarray, ring: np.ndarray) -> np.ndarray:
-    """How far each ray from ``origin`` ``(2,)`` along unit ``directions`` ``(R, 2)`` runs before it meets a wall
-    of the polygon ``ring`` ``(K, 2)``; NaN for a ray that meets none."""
-    starts, ends = ring, np.roll(ring, -1, axis=0)
-    edges = ends - starts  # (K, 2)
-    to_start = starts - origin  # (K, 2)
-
-    def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-
-    denominator = cross(directions[:, None, :], edges[None])  # (R, K)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        along = cross(to_start[None], edges[None]) / denominator
-        on_edge = cross(to_start[None], directions[:, None, :]) / denominator
-    hit = (along > 1e-9) & (on_edge >= 0) & (on_edge <= 1)
-    nearest = np.where(hit, along, np.inf).min(axis=1)
-    return np.where(np.isfinite(nearest), nearest, np.nan)
+def room_height(
+    phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.ndarray, ring: np.ndarray, edges: Sequence[EdgeMap] = ()
+) -> float:
+    """A room's floor-to-ceiling height with walls ``ring`` ``(K, 2)``: where the ceiling's line along them falls on
+    the edges of the frames' images (:func:`mlc.ceiling_edges.height_from_edges`), which do not share the model's
+    bias; where no image edge answers (no ``edges`` given, or none along the walls), where the frames' ceiling
+    boundaries ``(N, 2, W)`` meet the walls (:func:`height_at_walls`)."""
+    height = height_from_edges(edges, poses, cam_h, ring)
+    return height if np.isfinite(height) else height_at_walls(phi_coords, poses, cam_h, ring)
 
 
 def height_at_walls(phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.ndarray, ring: np.ndarray) -> float:
@@ -151,14 +169,9 @@ def height_at_walls(phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.ndarray
     model guesses; the ceiling boundary is rarely hidden."""
     if len(ring) < 3:
         return float("nan")
-    width = phi_coords.shape[-1]
-    theta = column_longitudes(width)
-    bearings = np.stack([np.sin(theta), np.zeros(width), np.cos(theta)], axis=1)  # (W, 3) camera frame
-    heights = []
+    heights, theta = [], column_longitudes(phi_coords.shape[-1])
     for phi, pose, h in zip(phi_coords, poses, cam_h):
-        directions = (bearings @ pose[:3, :3].T)[:, [0, 2]]
-        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-        distance = wall_distances(pose[[0, 2], 3], directions, ring)
+        distance = longitude_wall_distances(pose, theta, ring)
         with np.errstate(invalid="ignore"):
             above = distance * np.tan(-phi[CEILING])
         heights.append(h + above[np.isfinite(above) & (phi[CEILING] < 0)])

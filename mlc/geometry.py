@@ -259,3 +259,31 @@ def reproject(points_world: np.ndarray, pose: np.ndarray, width: int) -> tuple[n
     valid = np.isfinite(phi) & np.isfinite(theta)
     cols = np.where(valid, longitude_to_column(np.where(valid, theta, 0.0), width), -1)
     return cols, np.where(valid, phi, np.nan)
+
+
+def wall_distances(origin: np.ndarray, directions: np.ndarray, ring: np.ndarray) -> np.ndarray:
+    """How far each ray from ``origin`` ``(2,)`` along unit ``directions`` ``(R, 2)`` runs before it meets a wall
+    of the polygon ``ring`` ``(K, 2)``; NaN for a ray that meets none."""
+    starts, ends = ring, np.roll(ring, -1, axis=0)
+    edges = ends - starts  # (K, 2)
+    to_start = starts - origin  # (K, 2)
+
+    def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+    denominator = cross(directions[:, None, :], edges[None])  # (R, K)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        along = cross(to_start[None], edges[None]) / denominator
+        on_edge = cross(to_start[None], directions[:, None, :]) / denominator
+    hit = (along > 1e-9) & (on_edge >= 0) & (on_edge <= 1)
+    nearest = np.where(hit, along, np.inf).min(axis=1)
+    return np.where(np.isfinite(nearest), nearest, np.nan)
+
+
+def longitude_wall_distances(pose: np.ndarray, theta: np.ndarray, ring: np.ndarray) -> np.ndarray:
+    """Per longitude ``theta`` ``(R,)`` of the camera at ``pose``, the horizontal distance along its ray to the walls
+    ``ring`` ``(K, 2)`` (world ``(x, z)``); NaN where the ray meets none."""
+    bearings = np.stack([np.sin(theta), np.zeros(len(theta)), np.cos(theta)], axis=1)  # camera frame, horizontal
+    directions = (bearings @ pose[:3, :3].T)[:, [0, 2]]
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    return wall_distances(pose[[0, 2], 3], directions, ring)

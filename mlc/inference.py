@@ -19,6 +19,12 @@ def best_device() -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
+def channels_last(images: torch.Tensor, device: torch.device) -> torch.Tensor:
+    """A batch ``(N, 3, H, W)`` on ``device`` in channels-last memory order, which the convolutions take 1.5 times
+    faster on the CPU (BENCHMARKS.md, layouts), to within 1e-6 of the same outputs."""
+    return images.to(device).contiguous(memory_format=torch.channels_last)
+
+
 @torch.no_grad()
 def predict_boundaries(
     model: HorizonNet, frames: Sequence[Frame], batch_size: int = 8, progress: Callable[[int], None] | None = None
@@ -33,7 +39,7 @@ def predict_boundaries(
     dataset = LayoutDataset([LayoutSample(frame.image_path) for frame in frames], height=model.config.input_height)
     predictions: list[np.ndarray] = []
     for batch in DataLoader(dataset, batch_size=batch_size):
-        bon, _ = model(batch["image"].to(device))
+        bon, _ = model(channels_last(batch["image"], device))
         for phi in bon.float().cpu().numpy():
             frame = frames[len(predictions)]
             predictions.append(resample_columns(phi, frame.width))
@@ -53,7 +59,7 @@ def predict_panoramas(model: HorizonNet, images: Sequence[np.ndarray], batch_siz
         batch = np.stack(
             [model_input(np.asarray(image), model.config.input_height) for image in images[start : start + batch_size]]
         )
-        bon, _ = model(torch.from_numpy(batch).to(device))
+        bon, _ = model(channels_last(torch.from_numpy(batch), device))
         predictions.extend(resample_columns(phi, np.asarray(images[0]).shape[1]) for phi in bon.float().cpu().numpy())
     return np.stack(predictions) if predictions else np.zeros((0, 2, 0), np.float32)
 

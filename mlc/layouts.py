@@ -6,8 +6,8 @@ with the chosen aggregate) in the world of the poses: its walls and height (:mod
 A frame's layout is that room seen from its camera (every corner, those another wall hides from it
 included, as the room's corners are) when the camera stands inside it; otherwise (a room that could
 not be fused, a camera the fusion puts outside its room, one panorama served alone) the walls fitted
-to the frame's own floor boundary (:func:`mlc.walls.fit_walls`) and the height at which its ceiling
-boundary meets them. Each corner has a ceiling and a floor point in the image, in
+to the frame's own floor boundary (:func:`mlc.walls.fit_walls`) and their height from the frame's own
+image edges (:func:`mlc.footprints.room_height`). Each corner has a ceiling and a floor point in the image, in
 HorizonNet's order and normalisation (``uv``: per corner, left to right, the ceiling point then the
 floor point, ``u = x / W``, ``v = y / H`` of pixel coordinates).
 """
@@ -23,12 +23,14 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import shapely
 
-from mlc.footprints import RoomLayout, fuse_room, height_at_walls
+from mlc.ceiling_edges import EdgeMap, edge_map
+from mlc.footprints import RoomLayout, fuse_room, room_height
 from mlc.geometry import CEILING, FLOOR, invert_pose, latitude_rows, longitude_columns, transform_points
 from mlc.inference import predict_panoramas
 from mlc.metrics import floor_polygon
 from mlc.models.horizonnet import HorizonNet
 from mlc.pseudo_labels import Aggregate
+from mlc.scenes.images import read_rgb
 from mlc.scenes.mvl import Room
 from mlc.tables import boundary_columns, fixed_vectors, read_partition
 from mlc.walls import fit_walls
@@ -78,15 +80,18 @@ def json_pairs(points: np.ndarray) -> list[list[float | None]]:
     return [[finite_or_none(value) for value in point] for point in np.asarray(points)]
 
 
-def frame_layout(phi: np.ndarray, cam_h: float, room: tuple[np.ndarray, float] | None = None) -> FrameLayout:
+def frame_layout(
+    phi: np.ndarray, cam_h: float, room: tuple[np.ndarray, float] | None = None, edges: EdgeMap | None = None
+) -> FrameLayout:
     """The corners and floor outline of one frame's boundaries ``(2, W)`` (radians, architecture section 3):
     those of ``room`` (its corners ``(K, 2)`` in this camera's top view and its height) when given, else the
-    walls fitted to the frame's own floor outline and the height where its ceiling boundary meets them."""
+    walls fitted to the frame's own floor outline and their height (:func:`mlc.footprints.room_height`, from the
+    frame's image ``edges`` where given)."""
     phi = np.asarray(phi, dtype=np.float64)
     if room is None:
         floor = floor_polygon(phi, cam_h)
         outline = np.zeros((0, 2)) if floor is None else fit_walls(np.asarray(floor.exterior.coords), cam_h)
-        height = height_at_walls(phi[None], np.eye(4)[None], np.array([cam_h]), outline)
+        height = room_height(phi[None], np.eye(4)[None], np.array([cam_h]), outline, () if edges is None else (edges,))
     else:
         outline, height = room
     ceiling = height - cam_h
@@ -145,7 +150,9 @@ def panorama_layouts(model: HorizonNet, images: np.ndarray, cam_h: np.ndarray) -
     if not np.all(cam_h > 0):
         raise ValueError(f"camera heights must be positive, got {cam_h.tolist()}")
     phi = predict_panoramas(model, images)
-    layouts = [frame_layout(boundaries, height) for boundaries, height in zip(phi, cam_h)]
+    layouts = [
+        frame_layout(boundaries, height, edges=edge_map(image)) for boundaries, height, image in zip(phi, cam_h, images)
+    ]
     return {
         "phi_coords": phi,
         "corners": [json_pairs(layout.corners) for layout in layouts],
@@ -252,10 +259,11 @@ def room_layouts_table(
     """The ``layouts`` rows of a room from its frames' boundaries ``(N, 2, W)``: each frame's layout
     and the fused footprint. ``room``'s translations are already multiplied by ``scale`` (None:
     they are up to scale and could not be recovered, and the footprint is in their units)."""
-    footprint = fuse_room(phi_coords, room.poses, room.cam_h, aggregate)
+    edges = [edge_map(read_rgb(frame.image_path)) for frame in room.frames]
+    footprint = fuse_room(phi_coords, room.poses, room.cam_h, aggregate, edges)
     frame_layouts = [
-        frame_layout(phi, h, None if footprint is None else room_in_view(footprint, pose, h))
-        for phi, pose, h in zip(phi_coords, room.poses, room.cam_h)
+        frame_layout(phi, h, None if footprint is None else room_in_view(footprint, pose, h), frame_edges)
+        for phi, pose, h, frame_edges in zip(phi_coords, room.poses, room.cam_h, edges)
     ]
     return layouts_table(
         room.name, [frame.name for frame in room.frames], phi_coords, frame_layouts, footprint, model_sha256, scale

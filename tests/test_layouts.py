@@ -136,3 +136,19 @@ def test_the_served_answer_has_the_contract_shapes():
         panorama_layouts(model, images[:, :, :100], np.array([1.6, 1.6]))
     with pytest.raises(ValueError, match="positive"):
         panorama_layouts(model, images, np.array([1.6, 0.0]))
+
+
+def test_each_frame_votes_with_the_nearer_of_its_own_wall_and_the_consensus(l_room):
+    from mlc.footprints import FLOOR, voting_boundaries
+    from mlc.pseudo_labels import multiview_pseudo_labels
+
+    own = l_room.phi_coords.copy()
+    own[0, FLOOR, :100] += 0.05  # frame 0 sees a wall nearer than the others put it there
+    own[1, FLOOR, :100] -= 0.05  # frame 1 puts one farther than the others see it
+    consensus = multiview_pseudo_labels(own, l_room.poses, l_room.cam_h, "median").phi
+    voting = voting_boundaries(own, l_room.poses, l_room.cam_h, "median")
+    np.testing.assert_array_equal(voting[:, FLOOR], np.fmax(own[:, FLOOR], consensus[:, FLOOR]))
+    np.testing.assert_array_equal(voting[0, FLOOR, :100], own[0, FLOOR, :100])
+    assert np.mean(voting[1, FLOOR, :100] > own[1, FLOOR, :100]) > 0.5  # where the others see that wall
+    np.testing.assert_array_equal(voting[:, 0], consensus[:, 0])  # the ceiling is the consensus's
+    assert voting_boundaries(own, l_room.poses, l_room.cam_h, None) is own
