@@ -19,10 +19,10 @@ import numpy as np
 
 from benchmarks.common import write_section
 from mlc.geometry import pose_matrix, yaw_rotation
-from mlc.synth.capture import tilt_panorama, tilt_rotation
 from mlc.synth.furnishings import add_doorways
 from mlc.synth.generate import PRESETS, SynthConfig, generate_dataset, room_with_cameras
 from mlc.synth.render import render_panorama
+from mlc.upright import rotate_panorama, tilt_rotation
 
 REAL_CAPTURE = PRESETS["real-capture"]
 
@@ -43,7 +43,7 @@ def render_fps(domain: str, height: int, frames: int, real_capture: bool = False
         start = time.perf_counter()
         image = render_panorama(spec, pose, 1.5, height, noise_seed=i)
         if real_capture:
-            tilt_panorama(image, tilt)
+            rotate_panorama(image, tilt)
         times.append(time.perf_counter() - start)
     return 1.0 / float(np.median(times))
 

@@ -15,7 +15,7 @@ from typing import Annotated
 import typer
 
 from flows.console import emit, progress_bar, read_split_or_exit
-from flows.layout_commands import predict, upgrade_registry
+from flows.layout_commands import align, predict, upgrade_registry
 from flows.model_commands import evaluate, pretrain, scale, show
 from mlc import __version__
 
@@ -341,7 +341,7 @@ def adapt(
         raise typer.Exit(code=1)
 
 
-for command in (pretrain, evaluate, show, scale, predict):
+for command in (pretrain, evaluate, show, scale, align, predict):
     app.command()(command)
 app.command("upgrade-registry")(upgrade_registry)
 

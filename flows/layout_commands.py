@@ -1,5 +1,6 @@
-"""The ``mlc`` commands that hand users their layouts: ``predict`` (layouts and the floor plan of a
-split) and ``upgrade-registry`` (registered versions that are bare checkpoints made MLflow models)."""
+"""The ``mlc`` commands over a split's panoramas and layouts: ``align`` (the panoramas turned upright),
+``predict`` (layouts and the floor plan of a split) and ``upgrade-registry`` (registered versions that are bare
+checkpoints made MLflow models)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,34 @@ from typing import Annotated
 import typer
 
 from flows.console import RegistryWorkdir, emit, load_model_or_exit, load_split_or_exit, model_label, progress_bar
+
+
+def align(
+    data_dir: Annotated[Path, typer.Argument(help="Rooms in the MVL layout (registered 360 images).")],
+    out: Annotated[
+        Path, typer.Option(help="Folder for the upright copy: images, geometry, labels, scene list and the tilts.")
+    ],
+    split: Annotated[str, typer.Option(help="Which scene_list__<split>.json to read.")] = "training",
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """Every panorama of a split turned upright: its pitch and roll found from its vertical lines and taken out, its
+    yaw (and so its pose) kept; the tilts in OUT/alignment/<room>/part-0.parquet."""
+    from mlc.align import align_split
+
+    scenes = load_split_or_exit(data_dir, split)
+    frames = sum(len(room.frames) for room in scenes.rooms.values())
+    typer.echo(f"aligning {frames} frames of {len(scenes.rooms)} rooms into {out}", err=True)
+    try:
+        with progress_bar(frames, "align", "frame", as_json) as bar:
+            result = align_split(scenes, out, progress=bar.update)
+    except ValueError as error:
+        typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(code=2) from error
+    for failure in result["failed_frames"]:
+        typer.echo(f"frame {failure['frame']} set aside: {failure['reason']}", err=True)
+    if result["not_estimated"]:
+        typer.echo(f"{len(result['not_estimated'])} frames have too few vertical lines: written as they were", err=True)
+    emit(result, as_json)
 
 
 def predict(

@@ -2,7 +2,8 @@
 pictures) and the declaration of every stage, in order (``STAGES``); the per-room tasks are in
 :mod:`flows.room_stages`.
 
-Every stage but register is cached on the content hash of what it reads (``content_key``, the
+Every stage but register and floor_plan (a folder published whole, skipped when its ``coverage.json``
+says it holds these layouts already) is cached on the content hash of what it reads (``content_key``, the
 functions of :mod:`flows.keys`) plus the task's source, never the run id, so a new flow run hits
 the cache of the last one; transient errors (I/O, a tracking server that does not answer) retry
 with backoff, while a room that breaks a rule of the format or a full disk fails at once

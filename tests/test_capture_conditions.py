@@ -21,11 +21,12 @@ from mlc.geometry import (
 )
 from mlc.scenes import load_split
 from mlc.synth import render
-from mlc.synth.capture import drifted_trajectory, tilt_panorama, tilt_rotation
+from mlc.synth.capture import drifted_trajectory
 from mlc.synth.furnishings import add_clutter, add_doorways
 from mlc.synth.generate import PRESETS, SynthConfig, generate_dataset, room_stream, room_with_cameras, with_preset
 from mlc.synth.layout import WALK_STEP_M, footprint_boundaries, occluded_floor_columns, walk_camera_positions
 from mlc.synth.rooms import Doorway, random_room
+from mlc.upright import rotate_panorama, tilt_rotation
 
 L_ROOM = np.array([[0.0, 0.0], [6.0, 0.0], [6.0, 3.0], [3.0, 3.0], [3.0, 6.0], [0.0, 6.0]])
 
@@ -122,9 +123,9 @@ def test_a_tilted_panorama_shows_the_upright_boundary_where_the_tilt_moves_it():
     height, cam_h = 256, 1.4
     pose = pose_matrix(yaw_rotation(0.0), (0.3, -cam_h, 0.2))
     upright = render.render_panorama(spec, pose, cam_h, height, flat=True)
-    assert np.array_equal(tilt_panorama(upright, np.eye(3)), upright)  # no tilt, the same pixels
+    assert np.array_equal(rotate_panorama(upright, np.eye(3)), upright)  # no tilt, the same pixels
     rotation = tilt_rotation(np.radians(2.0), np.radians(-1.5))
-    tilted = tilt_panorama(upright, rotation)
+    tilted = rotate_panorama(upright, rotation)
     # The upright label's floor-boundary points, seen from the tilted camera (the inverse rotation).
     label = footprint_boundaries(footprint, pose, cam_h, spec.room_height, 2 * height)
     moved_theta, moved_phi = spherical(

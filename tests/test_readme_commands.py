@@ -30,7 +30,7 @@ def test_readme_commands(tmp_path):
     commands = [
         line.strip() for block in blocks for line in block.splitlines() if line.strip().startswith(".venv/bin/mlc")
     ]
-    assert len(commands) == 13
+    assert len(commands) == 14
     outputs = []
     for command in commands:
         command = (
@@ -51,33 +51,37 @@ def test_readme_commands(tmp_path):
     assert (
         walk["rooms"] == 4 and walk["frames"] == 96 and not load_split(tmp_path / "data" / "walk", "training").rejected
     )
+    aligned = json.loads(outputs[3])
+    assert aligned["frames"] == 96 and aligned["failed_frames"] == []
+    upright, walked = (load_split(tmp_path / "data" / name, "training").report() for name in ("walk-upright", "walk"))
+    assert upright == walked  # the same rooms and frames, none rejected
     assert (tmp_path / "models" / "source.pth").is_file()
-    evaluated = json.loads(outputs[5])
+    evaluated = json.loads(outputs[6])
     assert evaluated["frames"] == 24 and evaluated["iou_2d"] == pytest.approx(
         library_iou_2d(tmp_path / "models" / "source.pth", tmp_path / "data" / "target", "training")
     )
-    adapted = json.loads(outputs[7])
+    adapted = json.loads(outputs[8])
     assert adapted["registered_version"] == "1" and adapted["stages"]["fine_tune"]["computed"] == 2
     # The champion is the checkpoint the flow selected: the scores table names its file.
     scores = pd.read_parquet(Path(adapted["tables"]) / "scores")
     (selected,) = set(
         scores[(scores["run_id"] == adapted["run_id"]) & (scores["epoch"] == adapted["selected_epoch"])]["checkpoint"]
     )
-    champion = json.loads(outputs[8])
+    champion = json.loads(outputs[9])
     assert champion["frames"] == 24 and champion["iou_2d"] == pytest.approx(
         library_iou_2d(Path(selected), tmp_path / "data" / "target", "testing")
     )
-    predicted = json.loads(outputs[9])
+    predicted = json.loads(outputs[10])
     assert len(predicted["rooms"]) == 4 and predicted["model"] == f"room-layout version {adapted['champion_version']}"
     features = json.loads(Path(predicted["floor_plan_geojson"]).read_text())["features"]
     assert sum(f["geometry"]["type"] == "Polygon" for f in features) == sum(
         r["area"] is not None for r in predicted["rooms"].values()
     )
-    shown = json.loads(outputs[10])
+    shown = json.loads(outputs[11])
     assert set(shown["pictures"]) == {"density", "overlay", "floor_plan"} and all(
         Path(p).is_file() for p in shown["pictures"].values()
     )
-    scaled = json.loads(outputs[12])["rooms"]
+    scaled = json.loads(outputs[13])["rooms"]
     assert len(scaled) == 2 and all(r["status"] in ("ok", "unscalable") for r in scaled.values())
 
 

@@ -3,7 +3,7 @@ and pose and camera-height errors in what the capture pipeline writes.
 
 The images and labels of :mod:`mlc.synth.generate` are exact; a user's are not. A gravity
 alignment that is off by a degree or two leaves each panorama slightly tilted (the pose says it is
-upright, the label is the upright room's: :func:`tilt_panorama`). SLAM drifts: each step's
+upright, the label is the upright room's: :func:`mlc.upright.rotate_panorama`). SLAM drifts: each step's
 measured displacement turns with the heading error accumulated so far and has its own error, so
 the written trajectory wanders away from the true one with the distance walked
 (:func:`drifted_trajectory`). A camera height fitted to the floor plane is off by a few percent.
@@ -11,37 +11,7 @@ the written trajectory wanders away from the true one with the distance walked
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
-
-from mlc.geometry import column_longitudes, latitude_rows, longitude_columns, row_latitudes
-
-
-def tilt_rotation(pitch_rad: float, roll_rad: float) -> np.ndarray:
-    """The camera-frame rotation of a residual tilt: ``pitch`` about the camera's x axis, then ``roll`` about its z
-    axis (the forward, yaw-0 direction)."""
-    cp, sp, cr, sr = np.cos(pitch_rad), np.sin(pitch_rad), np.cos(roll_rad), np.sin(roll_rad)
-    pitch = np.array([[1.0, 0.0, 0.0], [0.0, cp, -sp], [0.0, sp, cp]])
-    roll = np.array([[cr, -sr, 0.0], [sr, cr, 0.0], [0.0, 0.0, 1.0]])
-    return roll @ pitch
-
-
-def tilt_panorama(image: np.ndarray, rotation: np.ndarray) -> np.ndarray:
-    """The equirectangular ``image`` (H, 2H, C) as a camera tilted by ``rotation`` (camera frame, from
-    :func:`tilt_rotation`) would have taken it: each output pixel's bearing, rotated into the upright
-    camera, is sampled from ``image`` (bilinear, wrapping at the seam)."""
-    height, width = image.shape[:2]
-    theta, phi = column_longitudes(width), row_latitudes(height)[:, None]
-    # The rotated bearing of pixel (phi, theta) is cos(phi) times the rotated horizontal direction
-    # of its column plus sin(phi) times the rotated y axis: outer products, no (H, W, 3) arrays.
-    rotation = np.asarray(rotation, dtype=np.float64)
-    horizontal = rotation[:, [0, 2]] @ np.stack([np.sin(theta), np.cos(theta)])  # (3, W)
-    x, y, z = (np.cos(phi) * horizontal[i] + np.sin(phi) * rotation[i, 1] for i in range(3))
-    columns = longitude_columns(np.arctan2(x, z), width).astype(np.float32)
-    rows = latitude_rows(np.arcsin(np.clip(y, -1.0, 1.0)), height).astype(np.float32)
-    # One column of the other edge on each side, so that bilinear sampling wraps at the seam.
-    padded = np.concatenate([image[:, -1:], image, image[:, :1]], axis=1)
-    return cv2.remap(padded, columns + 1.0, rows, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
 def drifted_trajectory(

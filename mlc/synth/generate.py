@@ -22,7 +22,7 @@ many walls onto a space beyond, seen through the opening (:func:`mlc.synth.furni
 the label is the closed room); ``cam_h_error`` is the relative error of the written camera
 heights; ``drift`` and ``drift_deg`` make the written trajectory drift as SLAM's does
 (:func:`mlc.synth.capture.drifted_trajectory`); ``tilt_deg`` tilts each image by up to that pitch
-and roll while its pose says upright (:func:`mlc.synth.capture.tilt_panorama`). Images change
+and roll while its pose says upright (:func:`mlc.upright.rotate_panorama`). Images change
 only with the placement, the clutter, the doorways and the tilt; labels are always the exact,
 upright, closed room.
 
@@ -43,11 +43,12 @@ import numpy as np
 from mlc.geometry import pose_matrix, rotation_to_quaternion, yaw_rotation
 from mlc.scenes.files import FrameGeometry
 from mlc.scenes.mvl import read_scene_list, read_scene_metadata, scene_list_path, write_frame, write_scene_list
-from mlc.synth.capture import drifted_trajectory, tilt_panorama, tilt_rotation
+from mlc.synth.capture import drifted_trajectory
 from mlc.synth.furnishings import add_clutter, add_doorways
 from mlc.synth.layout import NoCameraPlace, footprint_boundaries, sample_camera_positions, walk_camera_positions
 from mlc.synth.render import render_panorama
 from mlc.synth.rooms import Domain, RoomSpec, random_room
+from mlc.upright import rotate_panorama, tilt_rotation
 
 CAM_H_RANGE_M = (1.2, 1.8)
 # The last word of a room's stream. numpy pads a seed shorter than four words with zeros, so the
@@ -255,7 +256,7 @@ def generate_dataset(
             image = render_panorama(spec, pose, cam_h, config.height, noise_seed=int(rng.integers(1 << 30)))
             if config.tilt_deg > 0:
                 pitch, roll = np.radians(streams["tilt"].uniform(-config.tilt_deg, config.tilt_deg, 2))
-                image = tilt_panorama(image, tilt_rotation(pitch, roll))
+                image = rotate_panorama(image, tilt_rotation(pitch, roll))
             label = footprint_boundaries(spec.footprint_xz, pose, cam_h, spec.room_height, 2 * config.height)
             written_h = cam_h * (1.0 + streams["cam_h_error"].normal(0.0, config.cam_h_error))
             written = np.array([written_xz[i][0], -written_h, written_xz[i][1]])

@@ -3,9 +3,11 @@
 1. The pre-trained model predicts every frame of every (unlabelled) training room.
 2. Per room, :func:`mlc.pseudo_labels.multiview_pseudo_labels` turns the predictions into
    pseudo-labels and their std.
-3. The model is fine-tuned with the weighted boundary consistency loss (official defaults:
-   Adam, lr 5e-5, decay 0.9 per epoch, batch 5, gradient clipping 3.0 in inf-norm, flip /
-   rotation / gamma augmentation applied to image, pseudo-label and std together).
+3. The model is fine-tuned on them with the configured loss: the paper's weighted boundary
+   consistency loss (``wbc``) or, the default recipe's (:data:`ADAPT_RECIPE`), plain L1 (``l1``);
+   official defaults otherwise: Adam, lr 5e-5 (the recipe's 3e-4), decay 0.9 per epoch, batch 5,
+   gradient clipping 3.0 in inf-norm, flip / rotation / gamma augmentation applied to image,
+   pseudo-label and std together.
 4. After every epoch the checkpoint is saved and scored over the training rooms, from that
    checkpoint's own predictions, with the configured label-free selection score
    (:mod:`mlc.selection`) and with the official H_MLC beside it; the selected epoch is the one
