@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+import csv
 import os
 import platform
 import re
@@ -128,3 +130,24 @@ def points(value: float) -> str:
 def verdict(met: bool) -> str:
     """A target's verdict in a BENCHMARKS.md table."""
     return "met" if met else "**MISSED**"
+
+
+def seed_arguments(description: str) -> tuple[argparse.Namespace, tuple[int, ...]]:
+    """A benchmark's ``--dev`` and ``--write`` and the seeds they mean: the first three dev seeds with ``--dev``, else
+    the first three test seeds."""
+    from benchmarks.protocol import benchmark_seeds
+
+    parser = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--dev", action="store_true", help="the dev seeds (0-2); the default reports the test seeds")
+    parser.add_argument("--write", action="store_true")
+    args = parser.parse_args()
+    return args, benchmark_seeds("dev" if args.dev else "test", 3)
+
+
+def write_rows(path: Path, rows: list[dict]) -> None:
+    """Per-frame or per-room result rows as a CSV file, their keys the header."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)

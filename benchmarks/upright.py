@@ -16,8 +16,6 @@ itself (it is upright to within a fraction of a degree, which the differences ta
 
 from __future__ import annotations
 
-import argparse
-import csv
 import json
 import math
 import tempfile
@@ -27,8 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from benchmarks.common import write_section
-from benchmarks.protocol import benchmark_seeds
+from benchmarks.common import seed_arguments, write_rows, write_section
 from mlc.scenes import load_split
 from mlc.scenes.images import read_rgb
 from mlc.synth.generate import SynthConfig, condition_stream, generate_dataset
@@ -123,11 +120,7 @@ def summary_lines(rows: list[dict]) -> list[str]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--dev", action="store_true", help="the dev seeds (0-2); the default reports the test seeds")
-    parser.add_argument("--write", action="store_true")
-    args = parser.parse_args()
-    seeds = benchmark_seeds("dev" if args.dev else "test", 3)
+    args, seeds = seed_arguments(__doc__)
     with tempfile.TemporaryDirectory() as folder:
         rows = [
             row
@@ -136,11 +129,7 @@ def main() -> None:
             for row in synthetic_rows(Path(folder), domain, seed)
         ]
     rows += photo_rows()
-    RESULTS.mkdir(exist_ok=True)
-    with open(RESULTS / f"upright_frames{'_dev' if args.dev else ''}.csv", "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    write_rows(RESULTS / f"upright_frames{'_dev' if args.dev else ''}.csv", rows)
     lines = summary_lines(rows)
     print("\n".join(lines))
     print(json.dumps({"seeds": seeds}))

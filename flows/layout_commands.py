@@ -60,6 +60,16 @@ def predict(
         ),
     ] = "median",
     workdir: RegistryWorkdir = Path(".mlc"),
+    refine_heights: Annotated[
+        bool,
+        typer.Option(
+            "--refine-heights",
+            help=(
+                "Re-estimate the written camera heights by multi-view consistency first (off by default: it"
+                " helps heights a few percent off, and costs target rooms whose heights are right)."
+            ),
+        ),
+    ] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Layouts of every frame and room of a split, and the split's floor plan (GeoJSON and SVG) in the world of its
@@ -74,7 +84,14 @@ def predict(
     typer.echo(f"predicting {frames} frames of {len(scenes.rooms)} rooms with {path}", err=True)
     with progress_bar(frames, "predict", "frame", as_json) as bar:
         result = predict_split(
-            scenes, model, path, model_label(checkpoint, path, workdir), aggregate, out, progress=bar.update
+            scenes,
+            model,
+            path,
+            model_label(checkpoint, path, workdir),
+            aggregate,
+            out,
+            progress=bar.update,
+            refine_heights=refine_heights,
         )
     for failure in result["failed_rooms"]:
         typer.echo(f"room {failure['room']} set aside: {failure['reason']}", err=True)

@@ -23,6 +23,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import shapely
 
+from mlc.camera_heights import consistent_heights
 from mlc.ceiling_edges import EdgeMap, edge_map
 from mlc.footprints import RoomLayout, fuse_room, room_height
 from mlc.geometry import CEILING, FLOOR, invert_pose, latitude_rows, longitude_columns, transform_points
@@ -254,11 +255,21 @@ def read_layouts(tables_dir: Path, room: str) -> RoomLayouts:
 
 
 def room_layouts_table(
-    room: Room, phi_coords: np.ndarray, aggregate: Aggregate | None, model_sha256: str, scale: float | None
+    room: Room,
+    phi_coords: np.ndarray,
+    aggregate: Aggregate | None,
+    model_sha256: str,
+    scale: float | None,
+    refine_heights: bool = False,
 ) -> pa.Table:
     """The ``layouts`` rows of a room from its frames' boundaries ``(N, 2, W)``: each frame's layout
     and the fused footprint. ``room``'s translations are already multiplied by ``scale`` (None:
-    they are up to scale and could not be recovered, and the footprint is in their units)."""
+    they are up to scale and could not be recovered, and the footprint is in their units). ``refine_heights``:
+    the camera heights the files give re-estimated by multi-view consistency first
+    (:func:`mlc.camera_heights.consistent_heights`; off by default: on rooms whose written heights are right it
+    costs target footprints, BENCHMARKS.md, camera heights); the rows record the heights used."""
+    if room.cam_h_given and refine_heights:
+        room = room.with_cam_h(consistent_heights(phi_coords, room.poses, room.cam_h))
     edges = [edge_map(read_rgb(frame.image_path)) for frame in room.frames]
     footprint = fuse_room(phi_coords, room.poses, room.cam_h, aggregate, edges)
     frame_layouts = [

@@ -34,11 +34,13 @@ def predict_split(
     aggregate: Aggregate,
     out_dir: Path,
     progress: Callable[[int], None] | None = None,
+    refine_heights: bool = False,
 ) -> dict:
     """Lay out every room of ``scenes`` with ``model`` (loaded from ``checkpoint``; ``model_label``
     names it in the floor plan) and write the outputs into ``out_dir``. Returns the summary of
     ``mlc predict --json``: per room its area, height, frames, support and scale, the paths written,
-    and the rooms set aside with their reasons."""
+    and the rooms set aside with their reasons. ``refine_heights``: the written camera heights re-estimated by
+    multi-view consistency first (:func:`mlc.layouts.room_layouts_table`)."""
     tables = out_dir = Path(out_dir)  # the table at out_dir/layouts, as in a work directory's tables/
     sha = file_sha256(checkpoint)
     declared_up_to_scale = read_scene_metadata(scenes.data_dir, scenes.split)["poses"] == "up-to-scale"
@@ -55,7 +57,8 @@ def predict_split(
             if room.needs_scale(declared_up_to_scale):
                 scale = recover_scale(phi, room.poses, room.cam_h).scale
                 room = room if scale is None else room.rescaled(scale)
-            write_partition(tables, "layouts", name, room_layouts_table(room, phi, aggregate, sha, scale))
+            table = room_layouts_table(room, phi, aggregate, sha, scale, refine_heights)
+            write_partition(tables, "layouts", name, table)
             done.append(name)
         except (ValueError, OSError) as error:  # a frame that cannot be read after all, poses that give no room
             failed.append({"room": name, "path": str(scenes.data_dir), "reason": f"{type(error).__name__}: {error}"})

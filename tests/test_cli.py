@@ -194,6 +194,15 @@ def test_predict_writes_the_layouts_the_floor_plan_and_horizonnet_json_and_sets_
 
     first, second = (shapely.Polygon(f["geometry"]["coordinates"][0]) for f in room_features)
     assert first.intersection(second).area < 0.2 * min(first.area, second.area)
+    # The written camera heights by default; --refine-heights records the ones it used, in the table and the JSON.
+    written = {f: json.loads((data / "geometry_info" / f"{f}.json").read_text())["cam_h"] for f in documents}
+    assert {f: json.loads((out / "horizonnet" / f"{f}.json").read_text())["cam_h"] for f in documents} == written
+    refined = tmp_path / "refined"
+    result = runner.invoke(app, ["predict", str(data), "--out", str(refined), "--refine-heights", "--json"])
+    assert result.exit_code == 0, result.output
+    for name, layout in read_layouts(refined, good_rooms[0]).frames.items():
+        assert json.loads((refined / "horizonnet" / f"{name}.json").read_text())["cam_h"] == pytest.approx(layout.cam_h)
+        assert layout.cam_h == pytest.approx(written[name], rel=0.25)
 
 
 def test_predict_marks_rooms_whose_scale_cannot_be_recovered(tmp_path):

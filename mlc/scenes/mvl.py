@@ -101,6 +101,12 @@ class Room:
         )
         return replace(self, frames=frames)
 
+    def with_cam_h(self, cam_h: np.ndarray) -> Room:
+        """The room with its frames' camera heights replaced by ``cam_h`` ``(N,)`` (heights re-estimated,
+        :mod:`mlc.camera_heights`)."""
+        frames = tuple(replace(f, geometry=replace(f.geometry, cam_h=float(h))) for f, h in zip(self.frames, cam_h))
+        return replace(self, frames=frames)
+
 
 @dataclass(frozen=True)
 class Rejection:
