@@ -11,6 +11,13 @@ import typer
 
 from flows.console import RegistryWorkdir, emit, load_model_or_exit, load_split_or_exit, model_label, progress_bar
 
+REFINE_HEIGHTS_HELP = (
+    "Re-estimate the written camera heights by multi-view consistency first (off by default: it helps heights a"
+    " few percent off, and costs target rooms whose heights are right)."
+)
+# What mlc predict prints without --json, besides the number of rooms.
+PREDICT_SUMMARY = ("frames", "layouts", "floor_plan_geojson", "floor_plan_svg", "building_glb", "horizonnet")
+
 
 def align(
     data_dir: Annotated[Path, typer.Argument(help="Rooms in the MVL layout (registered 360 images).")],
@@ -60,16 +67,7 @@ def predict(
         ),
     ] = "median",
     workdir: RegistryWorkdir = Path(".mlc"),
-    refine_heights: Annotated[
-        bool,
-        typer.Option(
-            "--refine-heights",
-            help=(
-                "Re-estimate the written camera heights by multi-view consistency first (off by default: it"
-                " helps heights a few percent off, and costs target rooms whose heights are right)."
-            ),
-        ),
-    ] = False,
+    refine_heights: Annotated[bool, typer.Option("--refine-heights", help=REFINE_HEIGHTS_HELP)] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Layouts of every frame and room of a split, and the split's floor plan (GeoJSON and SVG) in the world of its
@@ -83,40 +81,13 @@ def predict(
     frames = sum(len(room.frames) for room in scenes.rooms.values())
     typer.echo(f"predicting {frames} frames of {len(scenes.rooms)} rooms with {path}", err=True)
     with progress_bar(frames, "predict", "frame", as_json) as bar:
-        result = predict_split(
-            scenes,
-            model,
-            path,
-            model_label(checkpoint, path, workdir),
-            aggregate,
-            out,
-            progress=bar.update,
-            refine_heights=refine_heights,
-        )
+        label = model_label(checkpoint, path, workdir)
+        result = predict_split(scenes, model, path, label, aggregate, out, bar.update, refine_heights)
     for failure in result["failed_rooms"]:
         typer.echo(f"room {failure['room']} set aside: {failure['reason']}", err=True)
     typer.echo(f"floor plan: {result['floor_plan_svg']}; in 3D: {result['building_glb']}", err=True)
-    emit(
-        (
-            result
-            if as_json
-            else {
-                "rooms": len(result["rooms"]),
-                **{
-                    key: result[key]
-                    for key in (
-                        "frames",
-                        "layouts",
-                        "floor_plan_geojson",
-                        "floor_plan_svg",
-                        "building_glb",
-                        "horizonnet",
-                    )
-                },
-            }
-        ),
-        as_json,
-    )
+    readable = {"rooms": len(result["rooms"]), **{key: result[key] for key in PREDICT_SUMMARY}}
+    emit(result if as_json else readable, as_json)
 
 
 def upgrade_registry(
