@@ -16,7 +16,7 @@ import warnings
 
 import numpy as np
 
-from mlc.geometry import FLOOR, column_longitudes, invert_pose, longitude_to_column
+from mlc.geometry import FLOOR, column_longitudes, horizontal_directions, invert_pose, longitude_to_column
 
 # Factors on a written height searched (written heights are a few percent off): 2.5% apart, then 0.25% apart
 # around the best.
@@ -35,10 +35,7 @@ SWEEPS = 3
 def floor_rays(phi: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per column of one frame's boundaries ``(2, W)``: the world ``(x, z)`` direction ``(W, 2)`` of its ray and the
     horizontal distance to its floor boundary per unit of camera height ``(W,)`` (NaN at or above the horizon)."""
-    width = phi.shape[-1]
-    theta = column_longitudes(width)
-    directions = (np.stack([np.sin(theta), np.zeros(width), np.cos(theta)], axis=1) @ pose[:3, :3].T)[:, [0, 2]]
-    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    directions = horizontal_directions(pose, column_longitudes(phi.shape[-1]))
     with np.errstate(divide="ignore", invalid="ignore"):
         return directions, np.where(phi[FLOOR] > 0, 1.0 / np.tan(phi[FLOOR]), np.nan)
 

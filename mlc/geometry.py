@@ -283,7 +283,12 @@ def wall_distances(origin: np.ndarray, directions: np.ndarray, ring: np.ndarray)
 def longitude_wall_distances(pose: np.ndarray, theta: np.ndarray, ring: np.ndarray) -> np.ndarray:
     """Per longitude ``theta`` ``(R,)`` of the camera at ``pose``, the horizontal distance along its ray to the walls
     ``ring`` ``(K, 2)`` (world ``(x, z)``); NaN where the ray meets none."""
+    return wall_distances(pose[[0, 2], 3], horizontal_directions(pose, theta), ring)
+
+
+def horizontal_directions(pose: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """The world ``(x, z)`` unit directions ``(R, 2)`` of the horizontal rays at longitudes ``theta`` ``(R,)`` of the
+    camera at ``pose``."""
     bearings = np.stack([np.sin(theta), np.zeros(len(theta)), np.cos(theta)], axis=1)  # camera frame, horizontal
     directions = (bearings @ pose[:3, :3].T)[:, [0, 2]]
-    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-    return wall_distances(pose[[0, 2], 3], directions, ring)
+    return directions / np.linalg.norm(directions, axis=1, keepdims=True)
