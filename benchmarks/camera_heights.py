@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import seed_arguments, write_rows, write_section
-from benchmarks.floor_plan import T_975, true_rooms
+from benchmarks.floor_plan import true_rooms
+from benchmarks.protocol import seed_interval
 from mlc.footprints import LAYOUT_AGGREGATE
 from mlc.layouts import read_layouts
 from mlc.models.checkpoints import SHIPPED_CHECKPOINT, load_horizonnet
@@ -78,9 +79,8 @@ def seed_rows(root: Path, domain: str, seed: int, model) -> list[dict]:
 
 def interval(values: list[float]) -> str:
     """Mean over seeds with its 95% t interval (the seed is the unit)."""
-    array = np.array(values)
-    half = T_975[len(array) - 1] * array.std(ddof=1) / np.sqrt(len(array)) if len(array) > 1 else 0.0
-    return f"{array.mean():+.1f} [{array.mean() - half:+.1f}, {array.mean() + half:+.1f}]"
+    over_seeds = seed_interval(values)
+    return f"{over_seeds.mean:+.1f} [{over_seeds.low:+.1f}, {over_seeds.high:+.1f}]"
 
 
 def summary_lines(rows: list[dict]) -> list[str]:

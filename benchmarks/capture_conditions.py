@@ -26,6 +26,8 @@ from pathlib import Path
 
 from benchmarks.common import git_revision, points, write_section
 from benchmarks.protocol import benchmark_seeds, data_seed, mean_interval, paired_interval
+from mlc.align import align_split
+from mlc.camera_heights import consistent_heights
 from mlc.evaluation import score_predictions, score_pseudo_labels
 from mlc.inference import best_device, room_predictions
 from mlc.models.checkpoints import SHIPPED_CHECKPOINT, load_horizonnet
@@ -57,32 +59,56 @@ CONDITIONS: dict[str, dict] = {
     "real-capture (all)": dict(PRESETS["real-capture"]),
 }
 REFERENCE = "exact, scattered"
+# The conditions measured again corrected (issue 42): the panoramas turned upright (mlc.align) and the camera heights
+# re-estimated from the shipped model's boundaries (mlc.camera_heights), as the pipeline can correct them.
+CORRECTED = ("exact, scattered", "camera-height error", "tilt", "real-capture (all)")
 ROOMS, VIEWS, HEIGHT = 6, 12, 256  # per dev seed
 
 
 def condition_rooms(
-    root: Path, condition: str, seed: int, model, rooms: int = ROOMS, views: int = VIEWS, height: int = HEIGHT
+    root: Path,
+    condition: str,
+    seed: int,
+    model,
+    rooms: int = ROOMS,
+    views: int = VIEWS,
+    height: int = HEIGHT,
+    corrected: bool = False,
 ) -> tuple[dict, dict]:
     """The target rooms of benchmark seed ``seed`` written under ``condition`` (into ``root``), and the
-    model's predictions of their frames."""
+    model's predictions of their frames; ``corrected``: of their upright copy, with the camera heights
+    re-estimated from those predictions."""
     data = root / f"{condition.replace(' ', '_')}-s{seed}"
     config = SynthConfig(
         domain="target", rooms=rooms, views=views, height=height, seed=data_seed("adapted", seed), split="train"
     )
-    generate_dataset(data, replace(config, **CONDITIONS[condition]))
+    if not (data / "geometry_info").is_dir():
+        generate_dataset(data, replace(config, **CONDITIONS[condition]))
+    if corrected:
+        align_split(load_split(data, "train"), data.with_name(data.name + "-upright"))
+        data = data.with_name(data.name + "-upright")
     scenes = load_split(data, "train").rooms
-    return scenes, room_predictions(model, scenes)
+    predictions = room_predictions(model, scenes)
+    if corrected:
+        scenes = {
+            name: room.with_cam_h(consistent_heights(predictions[name], room.poses, room.cam_h))
+            for name, room in scenes.items()
+        }
+    return scenes, predictions
 
 
-def condition_rows(root: Path, condition: str, seed: int, rooms: int, views: int, height: int, model) -> list[dict]:
-    """Per room of ``seed`` written under ``condition``: GT 2D IoU of the predictions and of each pseudo-label."""
-    scenes, predictions = condition_rooms(root, condition, seed, model, rooms, views, height)
+def condition_rows(
+    root: Path, condition: str, seed: int, rooms: int, views: int, height: int, model, corrected: bool = False
+) -> list[dict]:
+    """Per room of ``seed`` written under ``condition`` (``corrected``: see :func:`condition_rooms`): GT 2D IoU of
+    the predictions and of each pseudo-label."""
+    scenes, predictions = condition_rooms(root, condition, seed, model, rooms, views, height, corrected)
     scored = {"predictions": score_predictions(scenes, predictions).per_room}
     for name, (aggregate, power) in LABELS.items():
         scored[name] = score_pseudo_labels(scenes, predictions, aggregate, distance_power=power).per_room
     return [
         {
-            "condition": condition,
+            "condition": f"{condition}, corrected" if corrected else condition,
             "seed": seed,
             # The room's index in its stream: the same room under every condition.
             "room": name.rsplit("room", 1)[1],
@@ -149,9 +175,10 @@ def main() -> None:
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as work:
         for seed in seeds:
-            for condition in CONDITIONS:
-                rows += condition_rows(Path(work), condition, seed, rooms, views, height, model)
-                print(f"[{time.perf_counter() - start:5.0f} s] seed {seed}: {condition}", file=sys.stderr, flush=True)
+            for condition, corrected in [(c, False) for c in CONDITIONS] + [(c, True) for c in CORRECTED]:
+                rows += condition_rows(Path(work), condition, seed, rooms, views, height, model, corrected)
+                done = f"{condition}, corrected" if corrected else condition
+                print(f"[{time.perf_counter() - start:5.0f} s] seed {seed}: {done}", file=sys.stderr, flush=True)
     command = "python -m benchmarks.capture_conditions" + (" --write" if args.write else "")
     body = "\n".join(
         [
@@ -163,7 +190,9 @@ def main() -> None:
                 " condition of `mlc synth` (alone, at the value of `--preset real-capture`; clutter, which the preset"
                 " leaves off, at 0.3 of the walls), then with the preset. GT 2D IoU per room, then pooled; each"
                 " condition minus the exact scattered capture, room by room, with 95% bootstrap intervals over"
-                " seeds, then rooms. Pseudo-labels are fused with the written poses and camera heights. Per-room"
+                " seeds, then rooms. Pseudo-labels are fused with the written poses and camera heights;"
+                " `corrected`: the same rooms turned upright by `mlc align` and their camera heights re-estimated from"
+                " the model's boundaries (`mlc.camera_heights`), as the pipeline can correct them. Per-room"
                 f" rows: `benchmarks/results/capture_conditions_rooms.csv`. Commit {git_revision()}; run time"
                 f" {(time.perf_counter() - start) / 60:.0f} min. Command: `.venv/bin/{command}`."
             ),

@@ -145,9 +145,12 @@ def seed_arguments(description: str) -> tuple[argparse.Namespace, tuple[int, ...
 
 
 def write_rows(path: Path, rows: list[dict]) -> None:
-    """Per-frame or per-room result rows as a CSV file, their keys the header."""
+    """Per-frame or per-room result rows as a CSV file, every key of any row in the header (a row without one leaves
+    its cell empty), written whole or not at all."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+    partial = path.with_suffix(".partial")  # renamed when whole: a failed run leaves the last file as it was
+    with open(partial, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(dict.fromkeys(key for row in rows for key in row)))
         writer.writeheader()
         writer.writerows(rows)
+    partial.replace(path)

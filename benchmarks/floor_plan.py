@@ -41,7 +41,7 @@ import numpy as np
 import shapely
 
 from benchmarks.common import machine, write_section
-from benchmarks.protocol import benchmark_seeds
+from benchmarks.protocol import benchmark_seeds, seed_interval
 from flows.servers import model_server
 from mlc.footprints import LAYOUT_AGGREGATE, fused_region, simplified_ring, voting_boundaries
 from mlc.inference import predict_boundaries
@@ -229,16 +229,12 @@ def served_latency(root: Path, requests: int = 40) -> dict:
     }
 
 
-def seed_interval(values_by_seed: list[float]) -> str:
+def seed_text(values_by_seed: list[float]) -> str:
     """The mean over seeds with its 95% t interval (the seed is the unit)."""
-    values = np.array(values_by_seed)
-    if len(values) < 2:
-        return f"{values.mean():.2f}"
-    half = T_975[len(values) - 1] * values.std(ddof=1) / np.sqrt(len(values))
-    return f"{values.mean():.2f} ({values.mean() - half:.2f} to {values.mean() + half:.2f})"
-
-
-T_975 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26}
+    interval = seed_interval(values_by_seed)
+    if len(values_by_seed) < 2:
+        return f"{interval.mean:.2f}"
+    return f"{interval.mean:.2f} ({interval.low:.2f} to {interval.high:.2f})"
 
 
 def summary_rows(rows: list[dict]) -> list[str]:
@@ -268,7 +264,7 @@ def summary_rows(rows: list[dict]) -> list[str]:
                 lines.append(
                     f"| {domain} | {model} | {plan} | {len(chosen)} | {median_of(chosen, 'vertex_ratio'):.2f}x |"
                     f" {mean_of(chosen, 'corner_precision_10cm'):.2f} / {mean_of(chosen, 'corner_recall_10cm'):.2f} /"
-                    f" {mean_of(chosen, 'corner_f1_10cm'):.2f} | {seed_interval(per_seed)} |"
+                    f" {mean_of(chosen, 'corner_f1_10cm'):.2f} | {seed_text(per_seed)} |"
                     f" {mean_of(chosen, 'angle_f1'):.2f} | {room_f1(chosen):.2f} |"
                     f" {median_of(chosen, 'footprint_iou_2d'):.3f} | {np.nanmedian(errors):+.3f} |"
                     f" {np.nanmedian(np.abs(errors)):.3f} |"

@@ -39,7 +39,8 @@ def data_seed(role: str, seed: int) -> int:
 
 @dataclass(frozen=True)
 class Interval:
-    """A mean over rooms (pooled over seeds) and its 95% bootstrap interval."""
+    """A mean and its 95% interval: over rooms pooled over seeds, bootstrapped (:func:`mean_interval`), or over
+    seeds (:func:`seed_interval`)."""
 
     mean: float
     low: float
@@ -70,3 +71,17 @@ def paired_interval(ours: Sequence[Sequence[float]], theirs: Sequence[Sequence[f
     if [len(rooms) for rooms in ours] != [len(rooms) for rooms in theirs]:
         raise ValueError("a paired difference needs the same rooms of the same seeds on both sides")
     return mean_interval([np.subtract(a, b) for a, b in zip(ours, theirs)], draws)
+
+
+# The 97.5% quantile of Student's t by degrees of freedom: the 95% interval over a few seeds.
+T_975 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26}
+
+
+def seed_interval(per_seed: Sequence[float]) -> Interval:
+    """The mean of one value per seed with its 95% t interval: with five seeds or fewer the seed is the unit (rooms of
+    one seed share its model and its building). One seed: no interval (its ends are the mean)."""
+    values = np.asarray(per_seed, dtype=np.float64)
+    if len(values) == 0:
+        raise ValueError("an interval over seeds needs at least one seed")
+    half = T_975[len(values) - 1] * values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1 else 0.0
+    return Interval(float(values.mean()), float(values.mean() - half), float(values.mean() + half))

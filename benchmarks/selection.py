@@ -81,7 +81,8 @@ import numpy as np
 
 from benchmarks.capture_conditions import CONDITIONS, REFERENCE
 from benchmarks.common import git_revision, points, spearman, store_files, verdict, write_section
-from benchmarks.protocol import Interval, benchmark_seeds, data_seed, paired_interval
+from benchmarks.protocol import Interval, benchmark_seeds, data_seed, paired_interval, seed_interval
+from mlc.align import align_split
 from mlc.entropy import h_mlc_density
 from mlc.evaluation import evaluate_rooms, score_predictions, score_pseudo_labels
 from mlc.inference import best_device, room_predictions
@@ -119,7 +120,7 @@ class Capture:
     views: int
     epochs: int
     learning_rates: tuple[float, ...] = (5e-5,)
-    rounds: int = 1  # self-training rounds (mlc.training.rounds.fine_tune_in_rounds), each of ``epochs``
+    rounds: int = 1  # self-training rounds (mlc.training.rounds.self_training_rounds), each of ``epochs``
     aggregate: str = "median"
     distance_power: float = 0.0  # the pseudo-labels' votes weigh d^-distance_power (mlc.pseudo_labels)
     loss: str = "wbc"
@@ -141,6 +142,8 @@ class Capture:
     # The share of each adapted room's frames that its pseudo-labels come from and the fine-tune trains on
     # (mlc.training.self_training.subsample_frames, a random subset); every frame is still scored.
     frame_fraction: float = 1.0
+    # The adapted rooms turned upright first (mlc.align, as the flow's align stage does); held-out rooms stay exact.
+    upright: bool = False
 
 
 REGIMES = (("sparse", 40, 6), ("dense", 16, 24))  # (name, rooms, views): a sparse and a dense capture
@@ -201,6 +204,8 @@ CAPTURED = {
         ("walk", "walk"),
     )
 }
+# The preset's rooms turned upright first, as mlc adapt's align stage does.
+UPRIGHT_PRESET = replace(CAPTURED["real-capture"], name="real-capture upright, mode+L1", upright=True)
 HELD_BACK_CAPTURES = ("walk", "real-capture", "exact")
 ANCHOR_DECAYS = (10.0, 30.0, 100.0)  # part anchored
 EXACT_ANCHOR_DECAY = 30.0  # part anchored_exact: the best of part anchored when it held 10 and 30
@@ -336,6 +341,12 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
     # Issue 26's numbers against its targets: the same on 5 test seeds, run once, after dev chose the defaults (the
     # anchor stays off: dev measured it on the preset only, not in the default regimes).
     "test_real_capture": ((CAPTURED["exact"], CAPTURED["real-capture"]), benchmark_seeds("test", 5)),
+    # Issue 42: the same with the preset's rooms turned upright first, as mlc adapt's align stage now does (the exact
+    # and the unaligned runs are those of test_real_capture).
+    "test_real_capture_upright": (
+        (CAPTURED["exact"], CAPTURED["real-capture"], UPRIGHT_PRESET),
+        benchmark_seeds("test", 5),
+    ),
     # Issue 26, item 2: mlc adapt under each of the two conditions that cost the labels most (part capture_conditions),
     # alone, beside the exact capture of real_capture (the same runs), held out on the same shifted rooms.
     "conditions_adapt": ((CAPTURED["exact"], CAPTURED["doorways"], CAPTURED["walk"]), DEV),
@@ -437,20 +448,33 @@ def rooms_of(
     split: str,
     domain: str = "target",
     conditions: str = REFERENCE,
+    upright: bool = False,
 ) -> dict:
     """Rooms of ``domain`` under ``conditions`` (a name of ``CONDITIONS``) generated once into ``root`` (deterministic
-    for the seed)."""
+    for the seed); ``upright``: their copy turned upright by :func:`mlc.align.align_split` (made once beside them)."""
     data = root / f"{domain}-{split}-s{domain_seed}-{rooms}x{views}{condition_suffix(conditions)}"
     if not (data / f"scene_list__{split}.json").exists():
         config = SynthConfig(domain=domain, rooms=rooms, views=views, height=HEIGHT, seed=domain_seed, split=split)
         generate_dataset(data, replace(config, **CONDITIONS[conditions]))
+    if upright:
+        aligned = data.with_name(data.name + "-upright")
+        if not (aligned / f"scene_list__{split}.json").exists():
+            align_split(load_split(data, split), aligned)
+        data = aligned
     return load_split(data, split).rooms
 
 
 def adapted_rooms_of(capture: Capture, seed: int, root: Path) -> dict:
     """The rooms ``capture`` adapts to for ``seed``, captured under its conditions (generated once into ``root``)."""
     return rooms_of(
-        root, data_seed("adapted", seed), capture.rooms, capture.views, "train", capture.domain, capture.conditions
+        root,
+        data_seed("adapted", seed),
+        capture.rooms,
+        capture.views,
+        "train",
+        capture.domain,
+        capture.conditions,
+        capture.upright,
     )
 
 
@@ -585,7 +609,7 @@ def run_name(capture: Capture, lr: float, seed: int) -> str:
     votes = f"-d{capture.distance_power:g}" if capture.distance_power else ""
     anchor = f"-anchor{capture.anchor_decay:g}" if capture.anchor_decay else ""
     recipe = f"e{capture.epochs}-r{capture.rounds}{selection}-{capture.aggregate}{votes}-{capture.loss}{anchor}{method}"
-    conditions = condition_suffix(capture.conditions)
+    conditions = condition_suffix(capture.conditions) + ("-upright" if capture.upright else "")
     held_out = f"{capture.held_out_rooms}" + (f"-{capture.held_out_domain}" if capture.held_out_domain else "")
     held_back = f"-back{capture.held_back:g}" if capture.held_back else ""
     frames = f"-frames{capture.frame_fraction:.2f}" if capture.frame_fraction < 1 else ""
@@ -901,6 +925,54 @@ def capture_targets_table(runs: list[dict], candidate: str, preset: str, exact: 
     return lines
 
 
+# Issue 42's targets for the preset turned upright: adapted-room and held-out gains, and the pick's distance from the
+# best checkpoint held out in the median run.
+UPRIGHT_ADAPTED_TARGET, UPRIGHT_HELD_OUT_TARGET, UPRIGHT_PICK_GAP = 0.16, 0.08, 0.02
+
+
+def over_seeds(values: list[float]) -> str:
+    """Points per seed as their mean with its 95% t interval over the seeds."""
+    interval = seed_interval(values)
+    return f"{points(interval.mean)} [{points(interval.low)}, {points(interval.high)}]"
+
+
+def upright_targets_table(runs: list[dict], candidate: str, upright: str, unaligned: str) -> list[str]:
+    """Issue 42's targets for capture ``upright`` at its pick by ``candidate``, with 95% t intervals over seeds (the
+    seed is the unit) and the rooms' bootstrap beside them, then its picks minus those of capture ``unaligned`` (the
+    same rooms, not turned upright) seed by seed."""
+    ours, theirs = paired_rooms(runs, upright, candidate), paired_rooms(runs, unaligned, candidate)
+    adapted, held_out = seed_means(ours["adapted"]), seed_means(ours["held_out"])
+    gaps = seed_means(ours["below"])
+    lines = [
+        "| target | measured: seeds' mean [t interval over seeds] | rooms' bootstrap | per seed | verdict |",
+        "|---|---|---|---|---|",
+        (
+            f"| {upright}: adapted-room gain at least {100 * UPRIGHT_ADAPTED_TARGET:+.0f} | {over_seeds(adapted)} |"
+            f" {signed(pooled(ours['adapted']))} | {' / '.join(map(points, adapted))} |"
+            f" {verdict(np.mean(adapted) >= UPRIGHT_ADAPTED_TARGET)} |"
+        ),
+        (
+            f"| {upright}: held-out gain at least {100 * UPRIGHT_HELD_OUT_TARGET:+.0f}, its interval's lower end"
+            f" above 0 | {over_seeds(held_out)} | {signed(pooled(ours['held_out']))} |"
+            f" {' / '.join(map(points, held_out))} |"
+            f" {verdict(np.mean(held_out) >= UPRIGHT_HELD_OUT_TARGET and seed_interval(held_out).low > 0)} |"
+        ),
+        (
+            f"| {upright}: the pick within {100 * UPRIGHT_PICK_GAP:.0f} points of the best checkpoint held out, median"
+            f" run | {points(float(np.median(gaps)))} below (median) | | {' / '.join(map(points, gaps))} |"
+            f" {verdict(np.median(gaps) <= UPRIGHT_PICK_GAP)} |"
+        ),
+    ]
+    for key, where in (("adapted", "adapted rooms"), ("held_out", "held out")):
+        seeds = sorted(set(ours[key]) & set(theirs[key]))
+        differences = [float(np.mean(np.subtract(ours[key][s][0], theirs[key][s][0]))) for s in seeds]
+        lines.append(
+            f"| {upright} minus {unaligned}, the picks on the {where} (no target) | {over_seeds(differences)} | |"
+            f" {' / '.join(map(points, differences))} | |"
+        )
+    return lines
+
+
 def variant_table(runs: list[dict], candidate: str, variants: list[str]) -> list[str]:
     """Per capture of ``variants`` (rooms held back, frames left out): the held-out and adapted-room 2D IoU of its pick
     minus the pick of the same capture trained on all of it (the capture of the same first word, "..., mode+L1"), room
@@ -1120,6 +1192,7 @@ def what_ran(capture: Capture) -> str:
     rounds = f" x {capture.rounds} rounds picked by `{capture.selection}`" if capture.rounds > 1 else ""
     rates = ", ".join(f"{lr:g}" for lr in capture.learning_rates)
     captured = "" if capture.conditions == REFERENCE else f" captured {capture.conditions}"
+    captured += " turned upright by `mlc align`" if capture.upright else ""
     held_out = f", held out on {capture.held_out_domain} rooms" if capture.held_out_domain else ""
     held_back = (
         f", {capture.held_back:.0%} of the rooms held back from training and scored alone (their pick: a fine-tuned"
@@ -1230,6 +1303,16 @@ def render(part: str, runs: list[dict], seconds: float | None) -> str:
                     ),
                 ]
                 if part == "test_real_capture"
+                else []
+            ),
+            *(
+                [
+                    "",
+                    "Issue 42's targets (on the test seeds):",
+                    "",
+                    *upright_targets_table(runs, DEFAULT_SELECTION, UPRIGHT_PRESET.name, CAPTURED["real-capture"].name),
+                ]
+                if part == "test_real_capture_upright"
                 else []
             ),
             *(

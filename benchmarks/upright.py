@@ -7,7 +7,8 @@ the vertical segments they rest on, and the mean absolute pixel error against th
 image, of the aligned one, and of the tilted image turned back by its true tilt (the resampling's own share).
 The real photograph (``tests/fixtures/real/pano_bathroom.png``, at 256x512 and 512x1024): tilted by 8 known angles
 of 1-3 degrees each way (``mlc.upright.rotate_panorama``), the tilt found beside the one found in the photograph
-itself (it is upright to within a fraction of a degree, which the differences take out). Per-frame rows:
+itself (it is upright to within a fraction of a degree, which the differences take out), and the shipped model's 2D
+IoU against the photograph's annotation (``../shared/fixtures/real``) upright, tilted and aligned. Per-frame rows:
 ``benchmarks/results/upright_frames.csv`` (``_dev`` for the dev seeds).
 
     .venv/bin/python -m benchmarks.upright --write          # test seeds 10-12, about 3 minutes on 2 cores
@@ -26,14 +27,33 @@ import cv2
 import numpy as np
 
 from benchmarks.common import seed_arguments, write_rows, write_section
+from mlc.geometry import pose_matrix
+from mlc.inference import predict_panoramas
+from mlc.metrics import layout_metrics
+from mlc.models.checkpoints import SHIPPED_CHECKPOINT, load_horizonnet
 from mlc.scenes import load_split
 from mlc.scenes.images import read_rgb
 from mlc.synth.generate import SynthConfig, condition_stream, generate_dataset
+from mlc.synth.layout import footprint_boundaries
 from mlc.upright import estimate_tilt, rotate_panorama, tilt_rotation, upright_panorama
 
 ROOMS, VIEWS, HEIGHT, TILT_DEG = 8, 6, 256, 2.0
 RESULTS = Path(__file__).resolve().parent / "results"
 PHOTO = Path(__file__).resolve().parent.parent / "tests" / "fixtures" / "real" / "pano_bathroom.png"
+# Its annotated layout (LGT-Net's format) lies in the team's shared fixtures, beside the repository.
+ANNOTATION = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "real" / "pano_bathroom.layout.json"
+
+
+def photo_truth(columns: int) -> tuple[np.ndarray, float]:
+    """The photograph's annotated walls as boundaries ``(2, columns)`` and its camera height."""
+    annotation = json.loads(ANNOTATION.read_text())
+    points = annotation["layoutPoints"]["points"]
+    theta = np.array([2 * np.pi * (p["coords"][0] - 0.5) for p in points])
+    distance = np.array([np.hypot(p["xyz"][0], p["xyz"][2]) for p in points])
+    footprint = np.stack([distance * np.sin(theta), distance * np.cos(theta)], axis=1)
+    cam_h = annotation["cameraHeight"]
+    pose = pose_matrix(np.eye(3), (0, -cam_h, 0))
+    return footprint_boundaries(footprint, pose, cam_h, annotation["layoutHeight"], columns), cam_h
 
 
 def synthetic_rows(root: Path, domain: str, seed: int) -> list[dict]:
@@ -70,16 +90,25 @@ def synthetic_rows(root: Path, domain: str, seed: int) -> list[dict]:
 
 
 def photo_rows() -> list[dict]:
-    """The real photograph tilted by 8 known angles, at two sizes: the tilt found, less the photograph's own."""
+    """The real photograph tilted by 8 known angles, at two sizes: the tilt found, less the photograph's own, and the
+    shipped model's 2D IoU against the annotation on it upright, tilted and turned upright again."""
     photo = cv2.cvtColor(cv2.imread(str(PHOTO)), cv2.COLOR_BGR2RGB)
     rng = np.random.default_rng(0)
     angles = rng.uniform(1.0, 3.0, (8, 2)) * rng.choice([-1.0, 1.0], (8, 2))
+    model = load_horizonnet(SHIPPED_CHECKPOINT)
     rows = []
     for width in (512, 1024):
         image = cv2.resize(photo, (width, width // 2), interpolation=cv2.INTER_AREA)
+        truth, cam_h = photo_truth(width)
+
+        def iou(*images: np.ndarray) -> list[float]:
+            return [layout_metrics(phi, truth, cam_h)["iou_2d"] for phi in predict_panoramas(model, images)]
+
         own = estimate_tilt(image)
         for pitch, roll in angles:
-            found = estimate_tilt(rotate_panorama(image, tilt_rotation(math.radians(pitch), math.radians(roll))))
+            tilted = rotate_panorama(image, tilt_rotation(math.radians(pitch), math.radians(roll)))
+            found = estimate_tilt(tilted)
+            upright_iou, tilted_iou, aligned_iou = iou(image, tilted, upright_panorama(tilted)[0])
             rows.append(
                 {
                     "domain": "real photograph",
@@ -91,6 +120,9 @@ def photo_rows() -> list[dict]:
                     "found_roll_deg": found.roll - own.roll,
                     "segments": found.segments,
                     "error_deg": max(abs(found.pitch - own.pitch - pitch), abs(found.roll - own.roll - roll)),
+                    "iou_2d_upright": upright_iou,
+                    "iou_2d_tilted": tilted_iou,
+                    "iou_2d_aligned": aligned_iou,
                 }
             )
     return rows
@@ -99,8 +131,9 @@ def photo_rows() -> list[dict]:
 def summary_lines(rows: list[dict]) -> list[str]:
     lines = [
         "| frames | n | pitch/roll error, median frame (largest of the two) | 90th percentile | segments, median |"
-        " pixel error left, median frame: aligned / tilted | true tilt undone / tilted |",
-        "|---|---:|---:|---:|---:|---:|---:|",
+        " pixel error left, median frame: aligned / tilted | true tilt undone / tilted | shipped model's 2D IoU:"
+        " upright / tilted / aligned, median |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     groups = sorted({(r["domain"], r["seed"] if r["domain"] == "real photograph" else None) for r in rows}, key=str)
     for domain, size in groups:
@@ -111,10 +144,15 @@ def summary_lines(rows: list[dict]) -> list[str]:
         undone = [
             r["pixel_error_true_tilt_undone"] / r["pixel_error_tilted"] for r in chosen if "pixel_error_aligned" in r
         ]
+        scored = [r for r in chosen if "iou_2d_aligned" in r]
+        ious = " / ".join(
+            f"{np.median([r[f'iou_2d_{k}'] for r in scored]):.3f}" for k in ("upright", "tilted", "aligned")
+        )
         lines.append(
             f"| {label} | {len(chosen)} | {np.median(errors):.2f}° | {np.percentile(errors, 90):.2f}° |"
             f" {np.median([r['segments'] for r in chosen]):.0f} |"
             f" {f'{np.median(left):.0%}' if left else ''} | {f'{np.median(undone):.0%}' if undone else ''} |"
+            f" {ious if scored else ''} |"
         )
     return lines
 

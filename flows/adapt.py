@@ -1,10 +1,11 @@
-"""The Prefect flow ``adapt``: ingest -> infer -> pseudo-label -> fine-tune -> score -> register -> layouts.
+"""The Prefect flow ``adapt``: ingest -> align -> infer -> pseudo-label -> fine-tune -> score -> register -> layouts.
 
 The per-room stages run in tasks of ``rooms_per_task`` rooms, fine-tune in one task per
 configuration, all fanned out with ``.submit`` and (register excepted) cached across flow runs
 on the content hash of what they read, room by room (architecture sections 7, 8): ingest on the room's file
-bytes, infer on the images and the checkpoint bytes, pseudo-label on that and the poses,
-fine-tune on all of it and its settings, score on the checkpoints. A re-run with nothing new
+bytes, align on them too (an unchanged image is not turned upright again), infer on the upright images and the
+checkpoint bytes, pseudo-label on that and the poses, fine-tune on all of it and its settings, score on the
+checkpoints. A re-run with nothing new
 computes nothing; a new room computes its own ingest, infer and pseudo-label rows (and the
 fine-tune, whose data changed). Transient errors (I/O, a tracking
 server that does not answer) retry with backoff; a room that fails validation is reported and
@@ -46,7 +47,7 @@ from mlc.models.checkpoints import file_sha256, resolve_checkpoint
 from mlc.scenes.fingerprints import room_stamp
 from mlc.scenes.mvl import read_scene_list, read_scene_metadata
 from mlc.selection import DEFAULT_SELECTION
-from mlc.training.rounds import fine_tune_in_rounds, lowest_selection_score
+from mlc.training.rounds import lowest_selection_score, self_training_rounds
 from mlc.training.self_training import ADAPT_LEARNING_RATES, ADAPT_RECIPE, SelfTrainingConfig
 
 
@@ -68,6 +69,8 @@ def adapt(
     loss: str = ADAPT_RECIPE.loss,
     anchor_decay: float = ADAPT_RECIPE.anchor_decay,
     rooms_per_task: int = ROOMS_PER_TASK,
+    align: bool = True,
+    refine_heights: bool = False,
 ) -> dict:
     """Adapt a layout model to the rooms of ``data_dir`` without labels; register the checkpoint of lowest
     selection score.
@@ -85,7 +88,11 @@ def adapt(
     std, the paper's) or ``l1``. ``anchor_decay``: every step pulls the weights back towards those
     the fine-tune (each round's) started from (``SelfTrainingConfig.anchor_decay``; 0, free, by
     default). ``rooms_per_task``: rooms per task of the per-room stages
-    (:data:`flows.tasking.ROOMS_PER_TASK`). Returns the JSON summary of ``mlc adapt``.
+    (:data:`flows.tasking.ROOMS_PER_TASK`). ``align``: turn every panorama upright first (its pitch and roll from its
+    vertical lines, :mod:`mlc.upright`; the yaw and so the poses kept), into the capture's folder of the work
+    directory, and read that copy from then on. ``refine_heights``: the pseudo-labels and layouts lift the
+    boundaries with camera heights re-estimated by multi-view consistency (:mod:`mlc.camera_heights`; off by
+    default, as in ``mlc predict``). Returns the JSON summary of ``mlc adapt``.
 
     Long because it is the pipeline: its stages in order, each one call, between the argument checks and the
     summary."""
@@ -125,6 +132,8 @@ def adapt(
         experiment=tracking.experiment_id(uri, work),
         aggregate=aggregate,
         rooms_per_task=rooms_per_task,
+        upright=align,
+        refine_heights=refine_heights,
     )
     with work_turn(work, f"flow run {flow_run.id} ({run.data}, {split})", waiting_for_turn):
         return adapt_in_turn(run, checkpoint, poses, configs, rounds, model_name)
@@ -172,6 +181,8 @@ def adapt_in_turn(
     )
 
     ingested = run.ingest(scenes, up_to_scale)
+    if run.upright:
+        ingested = run.align()
     inferred = run.infer(parent, parent_sha, run.tables, ingested)
     scales = run.scales(inferred, parent_sha)
     rooms = {room: ingested[room].frames for room in sorted(run.pseudo_label(parent_sha, run.tables, scales))}
@@ -197,9 +208,10 @@ def adapt_in_turn(
         ((room, ingested[room].images_key, ingested[room].poses_key, scales[room]) for room in rooms),
         parent_sha,
         run.aggregate,
+        run.refine_heights,
     )
-    adapted = RunRooms(run.data, split, rooms, scales)
-    finished_rounds, pseudo_label_sources = fine_tune_rounds(run, adapted, parent, data_key, configs, rounds)
+    adapted = RunRooms(run.data, split, rooms, scales, run.frames_dir)
+    finished_rounds, pseudo_label_sources = adapt_rounds(run, adapted, parent, data_key, configs, rounds)
     fine_tunes = [fine_tune for runs in finished_rounds for fine_tune in runs]
     if not fine_tunes:
         get_run_logger().error("every fine-tune failed")
@@ -273,10 +285,10 @@ def publish(
     }
 
 
-def fine_tune_rounds(
+def adapt_rounds(
     run: FlowRun, rooms: RunRooms, parent: Path, data_key: str, configs: list[SelfTrainingConfig], rounds: int
 ) -> tuple[list[list[FineTune]], list[tuple[str, str]]]:
-    """The rounds of :func:`mlc.training.rounds.fine_tune_in_rounds`, the driver the library's
+    """The rounds of :func:`mlc.training.rounds.self_training_rounds`, the driver the library's
     tuning runs too. Round 1 fine-tunes every configuration from ``parent`` on the pseudo-labels of
     the run's tables; each later round re-labels every room with the last round's pick (into
     ``rounds/<k>/tables`` in the capture's folder of the work directory) and fine-tunes that.
@@ -287,9 +299,9 @@ def fine_tune_rounds(
     logger = get_run_logger()
     sources = [(str(parent), run.tables)]
 
-    def fine_tune_round(number: int, start: FineTune | None) -> list[FineTune]:
+    def one_round(number: int, start: FineTune | None) -> list[FineTune]:
         if start is None:
-            return run.fine_tune_round(rooms, parent, configs, number, run.tables, data_key)
+            return run.fine_tune(rooms, parent, configs, number, run.tables, data_key)
         checkpoint = Path(start.selected["checkpoint"])
         tables, sha = str(run.capture / "rounds" / str(number) / "tables"), file_sha256(checkpoint)
         if not run.relabel(checkpoint, sha, tables, rooms.scales):
@@ -298,7 +310,7 @@ def fine_tune_rounds(
             )
             return []
         sources.append((str(checkpoint), tables))
-        return run.fine_tune_round(rooms, checkpoint, configs, number, tables, keys.round_key(data_key, number, sha))
+        return run.fine_tune(rooms, checkpoint, configs, number, tables, keys.round_key(data_key, number, sha))
 
     def report(number: int, pick: FineTune, go_on: bool) -> None:
         logger.info(
@@ -310,7 +322,7 @@ def fine_tune_rounds(
             "" if go_on or number == rounds else "; no better model: the rounds stop",
         )
 
-    return fine_tune_in_rounds(rounds, fine_tune_round, report), sources
+    return self_training_rounds(rounds, one_round, report), sources
 
 
 def local_checkpoint(checkpoint: str | None, uri: str, work: Path) -> Path:

@@ -15,9 +15,10 @@ from typing import Annotated
 import typer
 
 from flows.console import emit, progress_bar, read_split_or_exit
-from flows.layout_commands import align, predict, upgrade_registry
+from flows.layout_commands import REFINE_HEIGHTS_HELP, align, predict, upgrade_registry
 from flows.model_commands import evaluate, pretrain, scale, show
 from mlc import __version__
+from mlc.recipe import ADAPT_AGGREGATE, ADAPT_ANCHOR_DECAY, ADAPT_BATCH_SIZE, ADAPT_EPOCHS, ADAPT_LOSS
 
 app = typer.Typer(
     add_completion=False, no_args_is_help=True, help="360-MLC: adapt 360-degree room-layout models without labels."
@@ -189,7 +190,7 @@ def adapt(
             min=0,
             help="Fine-tuning epochs per configuration (10 measured against 6: BENCHMARKS.md, part default_adapt).",
         ),
-    ] = 10,
+    ] = ADAPT_EPOCHS,
     lr: Annotated[
         list[float] | None,
         typer.Option(
@@ -199,7 +200,7 @@ def adapt(
             )
         ),
     ] = None,
-    batch_size: Annotated[int, typer.Option(min=1)] = 5,
+    batch_size: Annotated[int, typer.Option(min=1)] = ADAPT_BATCH_SIZE,
     workdir: Annotated[
         Path, typer.Option(help="Where tables, caches, checkpoints and the embedded MLflow store live.")
     ] = Path(".mlc"),
@@ -225,7 +226,7 @@ def adapt(
                 " paper's), mean, or ray_casting (the closest surface per ray: for occluded walls)."
             )
         ),
-    ] = "mode",
+    ] = ADAPT_AGGREGATE,
     selection: Annotated[
         str | None,
         typer.Option(
@@ -241,8 +242,9 @@ def adapt(
             min=1,
             help=(
                 "Self-training rounds: re-label with the selected model and fine-tune again, while the selection score"
-                " improves (measured with the default recipe at 40 x 6 and 16 x 24 views: later rounds improved the"
-                " score but lost held-out 2D IoU in 5 of 6 seeds, BENCHMARKS.md)."
+                " improves (measured on dev seeds with free_space at 40 x 6 and 16 x 24 views: the score improved in"
+                " every round, and 3 rounds of 3 epochs held out 3.3 and 1.1 points below one round of 10,"
+                " BENCHMARKS.md, part rounds_free_space)."
             ),
         ),
     ] = 1,
@@ -254,7 +256,7 @@ def adapt(
                 " uncertainty, the paper's)."
             )
         ),
-    ] = "l1",
+    ] = ADAPT_LOSS,
     anchor_decay: Annotated[
         float,
         typer.Option(
@@ -265,7 +267,7 @@ def adapt(
                 " anchored and anchored_exact)."
             )
         ),
-    ] = 0.0,
+    ] = ADAPT_ANCHOR_DECAY,
     rooms_per_task: Annotated[
         int,
         typer.Option(
@@ -276,6 +278,16 @@ def adapt(
             ),
         ),
     ] = 16,
+    align: Annotated[
+        bool,
+        typer.Option(
+            help=(
+                "Turn every panorama upright before the model reads it (its pitch and roll from its vertical lines;"
+                " the yaw, so the poses, kept): --no-align for images rectified already."
+            )
+        ),
+    ] = True,
+    refine_heights: Annotated[bool, typer.Option("--refine-heights", help=REFINE_HEIGHTS_HELP)] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Run the Prefect flow `adapt`: pseudo-label, fine-tune, select without labels and register the winner in
@@ -332,6 +344,8 @@ def adapt(
                 loss=loss,
                 anchor_decay=anchor_decay,
                 rooms_per_task=rooms_per_task,
+                align=align,
+                refine_heights=refine_heights,
             )
     except (DataDirError, CheckpointError, FileNotFoundError, UnusableWorkdir) as error:
         typer.echo(f"error: {error}", err=True)

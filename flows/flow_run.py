@@ -4,7 +4,7 @@ waits for them (architecture section 7); the flow itself, its order and its summ
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -34,6 +34,8 @@ class FlowRun:
     experiment: str
     aggregate: str
     rooms_per_task: int = ROOMS_PER_TASK
+    upright: bool = True  # turn the panoramas upright (the align stage) before any stage reads them
+    refine_heights: bool = False  # pseudo-labels and layouts lift the boundaries with re-estimated camera heights
     progress: Progress = field(default_factory=Progress)
     ingested: dict[str, IngestedRoom] = field(default_factory=dict)
     stamps: dict[str, str] = field(default_factory=dict)  # the rooms' stamps as the run read them (flows.watch)
@@ -56,6 +58,12 @@ class FlowRun:
     @property
     def tables(self) -> str:
         return str(self.capture / "tables")
+
+    @property
+    def frames_dir(self) -> str:
+        """Where the stages after ingest read the frames from: the capture's upright copy (in its folder of the work
+        directory), or the capture folder itself when the run does not align."""
+        return str(self.capture / "upright") if self.upright else self.data
 
     def room_stage(
         self, stage: str, tables: str, inputs: StageInputs, jobs: dict[str, tuple[RoomInputs, str]]
@@ -90,11 +98,30 @@ class FlowRun:
         )
         return self.ingested
 
+    def align(self) -> dict[str, IngestedRoom]:
+        """Turn the ingested rooms' panoramas upright into :attr:`frames_dir`; the rooms that were, each with the key of
+        its upright images in the place of its images' key, so that every later key follows what the model reads."""
+        aligned = self.room_stage(
+            "align",
+            self.tables,
+            StageInputs(self.data, self.split, upright_dir=self.frames_dir),
+            {
+                room: (RoomInputs(ingested.frames), keys.align_key(ingested.files_key))
+                for room, ingested in self.ingested.items()
+            },
+        )
+        code = STAGE["align"].code
+        self.ingested = {
+            room: replace(self.ingested[room], images_key=keys.upright_images_key(self.ingested[room].images_key, code))
+            for room in aligned
+        }
+        return self.ingested
+
     def infer(self, checkpoint: Path, checkpoint_sha: str, tables: str, rooms: Iterable[str]) -> dict[str, str]:
         return self.room_stage(
             "infer",
             tables,
-            StageInputs(self.data, self.split, checkpoint=str(checkpoint), checkpoint_sha=checkpoint_sha),
+            StageInputs(self.frames_dir, self.split, checkpoint=str(checkpoint), checkpoint_sha=checkpoint_sha),
             {
                 room: (
                     RoomInputs(self.ingested[room].frames),
@@ -111,7 +138,7 @@ class FlowRun:
         recovered = self.room_stage(
             SCALE_STAGE,
             self.tables,
-            StageInputs(self.data, self.split),
+            StageInputs(self.frames_dir, self.split),
             {
                 room: (
                     RoomInputs(self.ingested[room].frames),
@@ -129,7 +156,7 @@ class FlowRun:
         return self.room_stage(
             "pseudo_labels",
             tables,
-            StageInputs(self.data, self.split, aggregate=self.aggregate),
+            StageInputs(self.frames_dir, self.split, aggregate=self.aggregate, refine_heights=self.refine_heights),
             {
                 room: (
                     RoomInputs(self.ingested[room].frames, scale),
@@ -139,6 +166,7 @@ class FlowRun:
                         scale,
                         checkpoint_sha,
                         self.aggregate,
+                        self.refine_heights,
                     ),
                 )
                 for room, scale in scales.items()
@@ -151,7 +179,7 @@ class FlowRun:
         inferred = self.infer(checkpoint, checkpoint_sha, tables, scales)
         return set(self.pseudo_label(checkpoint_sha, tables, {room: scales[room] for room in inferred})) == set(scales)
 
-    def fine_tune_round(
+    def fine_tune(
         self,
         rooms: RunRooms,
         checkpoint: Path,
@@ -193,7 +221,7 @@ class FlowRun:
             "score",
             self.tables,
             StageInputs(
-                self.data,
+                self.frames_dir,
                 self.split,
                 aggregate=self.aggregate,
                 fine_tunes=tuple(fine_tunes),
@@ -234,7 +262,12 @@ class FlowRun:
         sha = file_sha256(checkpoint)
         layout_keys = {
             room: keys.layouts_key(
-                self.ingested[room].images_key, self.ingested[room].poses_key, rooms.scales[room], sha, LAYOUT_AGGREGATE
+                self.ingested[room].images_key,
+                self.ingested[room].poses_key,
+                rooms.scales[room],
+                sha,
+                LAYOUT_AGGREGATE,
+                self.refine_heights,
             )
             for room in rooms.frames
         }
@@ -242,7 +275,12 @@ class FlowRun:
             "layouts",
             self.tables,
             StageInputs(
-                self.data, self.split, checkpoint=str(checkpoint), checkpoint_sha=sha, aggregate=LAYOUT_AGGREGATE
+                self.frames_dir,
+                self.split,
+                checkpoint=str(checkpoint),
+                checkpoint_sha=sha,
+                aggregate=LAYOUT_AGGREGATE,
+                refine_heights=self.refine_heights,
             ),
             {
                 room: (RoomInputs(frames, rooms.scales[room]), layout_keys[room])

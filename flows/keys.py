@@ -37,6 +37,17 @@ def poses_key(geometry: Iterable[tuple[str, dict]]) -> str:
     return digest(list(geometry))
 
 
+def align_key(files: str) -> str:
+    """Of a room's upright copy: every file of the room (its images, and the geometry and labels copied beside them)."""
+    return digest("align", files)
+
+
+def upright_images_key(images: str, align_code: str) -> str:
+    """Of a room's upright images, in the place of its images' key for the stages that read them: the images and the
+    code that turned them upright."""
+    return digest("upright", images, align_code)
+
+
 def infer_key(images: str, checkpoint_sha: str) -> str:
     """A room's predictions: its images and the checkpoint that predicts them."""
     return digest("infer", images, checkpoint_sha)
@@ -47,15 +58,26 @@ def scale_key(stage: str, images: str, poses: str, checkpoint_sha: str) -> str:
     return digest(stage, images, poses, checkpoint_sha)
 
 
-def pseudo_labels_key(images: str, poses: str, scale: float, checkpoint_sha: str, aggregate: str) -> str:
-    """A room's pseudo-labels: the predictions' inputs, the room's scale and the aggregate."""
-    return digest("pseudo_labels", images, poses, scale, checkpoint_sha, aggregate)
+def heights_part(refine_heights: bool) -> list[str]:
+    """What re-estimated camera heights add to a key: nothing without them, so that keys made before the option
+    existed still hold."""
+    return ["consistent camera heights"] if refine_heights else []
 
 
-def layouts_key(images: str, poses: str, scale: float, checkpoint_sha: str, aggregate: str) -> str:
-    """A room's layouts: its images and poses, its scale, the model that lays it out and the aggregate of its
-    consensus."""
-    return digest("layouts", images, poses, scale, checkpoint_sha, aggregate)
+def pseudo_labels_key(
+    images: str, poses: str, scale: float, checkpoint_sha: str, aggregate: str, refine_heights: bool = False
+) -> str:
+    """A room's pseudo-labels: the predictions' inputs, the room's scale, the aggregate and whether the camera
+    heights were re-estimated."""
+    return digest("pseudo_labels", images, poses, scale, checkpoint_sha, aggregate, *heights_part(refine_heights))
+
+
+def layouts_key(
+    images: str, poses: str, scale: float, checkpoint_sha: str, aggregate: str, refine_heights: bool = False
+) -> str:
+    """A room's layouts: its images and poses, its scale, the model that lays it out, the aggregate of its
+    consensus and whether the camera heights were re-estimated."""
+    return digest("layouts", images, poses, scale, checkpoint_sha, aggregate, *heights_part(refine_heights))
 
 
 def room_rows_key(stage_key: str, code: str) -> str:
@@ -68,10 +90,12 @@ def chunk_key(room_keys: Iterable[str]) -> str:
     return digest("chunk", list(room_keys))
 
 
-def data_key(rooms: Iterable[tuple[str, str, str, float]], parent_sha: str, aggregate: str) -> str:
+def data_key(
+    rooms: Iterable[tuple[str, str, str, float]], parent_sha: str, aggregate: str, refine_heights: bool = False
+) -> str:
     """Everything a fine-tune learns from: per room (name, images, poses, scale), the parent checkpoint, the
-    aggregate."""
-    return digest(list(rooms), parent_sha, aggregate)
+    aggregate, and whether the pseudo-labels' camera heights were re-estimated."""
+    return digest(list(rooms), parent_sha, aggregate, *heights_part(refine_heights))
 
 
 def round_key(data: str, number: int, parent_sha: str) -> str:

@@ -10,6 +10,7 @@ from typing import Annotated
 import typer
 
 from flows.console import RegistryWorkdir, emit, load_model_or_exit, load_split_or_exit, model_label, progress_bar
+from mlc.recipe import LAYOUT_AGGREGATE
 
 REFINE_HEIGHTS_HELP = (
     "Re-estimate the written camera heights by multi-view consistency first (off by default: it helps heights a"
@@ -65,7 +66,7 @@ def predict(
                 " mean, mode or ray_casting."
             )
         ),
-    ] = "median",
+    ] = LAYOUT_AGGREGATE,
     workdir: RegistryWorkdir = Path(".mlc"),
     refine_heights: Annotated[bool, typer.Option("--refine-heights", help=REFINE_HEIGHTS_HELP)] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
@@ -73,9 +74,10 @@ def predict(
     """Layouts of every frame and room of a split, and the split's floor plan (GeoJSON and SVG) in the world of its
     poses."""
     from mlc.predict import predict_split
+    from mlc.pseudo_labels import AGGREGATES
 
-    if aggregate not in ("mode", "median", "mean", "ray_casting"):
-        raise typer.BadParameter("aggregate must be mode, median, mean or ray_casting", param_hint="--aggregate")
+    if aggregate not in AGGREGATES:
+        raise typer.BadParameter(f"aggregate must be one of {', '.join(AGGREGATES)}", param_hint="--aggregate")
     scenes = load_split_or_exit(data_dir, split)
     path, model = load_model_or_exit(checkpoint, workdir)
     frames = sum(len(room.frames) for room in scenes.rooms.values())

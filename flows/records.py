@@ -32,26 +32,30 @@ class FineTune:
 
 @dataclass(frozen=True)
 class RunRooms:
-    """The rooms a run adapts, as fine-tune, register, layouts and the pictures read them: where
-    they are, each room's frames, and the recovered scale of each room's translations (1 for metric poses)."""
+    """The rooms a run adapts, as fine-tune, register, layouts and the pictures read them: the capture folder they
+    came from, each room's frames, the recovered scale of each room's translations (1 for metric poses), and the
+    folder their frames are read from (the run's upright copy, or the capture folder itself)."""
 
     data_dir: str
     split: str
     frames: dict[str, tuple[str, ...]]
     scales: dict[str, float]
+    frames_dir: str
 
 
 @dataclass(frozen=True)
 class StageInputs:
-    """What every task of one per-room stage reads besides its rooms, by name: the data, and the
-    model and settings of the stages that need them (the others leave them empty)."""
+    """What every task of one per-room stage reads besides its rooms, by name: the folder its frames are read from,
+    and the model and settings of the stages that need them (the others leave them empty)."""
 
     data_dir: str
     split: str
     checkpoint: str = ""
     checkpoint_sha: str = ""
     aggregate: str = ""
+    refine_heights: bool = False  # pseudo-labels, layouts: camera heights re-estimated from the boundaries first
     declared_up_to_scale: bool = False  # ingest: the run says the poses are up to scale
+    upright_dir: str = ""  # align: where the upright copy of the frames goes
     fine_tunes: tuple[FineTune, ...] = ()  # score: the checkpoints to score
     pseudo_labels: tuple[tuple[str, str], ...] = ()  # score: per round, (checkpoint, tables) of its pseudo-labels
 

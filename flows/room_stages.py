@@ -14,12 +14,15 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 from prefect import get_run_logger, task
 
 from flows import keys
 from flows.keys import digest
 from flows.records import RunRooms, StageInputs
 from flows.tasking import CONTENT, RETRIES, RoomJob, RoomOutcome, each_room, reuse_partition
+from mlc.align import copy_frame_files, tilt_row, upright_image_path, write_upright_image
+from mlc.camera_heights import with_consistent_heights
 from mlc.evaluation import evaluate_rooms, score_predictions
 from mlc.inference import best_device, predict_boundaries
 from mlc.layouts import room_layouts_table
@@ -34,6 +37,7 @@ from mlc.tables import (
     frames_table,
     frames_with_scale,
     partition_notes,
+    partition_path,
     partition_provenance,
     pseudo_label_kind,
     pseudo_labels_table,
@@ -79,7 +83,7 @@ def reload_room(data_dir: str, split: str, room: str, frames: tuple[str, ...], s
 def reload_rooms(rooms: RunRooms) -> dict[str, Room]:
     """Every room of a run, scaled (:func:`reload_room`)."""
     return {
-        name: reload_room(rooms.data_dir, rooms.split, name, frames, rooms.scales[name])
+        name: reload_room(rooms.frames_dir, rooms.split, name, frames, rooms.scales[name])
         for name, frames in rooms.frames.items()
     }
 
@@ -140,6 +144,47 @@ def ingest_rooms(
     """Ingest a chunk of rooms (:func:`ingest_room`)."""
     return each_room(
         jobs, tables, "frames", lambda job: ingest_room(inputs, tables, job), lambda job: reuse_ingest(tables, job)
+    )
+
+
+def align_room(inputs: StageInputs, tables: str, job: RoomJob) -> str:
+    """Write the upright copy of one room's valid frames into ``inputs.upright_dir`` (:mod:`mlc.align`) and its
+    ``alignment`` rows: per frame the tilt taken out and the SHA-256 of the image it came from (ingest's), so that
+    a frame whose image is unchanged is not aligned again when its room changes (a frame added, a pose edited).
+    Geometry and labels are copied each time: they are what changed."""
+    room = reload_room(inputs.data_dir, inputs.split, job.room, job.inputs.frames)
+    out_dir = Path(inputs.upright_dir)
+    ingested = read_partition(Path(tables), "frames", job.room).to_pydict()
+    image_sha = dict(zip(ingested["frame"], ingested["img_sha256"]))
+    before = rows_by_frame(tables, "alignment", job.room)
+    rows = []
+    for frame in room.frames:
+        row = before.get(frame.name)
+        if (
+            row is None
+            or row["img_sha256"] != image_sha[frame.name]
+            or not upright_image_path(frame, out_dir).is_file()
+        ):
+            row = tilt_row(frame.name, write_upright_image(frame, out_dir)) | {"img_sha256": image_sha[frame.name]}
+        copy_frame_files(frame, out_dir)
+        rows.append(row)
+    return str(write_partition(Path(tables), "alignment", job.room, pa.Table.from_pylist(rows), provenance=[job.key]))
+
+
+def rows_by_frame(tables: str, table: str, room: str) -> dict[str, dict]:
+    """A room's rows of ``table`` by frame name; none when the room has no rows yet."""
+    if not partition_path(Path(tables), table, room).is_file():
+        return {}
+    return {row["frame"]: row for row in read_partition(Path(tables), table, room).to_pylist()}
+
+
+@task(task_run_name="align-{label}", cache_policy=CONTENT, **RETRIES)
+def align_rooms(
+    inputs: StageInputs, tables: str, jobs: list[RoomJob], label: str, content_key: str
+) -> dict[str, RoomOutcome]:
+    """Turn a chunk of rooms' panoramas upright (:func:`align_room`)."""
+    return each_room(
+        jobs, tables, "alignment", lambda job: align_room(inputs, tables, job), reuse_partition(tables, "alignment")
     )
 
 
@@ -234,6 +279,8 @@ def pseudo_label_rooms(
         frames = job.inputs.frames
         loaded = reload_room(inputs.data_dir, inputs.split, job.room, frames, job.inputs.scale)
         boundaries = read_boundaries(tables, job.room)
+        if inputs.refine_heights:
+            loaded = with_consistent_heights(loaded, boundaries)
         labels = multiview_pseudo_labels(boundaries, loaded.poses, loaded.cam_h, inputs.aggregate)
         rows = pseudo_labels_table(
             job.room, list(frames), labels.phi, labels.std, labels.support, digest(inputs.aggregate)
@@ -260,7 +307,7 @@ def layout_rooms(
                 Path(tables),
                 "layouts",
                 job.room,
-                room_layouts_table(room, phi, inputs.aggregate, inputs.checkpoint_sha, scale),
+                room_layouts_table(room, phi, inputs.aggregate, inputs.checkpoint_sha, scale, inputs.refine_heights),
                 provenance=[job.key],
             )
         )

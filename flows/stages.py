@@ -31,6 +31,7 @@ from flows import tracking
 from flows.code import stage_code
 from flows.records import FineTune, RunRooms
 from flows.room_stages import (
+    align_rooms,
     infer_rooms,
     ingest_rooms,
     layout_rooms,
@@ -280,7 +281,7 @@ def picture_rooms(
     model = load_horizonnet(Path(winner.selected["checkpoint"])).to(best_device())
     artifacts = []
     for name in sorted(rooms.frames)[:PICTURED_ROOMS]:
-        room = reload_room(rooms.data_dir, rooms.split, name, rooms.frames[name], rooms.scales[name])
+        room = reload_room(rooms.frames_dir, rooms.split, name, rooms.frames[name], rooms.scales[name])
         before = read_boundaries(tables, name)
         epochs = None  # a room whose scoring failed gets no H_MLC curve
         with contextlib.suppress(FileNotFoundError):
@@ -360,6 +361,7 @@ class Stage:
 
 STAGES = (
     Stage("ingest", ingest_rooms, per_room=True, table="frames"),
+    Stage("align", align_rooms, per_room=True, table="alignment", summary="when run"),
     Stage("infer", infer_rooms, per_room=True, table="boundaries"),
     Stage(SCALE_STAGE, scale_rooms, per_room=True, table="frames", summary="when run"),
     Stage("pseudo_labels", pseudo_label_rooms, per_room=True, table="pseudo_labels"),

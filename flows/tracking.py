@@ -291,16 +291,18 @@ def model_version(uri: str, model_uri: str) -> ModelVersion:
 
 def download_model(uri: str, model_uri: str, destination: Path) -> Path:
     """Fetch the checkpoint of a registered version (``models:/name@alias`` or ``models:/name/version``)
-    into ``destination``: the weights of its MLflow model, or the bare checkpoint file that versions
-    registered before 2026-12-18 hold."""
+    into ``destination``: the weights of its MLflow model. A version registered before 2026-12-18 holds the bare
+    checkpoint file instead, and is refused with the command that registers it again (``mlc upgrade-registry``)."""
     version = model_version(uri, model_uri)
     folder = Path(download_artifacts(artifact_uri=version.source, dst_path=str(destination), tracking_uri=uri))
-    for path in (folder / "artifacts" / CHECKPOINT_FILE, folder / BARE_MODEL_FILE):
-        if path.is_file():
-            return path
-    raise FileNotFoundError(
-        f"{model_uri} holds neither a layout model nor a {BARE_MODEL_FILE}; it was not registered by this pipeline"
-    )
+    if (folder / "artifacts" / CHECKPOINT_FILE).is_file():
+        return folder / "artifacts" / CHECKPOINT_FILE
+    if (folder / BARE_MODEL_FILE).is_file():
+        raise FileNotFoundError(
+            f"{model_uri} is a bare checkpoint file, as versions were registered before 2026-12-18:"
+            " `mlc upgrade-registry` registers it again as an MLflow model, its aliases with it"
+        )
+    raise FileNotFoundError(f"{model_uri} holds no layout model; it was not registered by this pipeline")
 
 
 UPGRADED_ARTIFACT = "mlflow-model"  # where an upgraded version's MLflow model goes in its run
@@ -308,7 +310,8 @@ UPGRADED_ARTIFACT = "mlflow-model"  # where an upgraded version's MLflow model g
 
 def upgrade_bare_versions(uri: str, workdir: Path, name: str = MODEL_NAME) -> dict[str, str]:
     """Register every version of ``name`` that is a bare checkpoint file (registered before
-    2026-12-18) again as an MLflow model: same run and tags, ``upgraded_from`` added; the aliases
+    2026-12-18) again as an MLflow model: same run and tags (``rooms_key`` under its present name ``data_key``),
+    ``upgraded_from`` added; the aliases
     that named it move to the new version. Returns ``{old version: new version}``; a second call
     finds nothing to do."""
     mlflow = client(uri)
@@ -322,13 +325,16 @@ def upgrade_bare_versions(uri: str, workdir: Path, name: str = MODEL_NAME) -> di
             if "upgraded_to" in version.tags or is_mlflow_model(uri, version):
                 continue
             with tempfile.TemporaryDirectory() as staging:
-                checkpoint = download_model(uri, f"models:/{name}/{version.version}", Path(staging) / "download")
+                folder = download_artifacts(artifact_uri=version.source, dst_path=staging, tracking_uri=uri)
+                checkpoint = Path(folder) / BARE_MODEL_FILE
                 mlflow.log_artifacts(
                     version.run_id,
                     str(save_layout_model(checkpoint, Path(staging) / UPGRADED_ARTIFACT)),
                     UPGRADED_ARTIFACT,
                 )
-            tags = {**version.tags, "upgraded_from": str(version.version)}
+            # Versions registered before 2026-12 named the rooms' content rooms_key.
+            tags = {"data_key": version.tags.get("rooms_key"), **version.tags, "upgraded_from": str(version.version)}
+            tags = {key: value for key, value in tags.items() if value is not None and key != "rooms_key"}
             new = str(
                 mlflow.create_model_version(
                     name, f"runs:/{version.run_id}/{UPGRADED_ARTIFACT}", run_id=version.run_id, tags=tags

@@ -23,14 +23,36 @@ from mlc.tables import write_partition
 from mlc.upright import Tilt, upright_panorama
 
 
-def align_frame(frame: Frame, out_dir: Path) -> Tilt:
-    """Write ``frame``'s upright image, its geometry and its label into ``out_dir``; the tilt taken out."""
+def upright_image_path(frame: Frame, out_dir: Path) -> Path:
+    """Where ``frame``'s upright image goes in ``out_dir``: its own name under ``img/``."""
+    return Path(out_dir) / "img" / frame.image_path.name
+
+
+def write_upright_image(frame: Frame, out_dir: Path) -> Tilt:
+    """Write ``frame``'s upright image into ``out_dir`` in its own format; the tilt taken out."""
     upright, tilt = upright_panorama(read_rgb(frame.image_path))
-    write_bytes_atomic(out_dir / "img" / frame.image_path.name, encode_image(upright, frame.image_path.suffix.lower()))
+    write_bytes_atomic(upright_image_path(frame, out_dir), encode_image(upright, frame.image_path.suffix.lower()))
+    return tilt
+
+
+def copy_frame_files(frame: Frame, out_dir: Path) -> None:
+    """Copy ``frame``'s geometry and label files into ``out_dir`` as they are: the tilt taken out is pitch and roll
+    only, so the poses still hold, and labels describe the upright room."""
     for path, folder in ((frame.geometry_path, "geometry_info"), (frame.label_path, "labels/gt")):
         if path is not None:
-            write_bytes_atomic(out_dir / folder / path.name, path.read_bytes())
+            write_bytes_atomic(Path(out_dir) / folder / path.name, path.read_bytes())
+
+
+def align_frame(frame: Frame, out_dir: Path) -> Tilt:
+    """Write ``frame``'s upright image, its geometry and its label into ``out_dir``; the tilt taken out."""
+    tilt = write_upright_image(frame, out_dir)
+    copy_frame_files(frame, out_dir)
     return tilt
+
+
+def tilt_row(frame: str, tilt: Tilt) -> dict:
+    """A frame's row of the ``alignment`` table."""
+    return {"frame": frame, "pitch_deg": tilt.pitch, "roll_deg": tilt.roll, "segments": tilt.segments}
 
 
 def align_split(scenes: SceneSplit, out_dir: Path, progress: Callable[[int], None] | None = None) -> dict:
@@ -49,9 +71,7 @@ def align_split(scenes: SceneSplit, out_dir: Path, progress: Callable[[int], Non
         for frame in room.frames:
             try:
                 tilts[frame.name] = tilt = align_frame(frame, out_dir)
-                rows.append(
-                    {"frame": frame.name, "pitch_deg": tilt.pitch, "roll_deg": tilt.roll, "segments": tilt.segments}
-                )
+                rows.append(tilt_row(frame.name, tilt))
             except (ValueError, OSError) as error:
                 reason = f"{type(error).__name__}: {error}"
                 failed.append({"frame": frame.name, "path": str(frame.image_path), "reason": reason})

@@ -21,7 +21,7 @@ import trimesh
 from shapely.geometry.polygon import orient
 
 from mlc.atomic import write_bytes_atomic
-from mlc.footprints import RoomLayout
+from mlc.footprints import Footprint
 
 SURFACES = {"floor": (176, 152, 120, 255), "walls": (232, 228, 220, 255), "ceiling": (250, 250, 250, 110)}
 # A room whose height is unknown is drawn this high (metres, or units of up-to-scale poses) so that it still shows.
@@ -29,7 +29,7 @@ UNKNOWN_HEIGHT = 2.5
 UPRIGHT = trimesh.transformations.rotation_matrix(math.pi, [1.0, 0.0, 0.0])  # pose world (y down) to glTF (y up)
 
 
-def room_surfaces(room: RoomLayout) -> dict[str, trimesh.Trimesh]:
+def room_surfaces(room: Footprint) -> dict[str, trimesh.Trimesh]:
     """The floor, walls and ceiling of ``room`` in the world of its poses (``y`` down)."""
     ring = np.asarray(orient(shapely.Polygon(room.polygon), 1.0).exterior.coords)[:-1]
     height = room.height if math.isfinite(room.height) else UNKNOWN_HEIGHT
@@ -53,7 +53,7 @@ def room_surfaces(room: RoomLayout) -> dict[str, trimesh.Trimesh]:
     return {"floor": floor, "walls": trimesh.Trimesh(corners, faces), "ceiling": ceiling}
 
 
-def building_scene(rooms: Mapping[str, RoomLayout]) -> trimesh.Scene:
+def building_scene(rooms: Mapping[str, Footprint]) -> trimesh.Scene:
     """A scene of ``rooms`` (by name): the root ``building`` turned upright, under it one node per room."""
     scene = trimesh.Scene()
     scene.graph.update(frame_from=scene.graph.base_frame, frame_to="building", matrix=UPRIGHT)
@@ -76,7 +76,7 @@ def building_scene(rooms: Mapping[str, RoomLayout]) -> trimesh.Scene:
     return scene
 
 
-def write_building_model(path: Path, rooms: Mapping[str, RoomLayout]) -> Path:
+def write_building_model(path: Path, rooms: Mapping[str, Footprint]) -> Path:
     """``path`` (a ``.glb``) with the rooms' floors, walls and ceilings (:func:`building_scene`), written atomically."""
     write_bytes_atomic(Path(path), building_scene(rooms).export(file_type="glb"))
     return Path(path)

@@ -17,6 +17,7 @@ import warnings
 import numpy as np
 
 from mlc.geometry import FLOOR, column_longitudes, horizontal_directions, invert_pose, longitude_to_column
+from mlc.scenes.mvl import Room
 
 # Factors on a written height searched (written heights are a few percent off): 2.5% apart, then 0.25% apart
 # around the best.
@@ -94,3 +95,11 @@ def consistent_heights(phi_coords: np.ndarray, poses: np.ndarray, cam_h: np.ndar
             fine = COARSE_FACTORS[np.argmin(coarse)] * FINE_FACTORS
             heights[i] *= fine[np.argmin(frame_cost(i, fine, phi_coords, poses, heights, written[i]))]
     return heights
+
+
+def with_consistent_heights(room: Room, phi_coords: np.ndarray) -> Room:
+    """``room`` with the camera heights its files give re-estimated from its frames' boundaries ``(N, 2, W)``
+    (:func:`consistent_heights`); as it is when they give none (up to scale: stand-ins that its scale follows)."""
+    if not room.cam_h_given:
+        return room
+    return room.with_cam_h(consistent_heights(phi_coords, room.poses, room.cam_h))

@@ -19,7 +19,7 @@ DPI = 100
 # Pixel sizes (width, height) of the pictures.
 DENSITY_SIZE = (1000, 500)
 OVERLAY_SIZE = (1000, 560)
-FLOOR_PLAN_SIZE = (600, 600)
+OUTLINES_SIZE = (600, 600)
 
 
 def figure(size: tuple[int, int], layout: str | None = None) -> Figure:

@@ -1,4 +1,4 @@
-"""The floor plan of a building: its rooms' footprints (:class:`mlc.footprints.RoomLayout`) in the
+"""The floor plan of a building: its rooms' footprints (:class:`mlc.footprints.Footprint`) in the
 one world frame of their poses, as GeoJSON and as an SVG drawing.
 
 GeoJSON: a FeatureCollection with one ``Polygon`` per room, its ring ``[x, z]`` in the units of
@@ -31,7 +31,7 @@ from shapely.geometry.polygon import orient
 
 from mlc.atomic import write_text_atomic
 from mlc.building_model import write_building_model
-from mlc.footprints import RoomLayout
+from mlc.footprints import Footprint
 from mlc.layouts import read_layouts
 
 FRAME = (
@@ -55,7 +55,7 @@ FILLS = (
 )
 
 
-def plan_geojson(rooms: Mapping[str, RoomLayout], properties: Mapping[str, Mapping[str, object]] | None = None) -> dict:
+def plan_geojson(rooms: Mapping[str, Footprint], properties: Mapping[str, Mapping[str, object]] | None = None) -> dict:
     """The GeoJSON FeatureCollection of ``rooms`` (by name), each with its ``properties`` added, then their walls."""
     features, walls = [], []
     for name, room in rooms.items():
@@ -116,7 +116,7 @@ def scale_bar_length(span: float) -> float:
     return max(step * power for step in (1, 2, 5) if step * power <= target)
 
 
-def plan_svg(rooms: Mapping[str, RoomLayout], title: str = "", units: str = "m") -> str:
+def plan_svg(rooms: Mapping[str, Footprint], title: str = "", units: str = "m") -> str:
     """An SVG drawing of ``rooms``: filled footprints with their names, areas and heights, a scale bar and the axes.
 
     Long because it writes one SVG document, element by element, in drawing order."""
@@ -210,7 +210,7 @@ def wall_lines(drawn: np.ndarray, ring: np.ndarray, units: str) -> tuple[list[st
 
 def write_plan(
     out_dir: Path,
-    rooms: Mapping[str, RoomLayout],
+    rooms: Mapping[str, Footprint],
     properties: Mapping[str, Mapping[str, object]] | None = None,
     title: str = "",
 ) -> tuple[Path, Path, Path]:

@@ -21,27 +21,28 @@ from mlc.geometry import (
     boundaries_to_world,
     check_boundaries,
     column_longitudes,
+    floor_distances,
     invert_pose,
     longitude_to_column,
     longitude_wall_distances,
 )
-from mlc.metrics import floor_distances, floor_polygon
+from mlc.metrics import floor_polygon
 from mlc.pseudo_labels import Aggregate, multiview_pseudo_labels
+from mlc.recipe import LAYOUT_AGGREGATE
 from mlc.walls import fit_walls
 
 # Outlines are simplified to within this fraction of the camera height (5 cm at 1.6 m): what is
 # left are the corners, and the tolerance scales with the poses' units.
 CORNER_TOLERANCE = 0.03
-# The consensus whose votes, with each frame's own walls (voting_boundaries), make a room's footprint. Measured,
-# before the frames' own walls joined it, on the champions of the target domain
+# LAYOUT_AGGREGATE (mlc.recipe), the consensus whose votes, with each frame's own walls (voting_boundaries), make a
+# room's footprint, was measured before the frames' own walls joined it, on the champions of the target domain
 # (BENCHMARKS.md, floor plans; dev seeds 0-2): mean footprint 2D IoU 70.3% with the median, 70.2
 # ray casting, 70.1 the mean, 69.8 the frames' own boundaries, 68.0 the mode (adaptation's
 # default, whose row-resolution histogram costs a footprint most where views disagree).
-LAYOUT_AGGREGATE: Aggregate = "median"
 
 
 @dataclass(frozen=True)
-class RoomLayout:
+class Footprint:
     """A room's footprint in the world of its poses: ``polygon`` (K, 2) ``(x, z)``, counter-clockwise,
     not closed, one corner per corner of its walls; ``height`` floor to ceiling; ``area``; ``support``:
     the frames whose consensus outline makes it (indices into the room's frames); ``floor_y``: the
@@ -88,7 +89,7 @@ def fuse_room(
     cam_h: np.ndarray,
     aggregate: Aggregate | None = LAYOUT_AGGREGATE,
     edges: Sequence[EdgeMap] = (),
-) -> RoomLayout | None:
+) -> Footprint | None:
     """The footprint of a room from its frames' boundaries ``(N, 2, W)``, poses ``(N, 4, 4)`` and
     camera heights ``(N,)``, or None when no frame sees a floor: the walls fitted to the fused region
     of :func:`fused_region` (:func:`mlc.walls.fit_walls`), and its height (:func:`room_height`, from the frames'
@@ -100,7 +101,7 @@ def fuse_room(
         return None
     ring = fit_walls(np.asarray(region.exterior.coords), float(np.median(cam_h)))
     polygon = shapely.Polygon(ring)
-    return RoomLayout(
+    return Footprint(
         polygon=ring,
         height=room_height(phi_coords, poses, cam_h, ring, edges),
         area=float(polygon.area),
@@ -136,7 +137,7 @@ def fused_region(voting: np.ndarray, poses: np.ndarray, cam_h: np.ndarray) -> sh
     no say, so that a wall one frame cannot see past does not hide the floor others see. The cells
     with more floor votes than outside votes make the region (its largest part, holes filled).
     """
-    walls = np.stack([floor_distances(phi, h) for phi, h in zip(voting, cam_h)])  # (N, W)
+    walls = floor_distances(voting[:, FLOOR], cam_h)  # (N, W)
     with np.errstate(invalid="ignore"):
         walls[~(walls <= MAX_WALL * cam_h[:, None])] = np.nan  # a wall on the horizon says nothing
     if not np.isfinite(walls).any():

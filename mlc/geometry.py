@@ -202,20 +202,36 @@ def check_poses(poses: np.ndarray, n_frames: int) -> np.ndarray:
     return poses
 
 
-def ceiling_heights(phi_coords: np.ndarray, cam_h: np.ndarray) -> np.ndarray:
-    """Per-frame distance from camera to ceiling, ``(N,)``, in the units of ``cam_h``.
+def floor_distances(phi_floor: np.ndarray, cam_h: np.ndarray | float) -> np.ndarray:
+    """Horizontal distances ``(..., W)`` from the camera to the floor points of boundaries ``phi_floor``
+    ``(..., W)`` (``cam_h / tan(phi)``, one ``cam_h`` per leading index or one for all); NaN where the boundary
+    is at or above the horizon and cannot be lifted."""
+    phi_floor = np.asarray(phi_floor, dtype=np.float64)
+    cam_h = np.asarray(cam_h, dtype=np.float64)[..., None]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(phi_floor > 0, cam_h / np.tan(phi_floor), np.nan)
 
-    ``h_c = mean_theta(cam_h * tan(-phi_ceiling) / tan(phi_floor))`` over the columns where both
-    boundaries are valid (the 360-MLC supplementary); NaN for a frame with no such column.
+
+def column_ceiling_heights(phi_coords: np.ndarray, cam_h: np.ndarray) -> np.ndarray:
+    """Per frame and column ``(N, W)``: the distance from the camera up to the ceiling that the column's two
+    boundaries ``(N, 2, W)`` imply, ``cam_h * tan(-phi_ceiling) / tan(phi_floor)`` (the ceiling point above the
+    lifted floor point); NaN where a boundary is on the wrong side of the horizon."""
+    phi_c, phi_f = phi_coords[:, CEILING], phi_coords[:, FLOOR]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        heights = np.asarray(cam_h, dtype=np.float64)[:, None] * np.tan(-phi_c) / np.tan(phi_f)
+    return np.where((phi_c < 0) & (phi_f > 0), heights, np.nan)
+
+
+def ceiling_heights(phi_coords: np.ndarray, cam_h: np.ndarray) -> np.ndarray:
+    """Per-frame distance from camera to ceiling, ``(N,)``, in the units of ``cam_h``: the mean over the frame's
+    columns of :func:`column_ceiling_heights` (the 360-MLC supplementary's ``h_c``); NaN for a frame with no
+    column where both boundaries are valid.
     """
     phi_coords, cam_h = check_boundaries(phi_coords, cam_h)
-    phi_c, phi_f = phi_coords[:, CEILING], phi_coords[:, FLOOR]
-    valid = (phi_c < 0) & (phi_f > 0)
+    heights = column_ceiling_heights(phi_coords, cam_h)
+    count = np.isfinite(heights).sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        ratio = np.where(valid, np.tan(-phi_c) / np.tan(phi_f), 0.0)
-    count = valid.sum(axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(count > 0, cam_h * ratio.sum(axis=1) / count, np.nan)
+        return np.where(count > 0, np.nansum(heights, axis=1) / count, np.nan)
 
 
 def lift_boundaries(phi_coords: np.ndarray, cam_h: np.ndarray) -> np.ndarray:

@@ -23,9 +23,9 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import shapely
 
-from mlc.camera_heights import consistent_heights
+from mlc.camera_heights import with_consistent_heights
 from mlc.ceiling_edges import EdgeMap, edge_map
-from mlc.footprints import RoomLayout, fuse_room, room_height
+from mlc.footprints import Footprint, fuse_room, room_height
 from mlc.geometry import CEILING, FLOOR, invert_pose, latitude_rows, longitude_columns, transform_points
 from mlc.inference import predict_panoramas
 from mlc.metrics import floor_polygon
@@ -117,7 +117,7 @@ def frame_layout(
     )
 
 
-def room_in_view(footprint: RoomLayout, pose: np.ndarray, cam_h: float) -> tuple[np.ndarray, float] | None:
+def room_in_view(footprint: Footprint, pose: np.ndarray, cam_h: float) -> tuple[np.ndarray, float] | None:
     """The fused room's corners ``(K, 2)`` in the top view of the camera at ``pose`` and its height, or None
     when the camera stands outside the room (the fusion and this frame disagree)."""
     floor_y = pose[1, 3] + cam_h  # world y points down
@@ -169,7 +169,7 @@ def layouts_table(
     frames: Sequence[str],
     phi_coords: np.ndarray,
     frame_layouts: Sequence[FrameLayout],
-    footprint: RoomLayout | None,
+    footprint: Footprint | None,
     model_sha256: str,
     scale: float | None,
 ) -> pa.Table:
@@ -212,17 +212,17 @@ def layouts_table(
 
 
 @dataclass(frozen=True)
-class RoomLayouts:
+class LayoutRows:
     """One room's ``layouts`` rows back: per frame its layout and boundaries ``(N, 2, W)`` (in the
     frames' order), the footprint (None if it has none) and the scale of its translations (None: up to scale)."""
 
     frames: dict[str, FrameLayout]
     phi_coords: np.ndarray
-    footprint: RoomLayout | None
+    footprint: Footprint | None
     scale: float | None
 
 
-def read_layouts(tables_dir: Path, room: str) -> RoomLayouts:
+def read_layouts(tables_dir: Path, room: str) -> LayoutRows:
     """One room's ``layouts`` rows (:func:`layouts_table`)."""
     table = read_partition(tables_dir, "layouts", room)
     frame_rows = table.filter(pc.equal(table.column("kind"), "frame"))
@@ -241,7 +241,7 @@ def read_layouts(tables_dir: Path, room: str) -> RoomLayouts:
     footprint = (
         None
         if room_row["footprint"] is None
-        else RoomLayout(
+        else Footprint(
             polygon=np.array(room_row["footprint"], np.float64),
             height=room_row["height"],
             area=room_row["area"],
@@ -249,7 +249,7 @@ def read_layouts(tables_dir: Path, room: str) -> RoomLayouts:
             floor_y=room_row["floor_y"],
         )
     )
-    return RoomLayouts(
+    return LayoutRows(
         frames=layouts, phi_coords=boundary_columns(frame_rows, "phi"), footprint=footprint, scale=room_row["scale"]
     )
 
@@ -268,8 +268,8 @@ def room_layouts_table(
     the camera heights the files give re-estimated by multi-view consistency first
     (:func:`mlc.camera_heights.consistent_heights`; off by default: on rooms whose written heights are right it
     costs target footprints, BENCHMARKS.md, camera heights); the rows record the heights used."""
-    if room.cam_h_given and refine_heights:
-        room = room.with_cam_h(consistent_heights(phi_coords, room.poses, room.cam_h))
+    if refine_heights:
+        room = with_consistent_heights(room, phi_coords)
     edges = [edge_map(read_rgb(frame.image_path)) for frame in room.frames]
     footprint = fuse_room(phi_coords, room.poses, room.cam_h, aggregate, edges)
     frame_layouts = [

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
-from mlc.geometry import FLOOR, ceiling_heights, column_longitudes, row_latitudes
+from mlc.geometry import FLOOR, ceiling_heights, column_longitudes, floor_distances, row_latitudes
 
 DELTA_1_THRESHOLD = 1.25
 MAX_DEPTH_FACTOR = 50.0
@@ -36,16 +36,9 @@ class LayoutScores:
         return {"iou_2d": self.iou_2d, "iou_3d": self.iou_3d, "rmse": self.rmse, "delta_1": self.delta_1}
 
 
-def floor_distances(phi: np.ndarray, cam_h: float) -> np.ndarray:
-    """Horizontal distance (W,) from the camera to each column's wall; NaN where the floor boundary cannot be lifted."""
-    phi_floor = np.asarray(phi, dtype=np.float64)[FLOOR]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(phi_floor > 0, cam_h / np.tan(phi_floor), np.nan)
-
-
 def floor_polygon(phi: np.ndarray, cam_h: float) -> shapely.Polygon | None:
     """The floor outline in the camera's top view (x, z), or None if it is not a valid polygon."""
-    distance = floor_distances(phi, cam_h)
+    distance = floor_distances(np.asarray(phi)[FLOOR], cam_h)
     if not np.all(np.isfinite(distance)):
         return None
     theta = column_longitudes(len(distance))
@@ -61,7 +54,7 @@ def room_height(phi: np.ndarray, cam_h: float) -> float:
 def layout_depth(phi: np.ndarray, cam_h: float) -> np.ndarray:
     """Per-pixel depth (W/2, W) of the 3D layout a boundary pair describes."""
     width = phi.shape[1]
-    wall = floor_distances(phi, cam_h)
+    wall = floor_distances(np.asarray(phi)[FLOOR], cam_h)
     wall = np.where(np.isfinite(wall), np.minimum(wall, MAX_DEPTH_FACTOR * cam_h), MAX_DEPTH_FACTOR * cam_h)
     ceiling_above = room_height(phi, cam_h) - cam_h
     if not np.isfinite(ceiling_above) or ceiling_above <= 0:

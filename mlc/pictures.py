@@ -6,7 +6,7 @@
   re-projected into it, the pseudo-label and its uncertainty band (paper Fig. 4).
 * :func:`mlc.curves.h_mlc_curve_png`: H_MLC per epoch, the selected epoch marked, and the GT 2D IoU on a
   second axis when known (paper Fig. 6).
-* :func:`floor_plans_png`: predicted and ground-truth floor plans in the top view.
+* :func:`frame_outlines_png`: each frame's predicted (and ground-truth) floor outline in the top view.
 * :func:`room_pictures`: the whole set for one :class:`mlc.scenes.Room`.
 
 Conventions are those of architecture section 3: the top view plots world ``x`` to the right and
@@ -30,7 +30,7 @@ from matplotlib.colors import ListedColormap, LogNorm
 
 from mlc.curves import epochs_png
 from mlc.entropy import DEFAULT_GRID_SIZE, density_map, floor_points_world, map_grid_size, points_h_mlc, top_view_extent
-from mlc.figures import DENSITY_SIZE, FLOOR_PLAN_SIZE, OVERLAY_SIZE
+from mlc.figures import DENSITY_SIZE, OUTLINES_SIZE, OVERLAY_SIZE
 from mlc.figures import figure as _figure
 from mlc.figures import save as _save
 from mlc.geometry import CEILING, FLOOR, boundaries_to_world, latitude_rows, reproject, resample_columns
@@ -195,10 +195,10 @@ def pseudo_label_overlay_png(
 # --- H_MLC per epoch ------------------------------------------------------------------------
 
 
-# --- floor plans ----------------------------------------------------------------------------
+# --- each frame's floor outline -------------------------------------------------------------
 
 
-def floor_plans_png(
+def frame_outlines_png(
     pred_phi: np.ndarray,
     gt_phi: np.ndarray | None,
     poses: np.ndarray,
@@ -206,13 +206,14 @@ def floor_plans_png(
     path: Path,
     title: str | None = None,
 ) -> Path:
-    """Predicted (and ground-truth) floor plans in the top view: world ``x`` right, ``z`` up.
+    """Each frame's predicted (and ground-truth) floor outline in the top view: world ``x`` right, ``z`` up (not
+    the room's fused footprint, which is the floor plan's: :mod:`mlc.floor_plan`).
 
     ``pred_phi``, ``gt_phi``: (N, 2, W) boundaries; only the floor row is used. Each frame's
     floor boundary is drawn as a closed polygon, predictions in orange and ground truth in
     blue, and the cameras as black dots. The view is cropped to the inliers of
     :func:`mlc.entropy.floor_points_world`, so a boundary near the horizon (lifted very far)
-    does not shrink the room to a dot. Writes a PNG of :data:`FLOOR_PLAN_SIZE` pixels.
+    does not shrink the room to a dot. Writes a PNG of :data:`OUTLINES_SIZE` pixels.
     """
     poses = np.asarray(poses, dtype=np.float64)
     sets = [("prediction", np.asarray(pred_phi), _PRED_COLOUR)]
@@ -220,7 +221,7 @@ def floor_plans_png(
         sets.insert(0, ("ground truth", np.asarray(gt_phi), _GT_COLOUR))
     cameras = poses[:, :3, 3]
     inliers = [cameras]
-    figure = _figure(FLOOR_PLAN_SIZE)
+    figure = _figure(OUTLINES_SIZE)
     ax = figure.add_subplot()
     for label, phi, colour in sets:
         floor = boundaries_to_world(phi, poses, cam_h)[:, FLOOR]  # (N, W, 3)
@@ -242,7 +243,7 @@ def floor_plans_png(
     ax.set_ylabel("world z")
     ax.grid(True, lw=0.3, alpha=0.5)
     ax.legend(loc="upper right", fontsize=8)
-    ax.set_title(textwrap.fill(title or "floor plans, top view", 70), fontsize=10)
+    ax.set_title(textwrap.fill(title or "frame outlines, top view", 70), fontsize=10)
     figure.tight_layout()
     return _save(figure, path)
 
@@ -259,7 +260,7 @@ def safe_name(name: str) -> str:
 def picture_paths(room_name: str, out_dir: Path) -> dict[str, Path]:
     """The file of each kind of picture of a room: ``<room>_<kind>.png`` under ``out_dir``."""
     stem = safe_name(room_name)
-    return {kind: Path(out_dir) / f"{stem}_{kind}.png" for kind in ("density", "overlay", "floor_plan", "h_mlc")}
+    return {kind: Path(out_dir) / f"{stem}_{kind}.png" for kind in ("density", "overlay", "outlines", "h_mlc")}
 
 
 def _stack(boundaries: np.ndarray | Sequence[np.ndarray], width: int) -> np.ndarray:
@@ -292,7 +293,7 @@ def room_pictures(
     is added to the titles (e.g. that before and after are one model).
 
     Kinds and files (see :func:`picture_paths`): ``density`` (``<room>_density.png``),
-    ``overlay`` (``<room>_overlay.png``, frame 0), ``floor_plan`` (``<room>_floor_plan.png``;
+    ``overlay`` (``<room>_overlay.png``, frame 0), ``outlines`` (``<room>_outlines.png``;
     ground truth drawn when every frame has a label) and ``h_mlc`` (``<room>_h_mlc.png``, only
     with ``epochs``).
 
@@ -336,13 +337,15 @@ def room_pictures(
     gt = None
     if all(frame.label_path is not None for frame in frames):
         gt = _stack([read_label(frame.label_path, frame.width) for frame in frames], width)
-    written["floor_plan"] = floor_plans_png(
+    written["outlines"] = frame_outlines_png(
         after,
         gt,
         poses,
         cam_h,
-        paths["floor_plan"],
-        title=f"{room.name}: predicted" + (" vs ground-truth" if gt is not None else "") + f" floor plans{suffix}",
+        paths["outlines"],
+        title=f"{room.name}: predicted"
+        + (" vs ground-truth" if gt is not None else "")
+        + f" floor outlines of each frame{suffix}",
     )
 
     if epochs:

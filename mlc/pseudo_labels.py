@@ -29,7 +29,7 @@ sort and each column's few votes sorted on their own, so memory stays ``O(N W)``
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, get_args
 
 import numba
 import numpy as np
@@ -39,7 +39,7 @@ from mlc.ray_casting import RayCastingConfig, ray_cast_boundaries
 from mlc.threads import start_numba_threads
 
 Aggregate = Literal["median", "mean", "mode", "ray_casting"]
-AGGREGATES: tuple[str, ...] = ("median", "mean", "mode", "ray_casting")
+AGGREGATES: tuple[str, ...] = get_args(Aggregate)
 # Working memory per vote and target while projecting (camera coordinates, angles, columns).
 _BYTES_PER_VOTE = 40
 DEFAULT_MEMORY_BUDGET = 32 * 2**20  # small enough to stay in the allocator's reused heap

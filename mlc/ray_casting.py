@@ -44,7 +44,16 @@ from typing import Literal
 
 import numpy as np
 
-from mlc.geometry import CEILING, FLOOR, centred_world_to_camera, check_boundaries, check_poses, column_longitudes
+from mlc.geometry import (
+    CEILING,
+    FLOOR,
+    centred_world_to_camera,
+    check_boundaries,
+    check_poses,
+    column_ceiling_heights,
+    column_longitudes,
+    floor_distances,
+)
 from mlc.ray_kernels import CLOSEST, MEDIAN, floor_points, ray_members
 from mlc.threads import start_numba_threads
 
@@ -115,12 +124,12 @@ def ray_cast_boundaries(
     start_numba_threads()
     caster = _RayCaster(poses, width, config, float(np.median(cam_h)))
 
-    points = caster.floor_points(_floor_depths(phi_coords[:, FLOOR], cam_h), cam_h)
+    points = caster.floor_points(floor_distances(phi_coords[:, FLOOR], cam_h), cam_h)
     for _ in range(config.cycles):
         depth, _, count = caster.cast(*points, MEDIAN)
         points = caster.floor_points(np.where(count > 0, depth, np.nan), cam_h)
     depth, _, support = caster.cast(*points, CLOSEST)
-    raw_points = caster.floor_points(_floor_depths(spread_from[:, FLOOR], cam_h), cam_h)
+    raw_points = caster.floor_points(floor_distances(spread_from[:, FLOOR], cam_h), cam_h)
     _, raw_spread, raw_count = caster.cast(*raw_points, MEDIAN)
 
     cast = support > 0
@@ -140,23 +149,14 @@ def ray_cast_boundaries(
     return phi.astype(np.float32), std.astype(np.float32), support.astype(np.int32)
 
 
-def _floor_depths(phi_floor: np.ndarray, cam_h: np.ndarray) -> np.ndarray:
-    """Horizontal distances ``(N, W)`` of floor boundaries (``cam_h / tan(phi)``); NaN at or above the horizon."""
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(phi_floor > 0, cam_h[:, None] / np.tan(phi_floor), np.nan)
-
-
 def _room_height(phi_coords: np.ndarray, cam_h: np.ndarray, near: float) -> float:
-    """One ceiling height above the floor for the room, from the frames' own boundaries.
-
-    Per column ``cam_h (1 + tan(-phi_ceiling) / tan(phi_floor))``, averaged over the columns whose
-    floor point is within ``near`` camera heights (``tan(phi_floor) > 1 / near``); over every valid
-    column when there is none that close; NaN when no column has both boundaries."""
-    phi_c, phi_f = phi_coords[:, CEILING], phi_coords[:, FLOOR]
-    valid = (phi_c < 0) & (phi_f > 0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        heights = cam_h[:, None] * (1.0 + np.tan(-phi_c) / np.tan(phi_f))
-    close = valid & (np.tan(np.where(valid, phi_f, 0.0)) > 1.0 / near)
+    """One ceiling height above the floor for the room, from the frames' own boundaries: per column the camera
+    height plus :func:`mlc.geometry.column_ceiling_heights`, averaged over the columns whose floor point is within
+    ``near`` camera heights (``tan(phi_floor) > 1 / near``); over every valid column when there is none that
+    close; NaN when no column has both boundaries."""
+    heights = cam_h[:, None] + column_ceiling_heights(phi_coords, cam_h)
+    valid = np.isfinite(heights)
+    close = valid & (np.tan(np.where(valid, phi_coords[:, FLOOR], 0.0)) > 1.0 / near)
     chosen = close if close.any() else valid
     return float(heights[chosen].mean()) if chosen.any() else float("nan")
 

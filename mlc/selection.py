@@ -166,12 +166,10 @@ def champion_score(
 ) -> float:
     """The current champion's score by ``selection`` on the data of ``data_key`` (the rooms' content).
 
-    Its registered score when it was scored that way on that data (tags ``data_key``, or
-    ``rooms_key`` as versions registered before 2026-12 call it, ``selection``,
+    Its registered score when it was scored that way on that data (tags ``data_key``, ``selection``,
     ``selection_score``); otherwise ``rescore()``: scores of other rooms or of another score are
     not comparable."""
-    registered_on = champion_tags.get("data_key", champion_tags.get("rooms_key"))
-    if registered_on == data_key and champion_tags.get("selection") == selection:
+    if champion_tags.get("data_key") == data_key and champion_tags.get("selection") == selection:
         return float(champion_tags["selection_score"])
     return float(rescore())
 

@@ -35,6 +35,11 @@ CAUCHY_RAD = math.radians(0.5)
 ROUNDS = 8
 # Fewer vertical segments than this and the tilt is not estimated (the panorama is left as it is).
 MIN_SEGMENTS = 4
+# Nor when the direction they give is this uncertain (its standard error across the weakest axis, degrees): the
+# segments of one wall, or of two walls facing each other, leave the up direction free to turn about their
+# common normal. Measured on rendered rooms (dev seed 7): such frames of plain source rooms, 5 or 6 segments on
+# one side, came out at 2.5-3.8 degrees and were turned by 10-90 degrees; every other frame at 0.9 or less.
+MAX_UNCERTAINTY_DEG = 1.0
 
 
 @dataclass(frozen=True)
@@ -136,27 +141,33 @@ def vertical_segment_planes(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(normals), np.concatenate(lengths)
 
 
-def vertical_direction(normals: np.ndarray, weights: np.ndarray) -> np.ndarray:
+def vertical_direction(normals: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, float]:
     """The unit direction ``(3,)`` (its y positive, the camera's down) that the planes of ``normals`` ``(M, 3)``
-    most nearly all contain: weighted least squares of ``normal · direction``, reweighted with a Cauchy loss so
-    that segments that are not vertical in the world (a leaning chair back) lose their say."""
+    most nearly all contain, and its standard error in degrees across its weakest axis: weighted least squares of
+    ``normal · direction``, reweighted with a Cauchy loss so that segments that are not vertical in the world (a
+    leaning chair back) lose their say. The error is the residuals' variance (each segment's weighed by its
+    weight, M - 2 degrees of freedom) over the scatter's second eigenvalue, which is small when the planes share
+    one normal as well as the direction."""
     direction = np.array([0.0, 1.0, 0.0])
     for _ in range(ROUNDS):
         miss = normals @ direction
         robust = weights / (1.0 + (miss / CAUCHY_RAD) ** 2)
-        scatter = (normals * robust[:, None]).T @ normals
-        direction = np.linalg.eigh(scatter)[1][:, 0]
-        direction = direction if direction[1] > 0 else -direction
-    return direction
+        values, vectors = np.linalg.eigh((normals * robust[:, None]).T @ normals)
+        direction = vectors[:, 0] if vectors[1, 0] > 0 else -vectors[:, 0]
+    variance = float(robust @ (normals @ direction) ** 2) / max(len(normals) - 2, 1)
+    return direction, math.degrees(math.sqrt(variance / max(float(values[1]), 1e-300)))
 
 
 def estimate_tilt(rgb: np.ndarray) -> Tilt:
     """The tilt of an equirectangular RGB panorama ``(H, 2H, 3)`` from its vertical lines (pitch and roll 0, with
-    no segments, when it has fewer than ``MIN_SEGMENTS``)."""
+    no segments, when it has fewer than ``MIN_SEGMENTS`` or they leave the direction more than
+    ``MAX_UNCERTAINTY_DEG`` uncertain)."""
     normals, lengths = vertical_segment_planes(rgb)
     if len(normals) < MIN_SEGMENTS:
         return Tilt(0.0, 0.0, 0)
-    down = vertical_direction(normals, lengths)
+    down, uncertainty = vertical_direction(normals, lengths)
+    if uncertainty > MAX_UNCERTAINTY_DEG:
+        return Tilt(0.0, 0.0, 0)
     # A panorama tilted by R = roll @ pitch sees the world's down along R.T @ (0, 1, 0)
     # = (sin roll, cos pitch cos roll, -sin pitch cos roll).
     roll = math.asin(float(np.clip(down[0], -1.0, 1.0)))

@@ -267,6 +267,31 @@ def test_the_capture_targets_table_compares_the_preset_with_the_exact_capture():
     assert held_out_share.endswith("| -5.0 against -1.0 | -5.0 against -1.0 / -5.0 against -1.0 | **MISSED** |")
 
 
+def test_the_upright_targets_take_the_seed_as_the_unit_and_pair_upright_with_unaligned_runs():
+    from benchmarks.selection import upright_targets_table
+
+    # Upright: held out +10 and +6 (its pick, the last epoch, is also the best checkpoint), adapted +20 and +16; the
+    # unaligned runs 2 points lower everywhere.
+    runs = [plain_run("upright", 0, [0.5, 0.6]), plain_run("upright", 1, [0.5, 0.56])]
+    runs += [plain_run("plain", 0, [0.5, 0.58]), plain_run("plain", 1, [0.5, 0.54])]
+    for run, adapted in zip(runs, (0.7, 0.66, 0.68, 0.64)):
+        run["epochs"][1]["adapted_rooms"] = [adapted, adapted]
+    rows = [
+        [cell.strip() for cell in line.strip("|").split("|")]
+        for line in upright_targets_table(runs, "free_space", "upright", "plain")[2:]
+    ]
+    half = 12.71 * 2.0  # t at one degree of freedom times the standard error of +20 and +16 (2 points)
+    assert rows[0][1:] == [
+        f"+18.0 [{18 - half:+.1f}, {18 + half:+.1f}]",
+        "+18.0 [+16.0, +20.0]",
+        "+20.0 / +16.0",
+        "met",
+    ]
+    assert rows[1][1] == f"+8.0 [{8 - half:+.1f}, {8 + half:+.1f}]" and rows[1][-1] == "**MISSED**"  # lower end below 0
+    assert rows[2][1:4] == ["+0.0 below (median)", "", "+0.0 / +0.0"] and rows[2][-1] == "met"
+    assert [row[1] for row in rows[3:]] == ["+2.0 [+2.0, +2.0]", "+2.0 [+2.0, +2.0]"]
+
+
 def test_the_rounds_gain_table_compares_the_pick_with_round_one_and_with_one_round():
     from benchmarks.selection import rounds_gain_table
 

@@ -654,7 +654,7 @@ def test_own_data(own_data, workspace):
     assert wrong_axes["h_mlc"] > evaluated["h_mlc"] + 0.1  # the guide: wrong axes pass validation but raise H_MLC
     assert sorted(p.name for p in (workspace.root / "pictures" / "room1").glob("*.png")) == [
         "room1_density.png",
-        "room1_floor_plan.png",
+        "room1_outlines.png",
         "room1_overlay.png",
     ]
 
@@ -673,6 +673,7 @@ def test_horizonnet_checkpoint(adapted, workspace):
     assert adapted["registered_version"] == "1" and adapted["champion_version"] == "1" and adapted["rejected"] == []
     assert {stage: c["computed"] for stage, c in adapted["stages"].items()} == {
         "ingest": 2,
+        "align": 2,
         "infer": 2,
         "pseudo_labels": 2,
         "fine_tune": 1,

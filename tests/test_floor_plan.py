@@ -12,18 +12,18 @@ import shapely
 import trimesh
 
 from mlc.floor_plan import plan_geojson, plan_svg, scale_bar_length, shared_prefix, write_plan
-from mlc.footprints import RoomLayout
+from mlc.footprints import Footprint
 
 SVG = "{http://www.w3.org/2000/svg}"
 # Clockwise on purpose: the plan orients every ring counter-clockwise.
-KITCHEN = RoomLayout(
+KITCHEN = Footprint(
     polygon=np.array([[0.0, 0.0], [0.0, 3.0], [4.0, 3.0], [4.0, 0.0]]),
     height=2.6,
     area=12.0,
     support=(0, 1, 2),
     floor_y=1.6,
 )
-HALL = RoomLayout(
+HALL = Footprint(
     polygon=np.array([[4.2, 0.0], [9.0, 0.0], [9.0, 2.0], [4.2, 2.0]]),
     height=float("nan"),
     area=9.6,

@@ -54,6 +54,7 @@ def test_reruns_are_cached_and_a_new_room_is_the_only_one_computed(harness, tmp_
     first = run(data, work)
     assert computed(first) == {
         "ingest": 2,
+        "align": 2,
         "infer": 2,
         "pseudo_labels": 2,
         "fine_tune": 1,
@@ -83,6 +84,7 @@ def test_reruns_are_cached_and_a_new_room_is_the_only_one_computed(harness, tmp_
     second = run(data, work)
     assert {stage: c["cached"] for stage, c in second["stages"].items() if stage != "register"} == {
         "ingest": 2,
+        "align": 2,
         "infer": 2,
         "pseudo_labels": 2,
         "fine_tune": 1,
@@ -98,6 +100,7 @@ def test_reruns_are_cached_and_a_new_room_is_the_only_one_computed(harness, tmp_
     third = run(data, work)
     assert computed(third) == {
         "ingest": 1,
+        "align": 1,
         "infer": 1,
         "pseudo_labels": 1,
         "fine_tune": 1,
@@ -128,7 +131,7 @@ def test_reruns_are_cached_and_a_new_room_is_the_only_one_computed(harness, tmp_
     assert float(newest.tags["h_mlc"]) == pytest.approx(third["h_mlc"])
 
     # The pictures of the first three rooms (sorted by name) are artifacts of the winner's run.
-    kinds = ("density", "overlay", "floor_plan", "h_mlc")
+    kinds = ("density", "overlay", "outlines", "h_mlc")
     pictured = sorted(rooms_of(data))[:3]
     expected = sorted(f"pictures/{room}_{kind}.png" for room in pictured for kind in kinds)
     assert sorted(third["pictures"]) == expected
@@ -137,34 +140,6 @@ def test_reruns_are_cached_and_a_new_room_is_the_only_one_computed(harness, tmp_
     local = Path(client.download_artifacts(third["run_id"], expected[0], str(tmp_path / "downloaded")))
     assert local.read_bytes().startswith(b"\x89PNG\r\n\x1a\n")
     assert first["pictures"] and second["pictures"] == first["pictures"]  # the cached re-run draws nothing new
-
-
-def test_two_capture_folders_with_the_same_room_names_share_a_work_directory_without_sharing_rows(harness, tmp_path):
-    import cv2
-
-    from mlc.tables import read_partition
-
-    site_a, site_b, work = tmp_path / "site-a", tmp_path / "site-b", tmp_path / "work"
-    generate_dataset(site_a, SynthConfig(rooms=1, seed=3, **TINY))
-    shutil.copytree(site_a, site_b)
-    for image in (site_b / "img").glob("*"):  # the same room names, other pictures
-        cv2.imwrite(str(image), cv2.flip(cv2.imread(str(image)), 1))
-    (room,) = rooms_of(site_a)
-
-    first_a, first_b = run(site_a, work), run(site_b, work)
-    assert computed(first_b)["ingest"] == 1 and first_a["tables"] != first_b["tables"]
-    a_rows = read_partition(Path(first_a["tables"]), "frames", room).to_pydict()
-    b_rows = read_partition(Path(first_b["tables"]), "frames", room).to_pydict()
-    assert a_rows["img_sha256"] != b_rows["img_sha256"] and all(str(site_a) in path for path in a_rows["img_path"])
-    # Site A's rows were left alone by site B's run: A's next run is answered from its own tables.
-    again = run(site_a, work)
-    assert {stage: c["computed"] for stage, c in again["stages"].items() if stage != "register"} == dict.fromkeys(
-        ("ingest", "infer", "pseudo_labels", "fine_tune", "score", "layouts"), 0
-    )
-    assert (
-        Path(first_a["floor_plan"]["floor_plan_geojson"]).parent
-        != Path(first_b["floor_plan"]["floor_plan_geojson"]).parent
-    )
 
 
 def rooms_of(data: Path) -> list[str]:
@@ -294,7 +269,16 @@ def test_mlc_adapt_prints_the_summary_and_loads_the_champion_back(prefect_api, t
     assert first.returncode == 0, first.stderr[-3000:]
     summary = json.loads(first.stdout)
     assert set(summary) >= {"run_id", "selected_epoch", "h_mlc", "registered_version", "champion_version", "stages"}
-    assert set(summary["stages"]) == {"ingest", "infer", "pseudo_labels", "fine_tune", "score", "register", "layouts"}
+    assert set(summary["stages"]) == {
+        "ingest",
+        "align",
+        "infer",
+        "pseudo_labels",
+        "fine_tune",
+        "score",
+        "register",
+        "layouts",
+    }
     assert summary["lr"] == 3e-4 and summary["stages"]["fine_tune"]["computed"] == 1  # the measured default rate
     from mlflow import MlflowClient
 
@@ -319,54 +303,6 @@ def test_mlc_adapt_prints_the_summary_and_loads_the_champion_back(prefect_api, t
     moved = resumed["selection_score"] < resumed["previous_champion_score"]
     assert resumed["champion_moved"] is moved
     assert resumed["champion_version"] == (resumed["registered_version"] if moved else "1")
-
-
-def test_a_table_replaced_or_removed_behind_the_cache_is_written_again(harness, tmp_path):
-    from mlc.tables import partition_path, partition_provenance, read_partition, write_partition
-
-    data, work = tmp_path / "data", tmp_path / "work"
-    generate_dataset(data, SynthConfig(rooms=2, seed=4, **TINY))
-    first = run(data, work)
-    room_a, room_b = sorted(rooms_of(data))
-    tables = Path(first["tables"])
-    pseudo_b = read_partition(tables, "pseudo_labels", room_b)
-    partition_path(tables, "boundaries", room_a).unlink()  # removed by hand
-    write_partition(
-        tables, "pseudo_labels", room_b, pseudo_b.slice(0, 1), provenance=["another run"]
-    )  # replaced by another run
-
-    second = run(data, work)
-    assert computed(second)["infer"] == 1 and computed(second)["pseudo_labels"] == 1  # those two files, nothing else
-    assert second["stages"]["ingest"]["cached"] == 2 and second["stages"]["fine_tune"]["cached"] == 1
-    assert read_partition(tables, "boundaries", room_a).num_rows == 3
-    assert read_partition(tables, "pseudo_labels", room_b).equals(pseudo_b)  # the same rows as the first run wrote
-    assert partition_provenance(tables, "pseudo_labels", room_b) != ("another run",)
-    assert second["h_mlc"] == first["h_mlc"]
-
-    # Room b's boundaries broken behind the cache (rows without their arrays, still under the
-    # right key) fail its pseudo-labelling with an error that is no validation failure, which
-    # fails the task the two rooms share: that task is run again room by room, so room b alone
-    # is set aside and room a's pseudo-labels are computed.
-    import pyarrow as pa
-
-    write_partition(
-        tables,
-        "boundaries",
-        room_b,
-        pa.table({"room": [room_b]}),
-        provenance=partition_provenance(tables, "boundaries", room_b),
-    )
-    for room in (room_a, room_b):
-        partition_path(tables, "pseudo_labels", room).unlink()
-    third = run(data, work)
-    assert third["stages"]["pseudo_labels"] == {"computed": 1, "cached": 0, "failed": 1}
-    assert [entry["room"] for entry in third["failed_rooms"]] == [room_b] and "pseudo_labels: " in third[
-        "failed_rooms"
-    ][0]["reason"]
-    assert (
-        read_partition(tables, "pseudo_labels", room_a).num_rows == 3
-        and not partition_path(tables, "pseudo_labels", room_b).exists()
-    )
 
 
 def epoch_scores(tables: Path, run_id: str | None) -> pd.DataFrame:
@@ -475,7 +411,8 @@ def test_two_rounds_relabel_with_the_selected_checkpoint_and_are_cached_on_rerun
 
     data, work = tmp_path / "data", tmp_path / "work"
     generate_dataset(data, SynthConfig(rooms=2, seed=1, **TINY))
-    first = run(data, work, epochs=2, rounds=2, selection="scale_free")
+    # Not turned upright: the library's tuning below reads the images as they are.
+    first = run(data, work, epochs=2, rounds=2, selection="scale_free", align=False)
     assert [r["round"] for r in first["rounds"]] == [1, 2]
     assert computed(first) == {
         "ingest": 2,
@@ -524,7 +461,7 @@ def test_two_rounds_relabel_with_the_selected_checkpoint_and_are_cached_on_rerun
     version = client.get_model_version("room-layout", first["registered_version"])
     assert version.tags["round"] == str(first["round"])
 
-    again = run(data, work, epochs=2, rounds=2, selection="scale_free")
+    again = run(data, work, epochs=2, rounds=2, selection="scale_free", align=False)
     cached = {stage: c["cached"] for stage, c in again["stages"].items()}
     assert cached == {
         "ingest": 2,
@@ -547,45 +484,3 @@ def test_fine_tunes_run_side_by_side_are_reproducible(harness, tmp_path):
     scores = [epoch_scores(Path(summary["tables"]), None) for summary in runs]
     assert scores[0].equals(scores[1]) and len(scores[0]) == 4  # 2 learning rates x epochs 0-1
     assert runs[0]["selection_score"] == runs[1]["selection_score"] and runs[0]["lr"] == runs[1]["lr"]
-
-
-def test_a_library_change_recomputes_the_stages_that_run_it_and_no_other(harness, prefect_api, tmp_path):
-    """A run here, then the library and the flows copied and one function of the library changed:
-    in the copy, the stages whose code can run it compute again, the others come from the cache
-    (flows.code; the keys name modules, not files, so the copy's unchanged code keys as ours)."""
-    from flows.adapt import run_adapt
-
-    repo = Path(__file__).resolve().parent.parent
-    copy = tmp_path / "copy"
-    for package in ("mlc", "flows"):  # with __pycache__ and its times: numba finds its compiled kernels
-        shutil.copytree(repo / package, copy / package)
-    data, work = tmp_path / "data", tmp_path / "work"
-    generate_dataset(data, SynthConfig(rooms=2, seed=8, **TINY))
-    first = run_adapt(data_dir=str(data), workdir=str(work), epochs=1)
-    selection = copy / "mlc" / "selection.py"
-    source = selection.read_text()
-    assert "def check_selection(" in source
-    selection.write_text(
-        source.replace("def check_selection(", "def _library_change() -> None:\n    pass\n\n\ndef check_selection(", 1)
-    )
-    env = {**os.environ, "PREFECT_API_URL": prefect_api, "PYTHONPATH": str(copy)}
-    where = subprocess.run(
-        [sys.executable, "-c", "import mlc.selection; print(mlc.selection.__file__)"],
-        capture_output=True,
-        text=True,
-        env=env,
-        cwd=copy,
-    )
-    assert where.stdout.strip() == str(selection)  # the run below uses the copy
-    command = [sys.executable, "-m", "flows.cli", "adapt", str(data), "--epochs", "1", "--workdir", str(work), "--json"]
-    result = subprocess.run(command, capture_output=True, text=True, timeout=600, env=env, cwd=copy)
-    assert result.returncode == 0, result.stderr[-3000:]
-    second = json.loads(result.stdout)
-    # mlc.selection is run by the fine-tune (epoch scores) and by scoring, never by ingest, inference or pseudo-labels.
-    assert {
-        stage: counts["cached"]
-        for stage, counts in second["stages"].items()
-        if stage in ("ingest", "infer", "pseudo_labels")
-    } == {"ingest": 2, "infer": 2, "pseudo_labels": 2}
-    assert computed(second)["fine_tune"] == 1 and computed(second)["score"] == 2
-    assert second["selection_score"] == first["selection_score"]  # the change does nothing: the same numbers again

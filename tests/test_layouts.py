@@ -61,7 +61,7 @@ def test_a_room_no_frame_sees_whole_is_fused_into_its_footprint(footprint):
         2.8, abs=0.02
     )
     assert fused.support == tuple(range(16))
-    assert shapely.Polygon(fused.polygon).exterior.is_ccw and len(fused.polygon) <= 3 * len(footprint)
+    assert shapely.Polygon(fused.polygon).exterior.is_ccw and len(fused.polygon) == len(footprint)  # its corners
     if len(footprint) > 4:
         assert min(singles) < 0.9  # a precondition: some frames see only part of the room
 

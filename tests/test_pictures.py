@@ -178,11 +178,11 @@ def test_the_curve_draws_the_selection_score_beside_the_official_h_mlc(tmp_path)
         curves.h_mlc_curve_png(epochs, official, 2, tmp_path / "bad.png", selection="scale_free")
 
 
-def test_floor_plans_png_with_and_without_ground_truth(room, gt, noisy, tmp_path):
-    both = pictures.floor_plans_png(noisy, gt, room.poses, room.cam_h, tmp_path / "both.png")
-    alone = pictures.floor_plans_png(noisy, None, room.poses, room.cam_h, tmp_path / "alone.png")
+def test_frame_outlines_png_with_and_without_ground_truth(room, gt, noisy, tmp_path):
+    both = pictures.frame_outlines_png(noisy, gt, room.poses, room.cam_h, tmp_path / "both.png")
+    alone = pictures.frame_outlines_png(noisy, None, room.poses, room.cam_h, tmp_path / "alone.png")
     assert not np.array_equal(
-        assert_picture(both, pictures.FLOOR_PLAN_SIZE), assert_picture(alone, pictures.FLOOR_PLAN_SIZE)
+        assert_picture(both, pictures.OUTLINES_SIZE), assert_picture(alone, pictures.OUTLINES_SIZE)
     )
 
 
@@ -194,20 +194,20 @@ def test_room_pictures_writes_the_set_with_deterministic_names(room, gt, noisy, 
     ]
     written = pictures.room_pictures(room, noisy, list(gt), tmp_path / "out", epochs=epochs, selection="scale_free")
     expected = {
-        kind: tmp_path / "out" / f"{room.name}_{kind}.png" for kind in ("density", "overlay", "floor_plan", "h_mlc")
+        kind: tmp_path / "out" / f"{room.name}_{kind}.png" for kind in ("density", "overlay", "outlines", "h_mlc")
     }
     assert written == expected
     sizes = {
         "density": pictures.DENSITY_SIZE,
         "overlay": pictures.OVERLAY_SIZE,
-        "floor_plan": pictures.FLOOR_PLAN_SIZE,
+        "outlines": pictures.OUTLINES_SIZE,
         "h_mlc": curves.H_MLC_CURVE_SIZE,
     }
     for kind, path in written.items():
         assert_picture(path, sizes[kind])
     # Without epochs there is no H_MLC curve; the rest is redrawn in place.
     again = pictures.room_pictures(room, noisy, gt, tmp_path / "out")
-    assert set(again) == {"density", "overlay", "floor_plan"}
+    assert set(again) == {"density", "overlay", "outlines"}
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == sorted(p.name for p in expected.values())
 
 
@@ -257,7 +257,7 @@ def test_mlc_show_writes_the_pictures(data_dir, room, tmp_path, checkpoint):
     result = CliRunner().invoke(app, arguments + (["--checkpoint", checkpoint] if checkpoint else []))
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)  # exactly one object on stdout
-    assert report["room"] == room.name and set(report["pictures"]) == {"density", "overlay", "floor_plan"}
+    assert report["room"] == room.name and set(report["pictures"]) == {"density", "overlay", "outlines"}
     for kind, path in report["pictures"].items():
         assert Path(path) == out / f"{room.name}_{kind}.png"
         read_png(Path(path))

@@ -4,7 +4,15 @@ intervals behave as intervals."""
 import numpy as np
 import pytest
 
-from benchmarks.protocol import ROLE_OFFSETS, SEEDS, benchmark_seeds, data_seed, mean_interval, paired_interval
+from benchmarks.protocol import (
+    ROLE_OFFSETS,
+    SEEDS,
+    benchmark_seeds,
+    data_seed,
+    mean_interval,
+    paired_interval,
+    seed_interval,
+)
 
 
 def test_dev_and_test_share_no_seed_and_no_rooms():
@@ -50,3 +58,11 @@ def test_paired_differences_pair_room_with_room():
     assert (shifted.mean, shifted.low, shifted.high) == pytest.approx((2.0, 2.0, 2.0))
     with pytest.raises(ValueError, match="same rooms"):
         paired_interval(ours, [[1.0, 2.0], [4.0, 5.0]])
+
+
+def test_the_interval_over_seeds_is_students_t_with_the_seed_as_the_unit():
+    five = seed_interval([1.0, 2.0, 3.0, 4.0, 5.0])  # standard error sqrt(2.5 / 5); t at 4 degrees of freedom 2.78
+    assert five.mean == 3.0 and (five.low, five.high) == pytest.approx((3.0 - 2.78 * 0.5**0.5, 3.0 + 2.78 * 0.5**0.5))
+    assert seed_interval([2.0]) == seed_interval([2.0, 2.0]) and seed_interval([2.0]).low == 2.0  # no spread: no width
+    # Two seeds that disagree: far wider than the same values' bootstrap over rooms would say.
+    assert seed_interval([0.0, 1.0]).high - seed_interval([0.0, 1.0]).low > 8

@@ -78,7 +78,7 @@ def test_readme_commands(tmp_path):
         r["area"] is not None for r in predicted["rooms"].values()
     )
     shown = json.loads(outputs[11])
-    assert set(shown["pictures"]) == {"density", "overlay", "floor_plan"} and all(
+    assert set(shown["pictures"]) == {"density", "overlay", "outlines"} and all(
         Path(p).is_file() for p in shown["pictures"].values()
     )
     scaled = json.loads(outputs[13])["rooms"]

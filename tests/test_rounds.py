@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import pytest
 
-from mlc.training.rounds import another_round, fine_tune_in_rounds, lowest_selection_score
+from mlc.training.rounds import another_round, lowest_selection_score, self_training_rounds
 
 
 @dataclass(frozen=True)
@@ -16,14 +16,14 @@ class Scripted:
 
 
 def scripted(rounds: list[list[Scripted]]):
-    """A fine_tune_round that returns the scripted rounds in turn and records what each started from."""
+    """A one_round that returns the scripted rounds in turn and records what each started from."""
     started_from = []
 
-    def fine_tune_round(number: int, start: Scripted | None) -> list[Scripted]:
+    def one_round(number: int, start: Scripted | None) -> list[Scripted]:
         started_from.append((number, start))
         return rounds[number - 1]
 
-    return fine_tune_round, started_from
+    return one_round, started_from
 
 
 def test_each_round_starts_from_the_last_pick_while_the_score_improves():
@@ -32,9 +32,9 @@ def test_each_round_starts_from_the_last_pick_while_the_score_improves():
         [Scripted("r2 lr1", 1, 0.30), Scripted("r2 lr2", 1, 0.35)],
         [Scripted("r3 lr1", 4, 0.20), Scripted("r3 lr2", 2, 0.25)],
     ]
-    fine_tune_round, started_from = scripted(script)
+    one_round, started_from = scripted(script)
     heard = []
-    finished = fine_tune_in_rounds(3, fine_tune_round, lambda *args: heard.append(args))
+    finished = self_training_rounds(3, one_round, lambda *args: heard.append(args))
     assert finished == script
     assert started_from == [(1, None), (2, script[0][1]), (3, script[1][0])]
     assert heard == [(1, script[0][1], True), (2, script[1][0], True), (3, script[2][0], True)]
@@ -49,15 +49,15 @@ def test_each_round_starts_from_the_last_pick_while_the_score_improves():
     ],
 )
 def test_the_rounds_stop_after(second, reason):
-    fine_tune_round, started_from = scripted([[Scripted("r1", 2, 0.40)], second, [Scripted("never", 1, 0.0)]])
-    finished = fine_tune_in_rounds(3, fine_tune_round)
+    one_round, started_from = scripted([[Scripted("r1", 2, 0.40)], second, [Scripted("never", 1, 0.0)]])
+    finished = self_training_rounds(3, one_round)
     assert [runs[0].name for runs in finished] == ["r1", second[0].name], reason
     assert len(started_from) == 2
 
 
 def test_a_round_with_no_finished_fine_tune_ends_the_rounds():
-    fine_tune_round, started_from = scripted([[Scripted("r1", 2, 0.40)], [], [Scripted("never", 1, 0.0)]])
-    assert [[run.name for run in runs] for runs in fine_tune_in_rounds(3, fine_tune_round)] == [["r1"]]
+    one_round, started_from = scripted([[Scripted("r1", 2, 0.40)], [], [Scripted("never", 1, 0.0)]])
+    assert [[run.name for run in runs] for runs in self_training_rounds(3, one_round)] == [["r1"]]
     assert len(started_from) == 2
 
 
@@ -65,7 +65,7 @@ def test_the_first_of_equal_scores_wins_and_rounds_are_checked():
     first, second = Scripted("first", 1, 0.3), Scripted("second", 2, 0.3)
     assert lowest_selection_score([first, second]) is first
     with pytest.raises(ValueError, match="at least 1"):
-        fine_tune_in_rounds(0, scripted([])[0])
+        self_training_rounds(0, scripted([])[0])
 
 
 def test_another_round_needs_a_new_model_that_scores_strictly_lower():

@@ -104,10 +104,6 @@ def test_the_champion_is_compared_by_its_own_score_only_on_the_same_rooms_and_sc
 
     tags = {"data_key": "rooms-a", "selection": "vote_spread", "selection_score": "0.5"}
     assert champion_score(tags, "rooms-a", "vote_spread", rescore) == 0.5 and calls == []  # comparable: its tag
-    older = {"rooms_key": "rooms-a", "selection": "vote_spread", "selection_score": "0.5"}
-    assert (
-        champion_score(older, "rooms-a", "vote_spread", rescore) == 0.5 and calls == []
-    )  # the tag's name before 2026-12
     assert champion_score(tags, "rooms-b", "vote_spread", rescore) == 0.25 and len(calls) == 1  # other rooms: re-scored
     assert champion_score(tags, "rooms-a", "official", rescore) == 0.25 and len(calls) == 2  # another score: re-scored
     assert (

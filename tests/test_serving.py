@@ -1,6 +1,6 @@
 """The champion is an MLflow model: loaded by MLflow alone in a fresh process, served over HTTP with
-the same numbers, and versions registered as bare checkpoint files (before it was) still load and
-can be upgraded."""
+the same numbers, and versions registered as bare checkpoint files (before it was) are refused with the command
+that upgrades them, which does."""
 
 from __future__ import annotations
 
@@ -18,7 +18,8 @@ import pytest
 
 import mlc
 from flows.servers import model_server
-from mlc.models.checkpoints import SHIPPED_CHECKPOINT, file_sha256
+from mlc.layouts import panorama_layouts
+from mlc.models.checkpoints import SHIPPED_CHECKPOINT, file_sha256, load_horizonnet
 
 pytestmark = pytest.mark.slow
 
@@ -92,7 +93,11 @@ def test_mlflow_alone_loads_the_champion_and_serves_the_same_numbers(registry, p
     assert np.asarray(expected["phi_coords"]).shape == (1, 2, 512) and expected["cam_h"] == [1.5]
     phi = np.asarray(expected["phi_coords"])[0]
     assert np.all(phi[0] < 0) and np.all(phi[1] > 0)  # a ceiling above, a floor below the horizon
-    assert len(expected["corners"][0]) >= 8 and expected["room_height"][0] > 1.5
+    # The registered model, loaded by MLflow alone in a process of its own, answers what the library does.
+    library = panorama_layouts(load_horizonnet(SHIPPED_CHECKPOINT), photo, np.array([1.5]))
+    np.testing.assert_allclose(expected["phi_coords"], library["phi_coords"], rtol=0, atol=1e-5)
+    np.testing.assert_allclose(expected["corners"][0], library["corners"][0], atol=1e-4)
+    np.testing.assert_allclose(expected["room_height"], library["room_height"], rtol=1e-5)
 
     served_by = model_server(
         "models:/room-layout@champion", only_the_store(registry["uri"]), tmp_path / "serve.log", tmp_path
@@ -145,7 +150,7 @@ def test_the_model_says_what_it_takes_and_what_it_answers(registry, monkeypatch,
         model.predict(images, params={"cam_heights": [1.2]})
 
 
-def test_a_version_registered_as_a_bare_file_still_loads_and_is_upgraded(registry, tmp_path):
+def test_a_version_registered_as_a_bare_file_is_refused_until_upgraded(registry, tmp_path):
     from mlflow.artifacts import download_artifacts
 
     from flows import tracking
@@ -161,14 +166,12 @@ def test_a_version_registered_as_a_bare_file_still_loads_and_is_upgraded(registr
         "room-layout",
         f"runs:/{registry['run_id']}/model-bare",
         run_id=registry["run_id"],
-        tags={"selection": "vote_spread", "selection_score": "0.2"},
+        tags={"rooms_key": "rooms", "selection": "vote_spread", "selection_score": "0.2"},  # as then
     ).version
     mlflow.set_registered_model_alias("room-layout", "champion", bare)
     assert not tracking.is_mlflow_model(uri, mlflow.get_model_version("room-layout", bare))
-    path = tracking.download_model(uri, "models:/room-layout@champion", tmp_path / "download")
-    assert path.name == "model.pth" and file_sha256(path) == file_sha256(
-        SHIPPED_CHECKPOINT
-    )  # --checkpoint models:/... keeps working
+    with pytest.raises(FileNotFoundError, match="mlc upgrade-registry"):  # one way to load models: say how to get there
+        tracking.download_model(uri, "models:/room-layout@champion", tmp_path / "download")
 
     upgraded = tracking.upgrade_bare_versions(uri, registry["root"])
     assert upgraded == {str(bare): str(int(bare) + 1)}
@@ -177,7 +180,11 @@ def test_a_version_registered_as_a_bare_file_still_loads_and_is_upgraded(registr
         str(new.version) == upgraded[str(bare)]
         and new.tags["upgraded_from"] == str(bare)
         and new.tags["selection_score"] == "0.2"
+        and new.tags["data_key"] == "rooms"
+        and "rooms_key" not in new.tags
     )
+    path = tracking.download_model(uri, "models:/room-layout@champion", tmp_path / "download")
+    assert file_sha256(path) == file_sha256(SHIPPED_CHECKPOINT)  # --checkpoint models:/... works again
     assert (
         tracking.is_mlflow_model(uri, new)
         and Path(

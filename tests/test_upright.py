@@ -18,7 +18,14 @@ from mlc.scenes import load_split
 from mlc.scenes.images import read_rgb
 from mlc.synth.generate import SynthConfig, condition_stream, generate_dataset, room_stream, room_with_cameras
 from mlc.synth.render import render_panorama
-from mlc.upright import estimate_tilt, rotate_panorama, tilt_rotation, upright_panorama
+from mlc.upright import (
+    MAX_UNCERTAINTY_DEG,
+    estimate_tilt,
+    rotate_panorama,
+    tilt_rotation,
+    upright_panorama,
+    vertical_direction,
+)
 
 TILT_DEG = 2.0
 
@@ -62,6 +69,24 @@ def test_a_panorama_without_lines_is_left_as_it_is():
     flat = np.full((64, 128, 3), 90, np.uint8)
     aligned, found = upright_panorama(flat)
     assert found.segments == 0 and np.array_equal(aligned, flat)
+
+
+def test_planes_that_share_one_normal_leave_the_up_direction_uncertain():
+    """Vertical segments on one wall only span planes that all hold the up direction and also one horizontal one: the
+    direction may turn about their common normal, so its uncertainty must say so (such frames were turned by 10 to 90
+    degrees before the estimate was refused)."""
+    rng = np.random.default_rng(3)
+
+    def planes(azimuths: np.ndarray) -> np.ndarray:
+        normals = np.stack([np.cos(azimuths), np.zeros_like(azimuths), np.sin(azimuths)], axis=1)
+        normals += rng.normal(0.0, math.radians(0.3), normals.shape)  # the segments' own noise
+        return normals / np.linalg.norm(normals, axis=1, keepdims=True)
+
+    one_wall = planes(rng.uniform(0.5, 0.55, 6))  # within 3 degrees of one another
+    around = planes(rng.uniform(0.0, 2 * math.pi, 6))
+    assert vertical_direction(one_wall, np.ones(6))[1] > MAX_UNCERTAINTY_DEG
+    direction, uncertainty = vertical_direction(around, np.ones(6))
+    assert uncertainty < 0.5 and math.degrees(math.acos(direction[1])) < 1.0
 
 
 def test_a_real_photograph_tilted_by_one_to_three_degrees_is_found_within_a_third_of_a_degree():

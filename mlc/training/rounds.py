@@ -38,14 +38,14 @@ def lowest_selection_score(runs: Iterable[Run]) -> Run:
     return lowest_score(runs, lambda run: run.selection_score)
 
 
-def fine_tune_in_rounds(
+def self_training_rounds(
     rounds: int,
-    fine_tune_round: Callable[[int, Run | None], list[Run]],
+    one_round: Callable[[int, Run | None], list[Run]],
     on_round: Callable[[int, Run, bool], None] | None = None,
 ) -> list[list[Run]]:
     """Up to ``rounds`` rounds; the fine-tunes of each round that ran, in order.
 
-    Round ``k`` is ``fine_tune_round(k, start)``: every configuration fine-tuned from ``start``, the
+    Round ``k`` is ``one_round(k, start)``: every configuration fine-tuned from ``start``, the
     previous round's pick (None in round 1: the model the adaptation starts from), on the
     pseudo-labels it predicts; it returns the fine-tunes that finished, and none ends the rounds.
     The rounds stop when a round's pick (:func:`lowest_selection_score`) is its starting model or does
@@ -57,7 +57,7 @@ def fine_tune_in_rounds(
     finished: list[list[Run]] = []
     start: Run | None = None
     for number in range(1, rounds + 1):
-        runs = fine_tune_round(number, start)
+        runs = one_round(number, start)
         if not runs:
             break
         finished.append(runs)

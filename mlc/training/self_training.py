@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from mlc import recipe
 from mlc.atomic import write_bytes_atomic
 from mlc.inference import room_predictions
 from mlc.losses import DEFAULT_MIN_STD, l1_loss, wbc_loss
@@ -90,17 +91,16 @@ class SelfTrainingConfig:
         return Optimiser(self.lr, self.lr_decay, self.grad_clip_inf_norm)
 
 
-# What the flow (`mlc adapt`) fine-tunes with when not told otherwise: the measured recipe, where
-# this class's own defaults stay the official 360-MLC ones. Measured in BENCHMARKS.md, "Adaptation
-# that pays off" (40 rooms x 6 views and 16 x 24, 3 seeds). Learning rate (part regimes): the
-# label-free pick over 5e-5, 1e-4 and 3e-4 was a 3e-4 checkpoint in all six, and 3e-4 alone gained
-# as much held-out 2D IoU on average as any rate (sparse +13.8, tied with 1e-4; dense +18.0; the
-# official 5e-5: +12.7 and +15.9). Aggregate and loss (parts ablations and recipes): the mode beat
-# the median and plain L1 the uncertainty-weighted WBC in every seed at lr 1e-4, and at 3e-4 mode
-# + L1 gained +21.7 / +14.7 / +23.7 points on held-out rooms of sparse captures (median + WBC:
-# +15.9 / +9.6 / +15.9) and +18.6 / +18.6 / +27.1 on dense ones (+18.9 / +11.7 / +23.5); the ray-cast
-# labels with WBC came second (+19.7 / +12.3 / +23.0 and +23.7 / +16.7 / +26.3).
-ADAPT_RECIPE = SelfTrainingConfig(lr=3e-4, aggregate="mode", loss="l1")
+# What the flow (`mlc adapt`) fine-tunes with when not told otherwise: mlc.recipe's measured values, where this
+# class's defaults stay the official 360-MLC ones.
+ADAPT_RECIPE = SelfTrainingConfig(
+    epochs=recipe.ADAPT_EPOCHS,
+    batch_size=recipe.ADAPT_BATCH_SIZE,
+    lr=recipe.ADAPT_LEARNING_RATE,
+    aggregate=recipe.ADAPT_AGGREGATE,
+    loss=recipe.ADAPT_LOSS,
+    anchor_decay=recipe.ADAPT_ANCHOR_DECAY,
+)
 ADAPT_LEARNING_RATES: tuple[float, ...] = (ADAPT_RECIPE.lr,)  # one fine-tune; --lr repeated runs several
 
 

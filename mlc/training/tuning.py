@@ -2,7 +2,7 @@
 
 Every candidate fine-tunes a fresh copy of the pre-trained model with its own settings (for
 example its learning rate, or the share of the training rooms it sees), in rounds
-(:func:`mlc.training.rounds.fine_tune_in_rounds`, the driver the flow ``adapt`` runs too); every
+(:func:`mlc.training.rounds.self_training_rounds`, the driver the flow ``adapt`` runs too); every
 epoch of every candidate is scored with the configured label-free selection score
 (:mod:`mlc.selection`; the official H_MLC beside it) on the *same* rooms (all training rooms), so
 the scores are comparable, and the lowest wins. Ground truth plays no part.
@@ -28,7 +28,7 @@ from mlc.models.checkpoints import read_checkpoint
 from mlc.models.horizonnet import HorizonNet
 from mlc.scenes.mvl import Room
 from mlc.selection import lowest_score
-from mlc.training.rounds import fine_tune_in_rounds
+from mlc.training.rounds import self_training_rounds
 from mlc.training.self_training import (
     EpochScore,
     SelfTrainingConfig,
@@ -127,7 +127,7 @@ def tune_without_labels(
     held_back_metadata = {"held_back": sorted(scored)} if held_back else {}
     selectable: Callable[[EpochScore], bool] = (lambda entry: entry.epoch > 0) if held_back else (lambda entry: True)
 
-    def fine_tune_round(number: int, start: SelfTrainingRecord | None) -> list[SelfTrainingRecord]:
+    def one_round(number: int, start: SelfTrainingRecord | None) -> list[SelfTrainingRecord]:
         records = []
         for candidate in candidates:
             model = load_model()
@@ -154,7 +154,7 @@ def tune_without_labels(
         return records
 
     names = [candidate.name for candidate in candidates]
-    finished = [dict(zip(names, records)) for records in fine_tune_in_rounds(rounds, fine_tune_round)]
+    finished = [dict(zip(names, records)) for records in self_training_rounds(rounds, one_round)]
     best_round, best_name, best = lowest_score(
         (
             (number, name, entry)
