@@ -31,7 +31,10 @@ import numpy as np
 
 from benchmarks.common import points, store_files, write_section
 from benchmarks.protocol import paired_interval
-from benchmarks.selection import PARTS, Capture, held_out_rooms_of, run_name, run_part, signed, stored_checkpoint
+from benchmarks.selection import held_out_rooms_of, run_name, run_part, stored_checkpoint
+from benchmarks.selection_captures import Capture
+from benchmarks.selection_parts import PARTS
+from benchmarks.selection_tables import signed
 from mlc.atomic import write_text_atomic
 from mlc.inference import room_predictions
 from mlc.models.checkpoints import load_horizonnet

@@ -26,16 +26,10 @@ import torch
 
 from benchmarks.common import points, store_files, write_section
 from benchmarks.protocol import paired_interval
-from benchmarks.selection import (
-    PARTS,
-    Capture,
-    adapted_rooms_of,
-    held_out_rooms_of,
-    pick,
-    run_name,
-    signed,
-    stored_checkpoint,
-)
+from benchmarks.selection import adapted_rooms_of, held_out_rooms_of, run_name, stored_checkpoint
+from benchmarks.selection_captures import Capture
+from benchmarks.selection_parts import PARTS
+from benchmarks.selection_tables import pick, signed
 from mlc.atomic import write_text_atomic
 from mlc.evaluation import evaluate_rooms, score_predictions
 from mlc.inference import room_predictions

@@ -56,7 +56,8 @@ def table_rows(output: str) -> list[str]:
 
 def test_only_the_parts_named_test_read_the_test_seeds():
     from benchmarks.protocol import SEEDS
-    from benchmarks.selection import MEAN_TEACHER_RATE, MEAN_TEACHER_RATES, PARTS
+    from benchmarks.selection_captures import MEAN_TEACHER_RATE, MEAN_TEACHER_RATES
+    from benchmarks.selection_parts import PARTS
 
     for part, (_, seeds) in PARTS.items():
         split = "test" if part.startswith("test_") else "dev"
@@ -66,7 +67,7 @@ def test_only_the_parts_named_test_read_the_test_seeds():
 
 
 def test_each_round_is_picked_by_the_score_its_run_ran():
-    from benchmarks.selection import rounds_table
+    from benchmarks.selection_tables import rounds_table
 
     def checkpoint(round_: int, epoch: int, held_out: float, vote_spread: float, free_space: float) -> dict:
         scores = {"vote_spread": vote_spread, "free_space": free_space}
@@ -87,7 +88,7 @@ def test_each_round_is_picked_by_the_score_its_run_ran():
 
 
 def test_the_interval_table_pairs_each_room_with_itself():
-    from benchmarks.selection import interval_table
+    from benchmarks.selection_tables import interval_table
 
     def checkpoint(epoch: int, held_out: list[float], adapted: list[float], score: float) -> dict:
         return {
@@ -127,7 +128,7 @@ def test_the_interval_table_pairs_each_room_with_itself():
 
 
 def test_the_epoch_budget_compares_each_run_with_its_own_first_epochs():
-    from benchmarks.selection import budget_table
+    from benchmarks.selection_tables import budget_table
 
     def checkpoint(epoch: int, iou: float, score: float) -> dict:
         return {"epoch": epoch, "held_out_rooms": [iou, iou], "adapted_rooms": [iou], "scores": {"free_space": score}}
@@ -141,7 +142,7 @@ def test_the_epoch_budget_compares_each_run_with_its_own_first_epochs():
 
 
 def test_the_targets_table_says_met_or_missed_from_the_rooms():
-    from benchmarks.selection import targets_table
+    from benchmarks.selection_targets import targets_table
 
     def checkpoint(epoch: int, iou: float, score: float) -> dict:
         rooms = [iou - 0.01, iou, iou + 0.01]
@@ -185,7 +186,7 @@ def plain_run(capture: str, seed: int, ious: list[float], method: str = "360-MLC
 
 
 def test_the_recipe_table_pairs_each_recipe_with_the_reference_of_its_regime():
-    from benchmarks.selection import recipe_table
+    from benchmarks.selection_tables import recipe_table
 
     runs = [plain_run("sparse, mode+L1", s, [0.5, 0.6]) for s in (0, 1)]
     runs += [plain_run("sparse, median+WBC", s, [0.5, 0.55 + 0.02 * s]) for s in (0, 1)]
@@ -198,7 +199,7 @@ def test_the_recipe_table_pairs_each_recipe_with_the_reference_of_its_regime():
 
 
 def test_rooms_held_back_are_compared_with_the_same_capture_trained_on_every_room_and_never_pick_the_start():
-    from benchmarks.selection import pick, variant_table
+    from benchmarks.selection_tables import pick, variant_table
 
     held_back = plain_run("walk, held back 20%", 0, [0.5, 0.8, 0.7])
     for row in held_back["epochs"]:
@@ -214,7 +215,7 @@ def test_rooms_held_back_are_compared_with_the_same_capture_trained_on_every_roo
 
 
 def test_the_bound_table_divides_the_gain_by_the_supervised_oracle():
-    from benchmarks.selection import bound_table
+    from benchmarks.selection_targets import bound_table
 
     # 360-MLC gains 16 points; the supervised bound's oracle (epoch 1) 20, its pick (the last epoch) only 10.
     runs = [plain_run("sparse, mode+L1", s, [0.5, 0.6, 0.66]) for s in (0, 1)]
@@ -236,7 +237,7 @@ def test_the_bound_table_divides_the_gain_by_the_supervised_oracle():
 
 
 def test_the_capture_targets_table_compares_the_preset_with_the_exact_capture():
-    from benchmarks.selection import capture_targets_table
+    from benchmarks.selection_targets import capture_targets_table
 
     # The exact capture gains 20 points everywhere; the preset 15 held out (lower end +14: both targets met) and 12
     # on the adapted rooms (60% of 20: the share missed), its ray-cast labels 2 points above the median's (missed).
@@ -268,7 +269,7 @@ def test_the_capture_targets_table_compares_the_preset_with_the_exact_capture():
 
 
 def test_the_upright_targets_take_the_seed_as_the_unit_and_pair_upright_with_unaligned_runs():
-    from benchmarks.selection import upright_targets_table
+    from benchmarks.selection_targets import upright_targets_table
 
     # Upright: held out +10 and +6 (its pick, the last epoch, is also the best checkpoint), adapted +20 and +16; the
     # unaligned runs 2 points lower everywhere.
@@ -293,7 +294,7 @@ def test_the_upright_targets_take_the_seed_as_the_unit_and_pair_upright_with_una
 
 
 def test_the_rounds_gain_table_compares_the_pick_with_round_one_and_with_one_round():
-    from benchmarks.selection import rounds_gain_table
+    from benchmarks.selection_tables import rounds_gain_table
 
     # Round 1 reaches 60%, round 2 (scored best) 55%: the pick is round 2's, 5 points below round 1's pick and
     # 15 below the one-round run's 70%.
