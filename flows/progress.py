@@ -65,8 +65,9 @@ class Progress:
     def settle_rooms(self, stage: str, outcomes: dict[str, RoomOutcome], failed: dict[str, str]) -> dict[str, Any]:
         """Count a per-room stage room by room (``failed``: the rooms of tasks that failed, with
         the failure); record the failures; return the results of the rooms that succeeded."""
-        if (outcomes or failed) and STAGE[stage].summary == "when run":
-            self.stages.setdefault(stage, StageCounts())
+        if (outcomes or failed) and STAGE[stage].summary == "when run" and stage not in self.stages:
+            counts = self.stages | {stage: StageCounts()}
+            self.stages = {s.name: counts[s.name] for s in STAGES if s.name in counts}  # in the pipeline's order
         reasons = failed | {room: outcome.error for room, outcome in outcomes.items() if outcome.error is not None}
         self.failures.extend({"stage": stage, "name": room, "reason": reason} for room, reason in reasons.items())
         succeeded = {room: outcome for room, outcome in outcomes.items() if outcome.error is None}

@@ -31,6 +31,7 @@ def test_tilted_panoramas_reach_the_model_upright_and_each_frame_is_aligned_once
     scenes = {k: v for k, v in json.loads((data / "scene_list__training.json").read_text()).items() if k[0] != "_"}
     first = run_adapt(data_dir=str(data), workdir=str(work), epochs=1)
     assert first["stages"]["align"]["computed"] == 2 and first["registered_version"] == "1"
+    assert list(first["stages"])[:3] == ["ingest", "align", "infer"]  # the summary follows the pipeline
     tables = Path(first["tables"])
     upright = tables.parent / "upright"
     model = load_horizonnet(SHIPPED_CHECKPOINT)
