@@ -16,7 +16,14 @@ import warnings
 
 import numpy as np
 
-from mlc.geometry import FLOOR, column_longitudes, horizontal_directions, invert_pose, longitude_to_column
+from mlc.geometry import (
+    FLOOR,
+    column_longitudes,
+    floor_distances,
+    horizontal_directions,
+    invert_pose,
+    longitude_to_column,
+)
 from mlc.scenes.mvl import Room
 
 # Factors on a written height searched (written heights are a few percent off): 2.5% apart, then 0.25% apart
@@ -36,9 +43,7 @@ SWEEPS = 3
 def floor_rays(phi: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per column of one frame's boundaries ``(2, W)``: the world ``(x, z)`` direction ``(W, 2)`` of its ray and the
     horizontal distance to its floor boundary per unit of camera height ``(W,)`` (NaN at or above the horizon)."""
-    directions = horizontal_directions(pose, column_longitudes(phi.shape[-1]))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return directions, np.where(phi[FLOOR] > 0, 1.0 / np.tan(phi[FLOOR]), np.nan)
+    return horizontal_directions(pose, column_longitudes(phi.shape[-1])), floor_distances(phi[FLOOR], 1.0)
 
 
 def floor_misses(points: np.ndarray, phi: np.ndarray, pose: np.ndarray, cam_h: float) -> np.ndarray:
