@@ -58,7 +58,7 @@ postgres:
 test-fast: setup
 	$(BIN)/python -m pytest -m "not slow" --durations=5
 
-## Speed benchmarks; they write their tables into BENCHMARKS.md.
+## Speed benchmarks; they write their sections into docs/experiments/.
 bench: setup
 	$(BIN)/python -m benchmarks.pseudo_labels --write
 

@@ -229,7 +229,7 @@ def main() -> None:
     (work / "report.json").write_text(json.dumps(report, indent=1))
     print(json.dumps({k: report[k] for k in ("summary", "memory_mib", "tuning", "std_floor", "seconds")}, indent=1))
     if args.write and not args.quick:
-        write_section("adaptation", render(report, scale))
+        write_section("adaptation", render(report, scale), page="adaptation")
 
 
 def summarise(results: dict[str, dict[int, list[dict]]]) -> dict:

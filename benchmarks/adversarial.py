@@ -9,7 +9,7 @@ most floor columns at the horizon). A score that cannot be fooled scores the exa
 worse than every copy, and rises with a realistic error (smooth per-view errors of growing size).
 
     .venv/bin/python -m benchmarks.adversarial            # print the table (about a minute)
-    .venv/bin/python -m benchmarks.adversarial --write    # and write BENCHMARKS.md and the per-room CSV
+    .venv/bin/python -m benchmarks.adversarial --write    # and write its section (docs/experiments), the rows
     # issue 25's target, once, on 5 test seeds (after dev chose the default score)
     .venv/bin/python -m benchmarks.adversarial --split test --seeds 5 --write
 """
@@ -222,6 +222,7 @@ def main() -> None:
             " both, for every copy. ms per room: the median time of one score of one layout (8 views x 256 columns),"
             f" alone on the machine. Per-room scores: `benchmarks/results/{csv_path.name}`. Command:"
             f" `.venv/bin/{command} --write`.\n\n" + "\n".join(lines),
+            page="selection-scores",
         )
 
 

@@ -142,6 +142,7 @@ def main() -> None:
                     *lines,
                 ]
             ),
+            page="capture",
         )
 
 

@@ -166,7 +166,9 @@ def labels_table(rows: list[dict]) -> list[str]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="one seed, 2 rooms of 6 views; nothing written")
-    parser.add_argument("--write", action="store_true", help="update BENCHMARKS.md and the per-room CSV")
+    parser.add_argument(
+        "--write", action="store_true", help="write the section in docs/experiments and the per-room CSV"
+    )
     args = parser.parse_args()
     seeds, rooms, views = ((0,), 2, 6) if args.quick else (benchmark_seeds("dev", 3), ROOMS, VIEWS)
     height = HEIGHT
@@ -209,7 +211,7 @@ def main() -> None:
     )
     print(body)
     if args.write and not args.quick:
-        write_section("capture_conditions", body)
+        write_section("capture_conditions", body, page="capture")
         RESULTS.mkdir(parents=True, exist_ok=True)
         path = RESULTS / "capture_conditions_rooms.csv"
         with open(path.with_suffix(".tmp"), "w", newline="") as handle:

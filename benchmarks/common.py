@@ -1,4 +1,4 @@
-"""Helpers shared by the benchmark scripts: timing, machine description, BENCHMARKS.md sections."""
+"""Helpers shared by the benchmark scripts: timing, machine description, the experiments' sections."""
 
 from __future__ import annotations
 
@@ -21,7 +21,8 @@ import numpy as np
 from mlc.atomic import write_text_atomic
 
 REPO = Path(__file__).resolve().parent.parent
-BENCHMARKS_MD = REPO / "BENCHMARKS.md"
+BENCHMARKS_MD = REPO / "BENCHMARKS.md"  # the report (benchmarks.report)
+EXPERIMENTS = REPO / "docs" / "experiments"  # the history the report is made from, one page per topic
 
 
 def run_again(module: str, *arguments: str, **options) -> subprocess.CompletedProcess:
@@ -92,19 +93,29 @@ def git_revision() -> str:
         return "unknown"
 
 
-def write_section(name: str, body: str) -> None:
-    """Replace (or append) the section between ``<!-- name:start -->`` and ``<!-- name:end -->``."""
+def stamp() -> str:
+    """When, at which commit and on which machine a section was rendered."""
+    return f"_Measured {date.today().isoformat()} at commit {git_revision()} on {machine()}._"
+
+
+def replace_section(path: Path, name: str, text: str) -> None:
+    """Replace the block between ``<!-- name:start -->`` and ``<!-- name:end -->`` of ``path`` with ``text`` (append it
+    where there is none), atomically."""
     start, end = f"<!-- {name}:start -->", f"<!-- {name}:end -->"
-    stamped = (
-        f"{start}\n_Measured {date.today().isoformat()} at commit {git_revision()} on"
-        f" {machine()}._\n\n{body.strip()}\n{end}"
-    )
-    text = BENCHMARKS_MD.read_text() if BENCHMARKS_MD.exists() else "# Benchmarks\n"
+    block = f"{start}\n{text.strip()}\n{end}"
+    old = path.read_text()
     pattern = re.compile(re.escape(start) + ".*?" + re.escape(end), re.DOTALL)
-    text = pattern.sub(lambda _: stamped, text) if pattern.search(text) else text.rstrip() + "\n\n" + stamped + "\n"
-    temporary = BENCHMARKS_MD.with_suffix(".md.tmp")
-    temporary.write_text(text)
-    os.replace(temporary, BENCHMARKS_MD)
+    new = pattern.sub(lambda _: block, old) if pattern.search(old) else old.rstrip() + "\n\n" + block + "\n"
+    write_text_atomic(path, new)
+
+
+def write_section(name: str, body: str, page: str) -> None:
+    """Write a benchmark's section ``name`` into ``docs/experiments/<page>.md``, stamped."""
+    path = EXPERIMENTS / f"{page}.md"
+    if not path.exists():
+        pages = ", ".join(sorted(p.stem for p in EXPERIMENTS.glob("*.md")))
+        raise FileNotFoundError(f"{path}: no such experiments page (there are: {pages})")
+    replace_section(path, name, f"{stamp()}\n\n{body}")
 
 
 def store_files(paths: Iterable[Path], destination: Path) -> None:
@@ -128,7 +139,7 @@ def points(value: float) -> str:
 
 
 def verdict(met: bool) -> str:
-    """A target's verdict in a BENCHMARKS.md table."""
+    """A target's verdict in a table."""
     return "met" if met else "**MISSED**"
 
 
@@ -154,3 +165,19 @@ def write_rows(path: Path, rows: list[dict]) -> None:
         writer.writeheader()
         writer.writerows(rows)
     partial.replace(path)
+
+
+def cell(text: str) -> int | float | str:
+    """One CSV cell as the value :func:`write_rows` was given: an int, a float or the text."""
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def read_rows(path: Path) -> list[dict]:
+    """The rows :func:`write_rows` wrote, each with the keys it had (an empty cell is a key the row did not have)."""
+    with open(path, newline="") as handle:
+        return [{key: cell(text) for key, text in row.items() if text != ""} for row in csv.DictReader(handle)]

@@ -424,12 +424,13 @@ def main() -> None:
                 write_section(
                     "floor_plan_quality_dev" if args.dev else "floor_plan_quality",
                     quality_section(args.dev, lines, targets),
+                    page="floor-plans",
                 )
         if args.part in ("speed", "all"):
             speed = {"predict": predict_speed(root / "speed"), "served": served_latency(root / "serve")}
             print(json.dumps(speed, indent=1))
             if args.write:
-                write_section("floor_plan_speed", speed_section(speed))
+                write_section("floor_plan_speed", speed_section(speed), page="pipeline")
 
 
 if __name__ == "__main__":

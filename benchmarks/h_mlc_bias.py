@@ -90,7 +90,7 @@ def main() -> None:
         )
     )
     if args.write:
-        write_section("h_mlc_bias", render(results, len(sparse)))
+        write_section("h_mlc_bias", render(results, len(sparse)), page="adaptation")
 
 
 def render(results: dict, rooms: int) -> str:

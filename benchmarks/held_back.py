@@ -151,14 +151,16 @@ def render(results: dict[str, dict]) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--work", type=Path, default=Path(".mlc/selection"))
-    parser.add_argument("--write", action="store_true", help="write BENCHMARKS.md's section and store the scores")
+    parser.add_argument(
+        "--write", action="store_true", help="write the section in docs/experiments and store the scores"
+    )
     args = parser.parse_args()
     for part in ("real_capture", "conditions_adapt"):
         run_part(part, args.work)
     text = render(measure(args.work))
     print(text)
     if args.write:
-        write_section("held_back", text)
+        write_section("held_back", text, page="adaptation")
         store_files(sorted((args.work / "held_back").glob("*.json")), RESULTS)
 
 

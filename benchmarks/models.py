@@ -65,7 +65,7 @@ def main() -> None:
             f"torch {torch.__version__}, {torch.get_num_threads()} threads. Command: `.venv/bin/python"
             " -m benchmarks.models --write`.\n\n" + "\n".join(rows)
         )
-        write_section("models", "## Layout model throughput\n\n" + body)
+        write_section("models", "## Layout model throughput\n\n" + body, page="models")
 
 
 if __name__ == "__main__":

@@ -102,7 +102,7 @@ def main() -> None:
     }
     print(json.dumps(report, indent=1))
     if args.write and not args.quick:
-        write_section("pipeline", render(report, repeats))
+        write_section("pipeline", render(report, repeats), page="pipeline")
 
 
 def render(report: dict, repeats: int) -> str:

@@ -310,11 +310,11 @@ def main() -> None:
     report = {"results": results, "labelled": args.labelled, "rooms_per_task": args.rooms_per_task}
     print(json.dumps(report, indent=1))
     if args.write:
-        write_section(section_name(args.labelled, args.rooms_per_task), render(report))
+        write_section(section_name(args.labelled, args.rooms_per_task), render(report), page="pipeline")
 
 
 def section_name(labelled: bool, rooms_per_task: int) -> str:
-    """BENCHMARKS.md's section: one per kind of room and, besides the default, per rooms per task."""
+    """The experiments section: one per kind of room and, besides the default, per rooms per task."""
     return (
         "pipeline_scale"
         + ("_labelled" if labelled else "")

@@ -196,7 +196,7 @@ def main() -> None:
     (work / "report.json").write_text(json.dumps(report, indent=1))
     print(render(report, size))
     if args.write and not args.quick:
-        write_section("poses", render(report, size))
+        write_section("poses", render(report, size), page="pipeline")
 
 
 def render(report: dict, size: Size) -> str:

@@ -7,7 +7,7 @@ pixel pairs, take the per-column mode of each half (ceiling, floor), blur each h
 lifting (computed once), so only the per-frame voting is compared.
 
     .venv/bin/python -m benchmarks.pseudo_labels            # print the table
-    .venv/bin/python -m benchmarks.pseudo_labels --write    # and update BENCHMARKS.md
+    .venv/bin/python -m benchmarks.pseudo_labels --write    # and write its section in docs/experiments
 """
 
 from __future__ import annotations
@@ -85,7 +85,7 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=1024)
     parser.add_argument("--memory-frames", type=int, default=400)
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--write", action="store_true", help="update BENCHMARKS.md")
+    parser.add_argument("--write", action="store_true", help="write the section in docs/experiments")
     parser.add_argument("--memory-probe", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.memory_probe:
@@ -141,7 +141,7 @@ def main() -> None:
                 memory_line,
             ]
         )
-        write_section("pseudo_labels", "## Multi-view pseudo-labels\n\n" + body)
+        write_section("pseudo_labels", "## Multi-view pseudo-labels\n\n" + body, page="models")
 
 
 if __name__ == "__main__":

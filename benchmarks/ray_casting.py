@@ -305,7 +305,7 @@ TITLES = {
 
 
 def section(part: str, description: str, lines: list[str]) -> str:
-    """A BENCHMARKS.md section of one part: title, what was measured and the command, the table."""
+    """The experiments section of one part: title, what was measured and the command, the table."""
     command = f"Command: `.venv/bin/python -m benchmarks.ray_casting --part {part} --write`."
     return "\n".join([f"## Ray-cast pseudo-labels: {TITLES[part]}", "", f"{description} {command}", "", *lines])
 
@@ -327,7 +327,7 @@ def main() -> None:
         body = {"quality": quality, "cycles": cycles}[args.part](args.work, args.rooms, args.views)
     print(body)
     if args.write:
-        write_section(f"ray_casting_{args.part}", body)
+        write_section(f"ray_casting_{args.part}", body, page="models")
 
 
 if __name__ == "__main__":

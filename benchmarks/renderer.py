@@ -6,7 +6,7 @@ target rooms also under ``--preset real-capture`` (a walk, doorways, tilted imag
 then includes the doorways and the tilt).
 
     .venv/bin/python -m benchmarks.renderer            # print the table
-    .venv/bin/python -m benchmarks.renderer --write    # and update BENCHMARKS.md
+    .venv/bin/python -m benchmarks.renderer --write    # and write its section in docs/experiments
 """
 
 from __future__ import annotations
@@ -60,7 +60,7 @@ def generate_fps(domain: str, height: int, rooms: int, views: int, real_capture:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=12)
-    parser.add_argument("--write", action="store_true", help="update BENCHMARKS.md")
+    parser.add_argument("--write", action="store_true", help="write the section in docs/experiments")
     args = parser.parse_args()
     rows = ["| size | domain | render (median) | generate (whole frames) | target |", "|---|---|---:|---:|---:|"]
     for height, target in TARGETS_FPS.items():
@@ -85,7 +85,7 @@ def main() -> None:
                 *rows,
             ]
         )
-        write_section("renderer", "## Synthetic renderer\n\n" + body)
+        write_section("renderer", "## Synthetic renderer\n\n" + body, page="models")
 
 
 if __name__ == "__main__":

@@ -96,7 +96,7 @@ from mlc.training.self_training import SelfTrainingConfig
 from mlc.training.supervised import ground_truth_fine_tune
 from mlc.training.tuning import Candidate, hold_back_rooms, tune_without_labels
 
-RUNS = Path(__file__).resolve().parent / "results" / "selection" / "runs"  # the runs behind BENCHMARKS.md's tables
+RUNS = Path(__file__).resolve().parent / "results" / "selection" / "runs"  # the runs behind the parts' tables
 
 
 def condition_suffix(conditions: str) -> str:
@@ -323,7 +323,7 @@ def main() -> None:
     body = render(args.part, runs, None if args.stored else time.perf_counter() - start)
     print(body)
     if args.write and args.part != "quick":
-        write_section(f"selection_{args.part}", body)
+        write_section(f"selection_{args.part}", body, page="selection-parts")
         store_runs(args.part, args.work)
 
 

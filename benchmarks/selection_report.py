@@ -1,4 +1,4 @@
-"""A part of :mod:`benchmarks.selection` as its section of BENCHMARKS.md."""
+"""A part of :mod:`benchmarks.selection` as its section of docs/experiments/selection-parts.md."""
 
 from __future__ import annotations
 
@@ -67,8 +67,8 @@ def what_ran(capture: Capture) -> str:
 
 
 def render(part: str, runs: list[dict], seconds: float | None) -> str:
-    """The part's section of BENCHMARKS.md; ``seconds`` is how long this invocation took, None where its tables are
-    rendered again from stored runs."""
+    """The part's section of docs/experiments/selection-parts.md; ``seconds`` is how long this invocation took, None
+    where its tables are rendered again from stored runs."""
     captures, seeds = PARTS[part]
     invocation = "rendered again from the stored runs" if seconds is None else f"this invocation {seconds / 60:.0f} min"
     partial = (

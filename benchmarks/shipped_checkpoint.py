@@ -3,7 +3,7 @@
 Generates labelled source-domain rooms (training, validation), pre-trains the CPU HorizonNet
 configuration on them, stores the best epoch in float16 as the package's default checkpoint,
 then evaluates it on fresh source-domain and target-domain test rooms and writes the figures
-into BENCHMARKS.md.
+into docs/experiments/models.md.
 
     .venv/bin/python -m benchmarks.shipped_checkpoint --write          # about 30 min on 2 cores
     .venv/bin/python -m benchmarks.shipped_checkpoint --evaluate-only --write
@@ -37,7 +37,7 @@ def main() -> None:
     parser.add_argument("--test-rooms", type=int, default=20)
     parser.add_argument("--epochs", type=int, default=40)
     parser.add_argument("--evaluate-only", action="store_true")
-    parser.add_argument("--write", action="store_true", help="update BENCHMARKS.md")
+    parser.add_argument("--write", action="store_true", help="write the section in docs/experiments")
     args = parser.parse_args()
     source, tests = args.work / "source", args.work / "tests"
     synth = ["--views", str(args.views), "--height", "256"]
@@ -106,7 +106,7 @@ def main() -> None:
             ),
         ]
     )
-    write_section("shipped_checkpoint", "## Shipped checkpoint (source-domain pre-training)\n\n" + body)
+    write_section("shipped_checkpoint", "## Shipped checkpoint (source-domain pre-training)\n\n" + body, page="models")
 
 
 if __name__ == "__main__":

@@ -191,6 +191,7 @@ def main() -> None:
                     *lines,
                 ]
             ),
+            page="capture",
         )
 
 

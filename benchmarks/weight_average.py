@@ -134,12 +134,14 @@ def render(results: dict[str, dict[int, dict]]) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--work", type=Path, default=Path(".mlc/selection"))
-    parser.add_argument("--write", action="store_true", help="write BENCHMARKS.md's section and store the 2D IoU")
+    parser.add_argument(
+        "--write", action="store_true", help="write the section in docs/experiments and store the 2D IoU"
+    )
     args = parser.parse_args()
     text = render(measure(args.work))
     print(text)
     if args.write:
-        write_section("weight_average", text)
+        write_section("weight_average", text, page="adaptation")
         store_files(sorted((args.work / "weight_average").glob("*.json")), RESULTS)
 
 

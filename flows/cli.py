@@ -188,7 +188,10 @@ def adapt(
         int,
         typer.Option(
             min=0,
-            help="Fine-tuning epochs per configuration (10 measured against 6: BENCHMARKS.md, part default_adapt).",
+            help=(
+                "Fine-tuning epochs per configuration (10 measured against 6: docs/experiments/selection-parts.md,"
+                " part default_adapt)."
+            ),
         ),
     ] = ADAPT_EPOCHS,
     lr: Annotated[
@@ -244,7 +247,7 @@ def adapt(
                 "Self-training rounds: re-label with the selected model and fine-tune again, while the selection score"
                 " improves (measured on dev seeds with free_space at 40 x 6 and 16 x 24 views: the score improved in"
                 " every round, and 3 rounds of 3 epochs held out 3.3 and 1.1 points below one round of 10,"
-                " BENCHMARKS.md, part rounds_free_space)."
+                " docs/experiments/selection-parts.md, part rounds_free_space)."
             ),
         ),
     ] = 1,
@@ -263,8 +266,8 @@ def adapt(
             help=(
                 "Pull the weights back towards the starting checkpoint's after every step, lr x this of the way"
                 " (0, free, is the default; on dev, 30 kept 3.3 more points of held-out 2D IoU on walked, cluttered"
-                " captures with doorways and cost clean captures 1.6 on the adapted rooms: BENCHMARKS.md, parts"
-                " anchored and anchored_exact)."
+                " captures with doorways and cost clean captures 1.6 on the adapted rooms:"
+                " docs/experiments/selection-parts.md, parts anchored and anchored_exact)."
             )
         ),
     ] = ADAPT_ANCHOR_DECAY,

@@ -62,8 +62,8 @@ def predict(
         str,
         typer.Option(
             help=(
-                "The consensus whose votes make a room's footprint: median (the default, measured best: BENCHMARKS.md),"
-                " mean, mode or ray_casting."
+                "The consensus whose votes make a room's footprint: median (the default, measured best:"
+                " docs/experiments/floor-plans.md), mean, mode or ray_casting."
             )
         ),
     ] = LAYOUT_AGGREGATE,

@@ -1,6 +1,6 @@
 """How the flow's tasks run: their cache policy and retries, and per-room stages in chunks of rooms.
 
-A task run costs Prefect about 25 ms even when it comes from the cache (BENCHMARKS.md, growth),
+A task run costs Prefect about 25 ms even when it comes from the cache (docs/experiments/pipeline.md, building scale),
 so a per-room stage runs ``ROOMS_PER_TASK`` rooms to a task and keeps per-room semantics inside
 it: each room's rows carry that room's key (:func:`flows.keys.room_rows_key`), a task whose
 rooms all still have their rows may come from the cache, and a task that runs computes only the

@@ -35,7 +35,7 @@ COLUMN_STEP = 8
 # A point farther than this log ratio from another frame's wall is a wall that frame does not see.
 MISS_CAP = 0.1
 # The weight of the squared log ratio to the written height, against the mean capped squared residual: chosen
-# on the dev seeds (BENCHMARKS.md, camera heights).
+# on the dev seeds (docs/experiments/capture.md, camera heights).
 WRITTEN_PULL = 0.5
 SWEEPS = 3
 

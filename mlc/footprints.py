@@ -36,7 +36,7 @@ from mlc.walls import fit_walls
 CORNER_TOLERANCE = 0.03
 # LAYOUT_AGGREGATE (mlc.recipe), the consensus whose votes, with each frame's own walls (voting_boundaries), make a
 # room's footprint, was measured before the frames' own walls joined it, on the champions of the target domain
-# (BENCHMARKS.md, floor plans; dev seeds 0-2): mean footprint 2D IoU 70.3% with the median, 70.2
+# (docs/experiments/floor-plans.md; dev seeds 0-2): mean footprint 2D IoU 70.3% with the median, 70.2
 # ray casting, 70.1 the mean, 69.8 the frames' own boundaries, 68.0 the mode (adaptation's
 # default, whose row-resolution histogram costs a footprint most where views disagree).
 
@@ -119,7 +119,7 @@ def voting_boundaries(
     The consensus brings in walls a frame cannot see behind its furniture, but where other frames cannot see a
     wall this one sees (the inner walls of a U room's notch, seen from one arm) their re-projected walls lie
     beyond it and pull the consensus out; a wall a frame sees in front of it stands. Chosen on the dev seeds
-    (BENCHMARKS.md, floor plans): corner F1 within 15 cm 0.94 against the consensus's 0.84 on source rooms, median
+    (docs/experiments/floor-plans.md): corner F1 within 15 cm 0.94 against the consensus's 0.84 on source rooms, median
     footprint IoU 0.685 against 0.669 on the target champions."""
     if aggregate is None:
         return phi_coords

@@ -21,7 +21,7 @@ def best_device() -> torch.device:
 
 def channels_last(images: torch.Tensor, device: torch.device) -> torch.Tensor:
     """A batch ``(N, 3, H, W)`` on ``device`` in channels-last memory order, which the convolutions take 1.5 times
-    faster on the CPU (BENCHMARKS.md, layouts), to within 1e-6 of the same outputs."""
+    faster on the CPU (docs/experiments/pipeline.md, layouts), to within 1e-6 of the same outputs."""
     return images.to(device).contiguous(memory_format=torch.channels_last)
 
 

@@ -15,7 +15,7 @@ keeps the closest surface along each ray instead.
    depth is where the wall through it (the direction of its frame's boundary at that column)
    crosses the ray, not its projection on the ray (the published depth), which sits in front of
    or behind the wall wherever the ray meets it obliquely: on exact input the crossing is exact
-   (BENCHMARKS.md "Ray-cast pseudo-labels: member depth"). Each ray with members casts one
+   (docs/experiments/models.md, "Ray-cast pseudo-labels: member depth"). Each ray with members casts one
    point, at the median member depth; the union over all cameras replaces X. Points along a wall
    seen by several cameras pull together; isolated ones die out.
 3. Per frame, each column's ray is cast into the final X and the depth of the **closest
@@ -76,13 +76,13 @@ class RayCastingConfig:
     # wherever the ray meets it obliquely.)
     surface_gap: float = 0.05
     # ... and a surface is at least this many points: with a model's scattered boundaries, a lone
-    # point in front of the wall would otherwise pull the label inwards (measured in BENCHMARKS.md).
+    # point in front of the wall would otherwise pull the label inwards (measured: docs/experiments/models.md).
     surface_members: int = 3
     # What the consensus starts from: the per-column median pseudo-labels (better on the shipped
-    # model's predictions in BENCHMARKS.md "Ray-cast pseudo-labels: quality") or the predictions.
+    # model's predictions in docs/experiments/models.md, "Ray-cast pseudo-labels: quality") or the predictions.
     start: Literal["median", "predictions"] = "median"
     # A member's depth: where its own wall crosses the ray, or its projection on the ray (the
-    # published depth; BENCHMARKS.md "Ray-cast pseudo-labels: member depth").
+    # published depth; docs/experiments/models.md, "Ray-cast pseudo-labels: member depth").
     member_depth: Literal["crossing", "projection"] = "crossing"
     ceiling_near: float = 2.0  # columns whose floor point is this close (camera heights) give the ceiling height
 

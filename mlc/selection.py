@@ -131,7 +131,7 @@ SELECTION_SCORES: Mapping[str, RoomScore] = {
     "vote_spread": vote_spread,
     "free_space": free_space_intrusion,
 }
-# Chosen on the dev seeds (BENCHMARKS.md, parts `default_recipe` and `adversarial`): it picked as well as
+# Chosen on the dev seeds (docs/experiments: part `default_recipe` and the adversarial suite): it picked as well as
 # vote_spread or better in every run of both regimes, and no consistent-but-wrong layout fools it.
 DEFAULT_SELECTION = "free_space"
 

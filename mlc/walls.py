@@ -42,7 +42,7 @@ class WallFit:
     direction share one; ``square_degrees``: families this close to orthogonal are made orthogonal;
     ``penalty`` (an area, in units squared): what one wall more must save in the area where the room
     and its evidence disagree; ``min_iou``: the fit's least IoU with the outline before it falls
-    back. Chosen on the dev seeds (BENCHMARKS.md, floor plans)."""
+    back. Chosen on the dev seeds (docs/experiments/floor-plans.md)."""
 
     split: float = 0.06
     min_wall: float = 0.12

@@ -56,6 +56,7 @@ def test_importing_every_library_module_loads_neither_prefect_nor_mlflow():
 # docstring says why they are long.
 MAX_MODULE_LINES = 400
 MAX_FUNCTION_LINES = 60
+MAX_SCRIPT_LINES = 500  # a benchmark or a test file: one topic a reader can hold
 LONG_REASON = "Long because"
 
 
@@ -96,3 +97,12 @@ def test_modules_and_functions_stay_readable():
     }
     assert {path: source.count("\n") for path, source in sources.items() if source.count("\n") > MAX_MODULE_LINES} == {}
     assert {path: found for path, source in sources.items() if (found := overlong(source))} == {}
+
+
+def test_benchmarks_and_tests_stay_readable():
+    lengths = {
+        str(path.relative_to(MLC.parent)): path.read_text().count("\n")
+        for folder in (MLC.parent / "benchmarks", MLC.parent / "tests")
+        for path in sorted(folder.glob("*.py"))
+    }
+    assert {path: length for path, length in lengths.items() if length > MAX_SCRIPT_LINES} == {}

@@ -144,7 +144,7 @@ def resolve_checkpoint(spec: str | Path | None) -> Path:
         if not SHIPPED_CHECKPOINT.is_file():
             raise CheckpointError(
                 f"the shipped checkpoint is missing at {SHIPPED_CHECKPOINT}; pass --checkpoint or rebuild it (see"
-                " BENCHMARKS.md)"
+                " docs/experiments/models.md)"
             )
         return SHIPPED_CHECKPOINT
     if str(spec).startswith("models:/"):

@@ -12,7 +12,7 @@ Shading groups the pixels by the patch they show (one material on one plane) wit
 that each material is evaluated on a slice rather than under a mask of the whole image, and the
 lights are summed in one compiled pass (numba): together with the compiled noise of
 :mod:`mlc.synth.textures`, about twice the frames per second of masks and numpy temporaries, with
-the same pixels (BENCHMARKS.md "Synthetic renderer").
+the same pixels (docs/experiments/models.md, "Synthetic renderer").
 """
 
 from __future__ import annotations

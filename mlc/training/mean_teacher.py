@@ -9,7 +9,7 @@ SSLayout360 adds the supervised L1 loss on labelled source frames, one source ba
 batch. Selection is the same as 360-MLC's: the epoch with the lowest H_MLC on the training rooms.
 
 Batch norm keeps the pre-trained statistics in both networks (``freeze_batch_norm``), measured on
-dev seed 0 (BENCHMARKS.md, part mean_teacher_rates): statistics re-estimated on the adapted rooms'
+dev seed 0 (docs/experiments/selection-parts.md, part mean_teacher_rates): statistics re-estimated on the adapted rooms'
 images alone, without a weight update, cost 0.9 (40 rooms x 6 views) and 2.9 (16 x 24) points of
 held-out 2D IoU, and the consistency loss never won them back (360-MLC's fine-tune keeps its
 re-estimated ones: frozen, its dense run averaged 2 points less). Perturbing both views and copying

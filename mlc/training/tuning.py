@@ -10,7 +10,7 @@ the scores are comparable, and the lowest wins. Ground truth plays no part.
 With ``held_back``, a share of the rooms is kept out of every candidate's training and only those
 rooms are scored: the pick is then the checkpoint that agrees with itself best on rooms it never
 trained on, whose score a fine-tune that fits its own rooms while it loses others fools less
-(BENCHMARKS.md: on the next building's own rooms, section ``held_back``, a walk's pick kept +7.0
+(docs/experiments/adaptation.md: on the next building's own rooms, section ``held_back``, a walk's pick kept +7.0
 points of held-out 2D IoU against +1.3; holding back 4 of the capture's 20 rooms, part
 ``held_back_adapt``, gained +2.1 [-1.1, +5.1] under a walk and nothing on exact captures, so it is
 not the default).
@@ -119,7 +119,7 @@ def tune_without_labels(
     that no candidate trains on and that alone are scored; 0 trains on and scores them all. Held
     back, a round's starting model is not a candidate: on rooms nobody adapted to, ``free_space``
     ranked the pre-trained model first in 44-100% of the halvings measured (its boundaries too near,
-    which contradicts no other frame) while it was never the best (BENCHMARKS.md, ``held_back``).
+    which contradicts no other frame) while it was never the best (docs/experiments/adaptation.md, ``held_back``).
     """
     check_candidates(candidates, held_back)
     trained, scored = hold_back_rooms(rooms, held_back) if held_back else (rooms, rooms)
