@@ -93,8 +93,11 @@ def git_revision() -> str:
         return "unknown"
 
 
-def stamp() -> str:
-    """When, at which commit and on which machine a section was rendered."""
+def stamp(stored: bool = False) -> str:
+    """When, at which commit and on which machine a section was measured; for one ``stored`` (rendered again from
+    stored results, which name their own commits) when and at which commit it was rendered."""
+    if stored:
+        return f"_Rendered {date.today().isoformat()} at commit {git_revision()} from the stored results._"
     return f"_Measured {date.today().isoformat()} at commit {git_revision()} on {machine()}._"
 
 
@@ -109,13 +112,13 @@ def replace_section(path: Path, name: str, text: str) -> None:
     write_text_atomic(path, new)
 
 
-def write_section(name: str, body: str, page: str) -> None:
-    """Write a benchmark's section ``name`` into ``docs/experiments/<page>.md``, stamped."""
+def write_section(name: str, body: str, page: str, stored: bool = False) -> None:
+    """Write a benchmark's section ``name`` into ``docs/experiments/<page>.md``, stamped (:func:`stamp`)."""
     path = EXPERIMENTS / f"{page}.md"
     if not path.exists():
         pages = ", ".join(sorted(p.stem for p in EXPERIMENTS.glob("*.md")))
         raise FileNotFoundError(f"{path}: no such experiments page (there are: {pages})")
-    replace_section(path, name, f"{stamp()}\n\n{body}")
+    replace_section(path, name, f"{stamp(stored)}\n\n{body}")
 
 
 def store_files(paths: Iterable[Path], destination: Path) -> None:

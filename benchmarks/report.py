@@ -21,8 +21,9 @@ import numpy as np
 from benchmarks import adversarial, camera_heights, floor_plan, upright
 from benchmarks.common import BENCHMARKS_MD, REPO, points, read_rows, replace_section
 from benchmarks.selection import run_part
-from benchmarks.selection_tables import paired_rooms, picks_against, seed_means
-from benchmarks.selection_targets import over_seeds
+from benchmarks.selection_tables import ceiling_table, over_seeds, paired_rooms, picks_against, seed_means
+from mlc.recipe import ADAPT_LEARNING_RATE
+from mlc.selection import DEFAULT_SELECTION
 
 RESULTS = REPO / "benchmarks" / "results"
 
@@ -115,6 +116,22 @@ def differences_table(work: Path = RESULTS / "selection") -> list[str]:
     return lines
 
 
+# The runs whose picks the ceiling table explains: the captures under each condition, dev (where the cause was looked
+# for) and test (the reported runs), each run once.
+CEILING_PARTS = {"dev": ("conditions_adapt", "real_capture"), "test": ("test_real_capture_upright",)}
+
+
+def ceiling(split: str, work: Path = RESULTS / "selection") -> list[str]:
+    """:func:`benchmarks.selection_tables.ceiling_table` over the runs of :data:`CEILING_PARTS`'s ``split``, at the
+    default rate."""
+    runs = {}
+    for part in CEILING_PARTS[split]:
+        for run in run_part(part, work, train=False):
+            if run["lr"] == ADAPT_LEARNING_RATE:
+                runs.setdefault((run["capture"], run["seed"]), run)
+    return ceiling_table(list(runs.values()), DEFAULT_SELECTION)
+
+
 def stored(name: str) -> list[dict]:
     return read_rows(RESULTS / name)
 
@@ -124,6 +141,8 @@ def tables() -> dict[str, list[str]]:
     return {
         "adaptation": adaptation_table(),
         "differences": differences_table(),
+        "ceiling_dev": ceiling("dev"),
+        "ceiling_test": ceiling("test"),
         "floor_plans": floor_plan.summary_rows([r for r in stored("floor_plan_rooms.csv") if r["plan"] == "walls"]),
         "upright": upright.summary_lines(stored("upright_frames.csv")),
         "camera_heights": camera_heights.summary_lines(stored("camera_heights_frames.csv")),

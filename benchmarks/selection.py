@@ -323,7 +323,7 @@ def main() -> None:
     body = render(args.part, runs, None if args.stored else time.perf_counter() - start)
     print(body)
     if args.write and args.part != "quick":
-        write_section(f"selection_{args.part}", body, page="selection-parts")
+        write_section(f"selection_{args.part}", body, page="selection-parts", stored=args.stored)
         store_runs(args.part, args.work)
 
 

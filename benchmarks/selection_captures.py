@@ -153,6 +153,14 @@ ANCHOR_DECAYS = (10.0, 30.0, 100.0)  # part anchored
 EXACT_ANCHOR_DECAY = 30.0  # part anchored_exact: the best of part anchored when it held 10 and 30
 
 
+# The upright preset with part anchored's anchor (dev's best strength under the preset): part test_anchored.
+ANCHORED_UPRIGHT_PRESET = replace(
+    UPRIGHT_PRESET,
+    name=f"real-capture upright, mode+L1, anchor {EXACT_ANCHOR_DECAY:g}",
+    anchor_decay=EXACT_ANCHOR_DECAY,
+)
+
+
 # The supervised bound at the same rate and budget: the labels with L1.
 BOUND = tuple(
     replace(adapt_recipe(f"{regime}, supervised", rooms, views, epochs=10), method="supervised")

@@ -8,6 +8,7 @@ from dataclasses import replace
 from benchmarks.protocol import benchmark_seeds
 from benchmarks.selection_captures import (
     ANCHOR_DECAYS,
+    ANCHORED_UPRIGHT_PRESET,
     BOUND,
     CAPTURED,
     DEFAULT_ADAPT,
@@ -157,6 +158,11 @@ PARTS: dict[str, tuple[tuple[Capture, ...], tuple[int, ...]]] = {
         (CAPTURED["exact"], CAPTURED["real-capture"], UPRIGHT_PRESET),
         benchmark_seeds("test", 5),
     ),
+    # Issue 42, item 3: why the pick is far from the best checkpoint held out under the preset was found on dev (parts
+    # real_capture and conditions_adapt: the checkpoint best on the adapted rooms themselves, picked with their labels,
+    # is as far; BENCHMARKS.md "Why the pick misses"), and the anchor was the one change that brought the pick near it
+    # there (part anchored, strength 30): the same on the test seeds, beside the upright preset free.
+    "test_anchored": ((UPRIGHT_PRESET, ANCHORED_UPRIGHT_PRESET), benchmark_seeds("test", 5)),
     # Issue 26, item 2: mlc adapt under each of the two conditions that cost the labels most (part capture_conditions),
     # alone, beside the exact capture of real_capture (the same runs), held out on the same shifted rooms.
     "conditions_adapt": ((CAPTURED["exact"], CAPTURED["doorways"], CAPTURED["walk"]), DEV),

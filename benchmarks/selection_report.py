@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from benchmarks.capture_conditions import REFERENCE
 from benchmarks.selection_captures import (
+    ANCHORED_UPRIGHT_PRESET,
     CAPTURED,
     EPOCH_BUDGET,
     HEIGHT,
@@ -17,6 +18,7 @@ from benchmarks.selection_tables import (
     budget_table,
     candidate_summary,
     candidate_table,
+    ceiling_table,
     gain_table,
     interval_table,
     methods_table,
@@ -95,7 +97,8 @@ def render(part: str, runs: list[dict], seconds: float | None) -> str:
                 " correlation of the score with GT 2D IoU across one run's checkpoints (negative is right)."
                 " Fine-tuning time summed over the runs"
                 f" {sum(r['training_s'] for r in runs) / 60:.0f} min (scoring every checkpoint comes on top;"
-                f" {invocation}). Command: `.venv/bin/python -m benchmarks.selection --part {part} --write`."
+                f" {invocation}). Runs recorded at commits {', '.join(sorted({r['commit'] for r in runs}))}."
+                f" Command: `.venv/bin/python -m benchmarks.selection --part {part} --write`."
             ),
             "",
             "Selection candidates over all runs of the part:",
@@ -163,6 +166,29 @@ def render(part: str, runs: list[dict], seconds: float | None) -> str:
                     *upright_targets_table(runs, DEFAULT_SELECTION, UPRIGHT_PRESET.name, CAPTURED["real-capture"].name),
                 ]
                 if part == "test_real_capture_upright"
+                else []
+            ),
+            *(
+                [
+                    "",
+                    "Issue 42's targets with the anchor (on the test seeds):",
+                    "",
+                    *upright_targets_table(runs, DEFAULT_SELECTION, ANCHORED_UPRIGHT_PRESET.name, UPRIGHT_PRESET.name),
+                ]
+                if part == "test_anchored"
+                else []
+            ),
+            *(
+                [
+                    "",
+                    (
+                        "Where the pick falls against what the adapted rooms can show (the checkpoint best on them,"
+                        " chosen with their labels):"
+                    ),
+                    "",
+                    *ceiling_table(runs, DEFAULT_SELECTION),
+                ]
+                if part in ("test_real_capture_upright", "test_anchored")
                 else []
             ),
             *(

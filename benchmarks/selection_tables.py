@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from benchmarks.common import points, spearman
-from benchmarks.protocol import Interval, paired_interval
+from benchmarks.protocol import Interval, paired_interval, seed_interval
 from benchmarks.selection_captures import CANDIDATES, METHODS
 from mlc.pseudo_labels import AGGREGATES
 from mlc.selection import lowest_score
@@ -130,6 +130,11 @@ def signed(interval: Interval) -> str:
     return f"{points(interval.mean)} [{points(interval.low)}, {points(interval.high)}]"
 
 
+def over_seeds(values: list[float]) -> str:
+    """Points per seed as their mean with its 95% t interval over the seeds (the seed as the unit)."""
+    return signed(seed_interval(values))
+
+
 def paired_rooms(runs: list[dict], capture: str, candidate: str) -> dict[str, dict[int, tuple[list, list]]]:
     """Per seed of ``capture``, room by room: ``held_out`` and ``adapted`` (the pick of ``candidate`` over the seed's
     epochs and learning rates, and the pre-trained model), ``below`` (the oracle checkpoint and the pick) and ``blind``
@@ -177,15 +182,16 @@ def interval_table(runs: list[dict], candidate: str) -> list[str]:
     """Per capture, pooled over its seeds and their rooms: the gain of ``candidate``'s pick (over the epochs and
     learning rates of each seed) on held-out and adapted rooms, how far it falls below the oracle checkpoint and how
     far it is above the fine-tuned checkpoints' mean, each a paired difference room by room with its 95% bootstrap
-    interval (:mod:`benchmarks.protocol`)."""
+    interval (:mod:`benchmarks.protocol`); and the gains with their t intervals over the seeds, the seed as the unit
+    (with three to five seeds the bootstrap over seeds and rooms is the narrower)."""
     lines = [
         (
             f"| capture | seeds | held-out gain of the `{candidate}` pick, points [95% interval] | per seed |"
             " adapted-room gain [95% interval] | per seed | pick below the oracle [95% interval] | held-out: pick"
             " minus the fine-tuned checkpoints' mean [95% interval] | per seed | standard error of one seed's"
-            " held-out gain |"
+            " held-out gain | held-out gain, 95% t interval over seeds | adapted-room gain, over seeds |"
         ),
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for capture in dict.fromkeys(r["capture"] for r in runs):
         pairs = paired_rooms(runs, capture, candidate)
@@ -198,7 +204,8 @@ def interval_table(runs: list[dict], candidate: str) -> list[str]:
             f"| {capture} | {', '.join(map(str, pairs['held_out']))} | {signed(pooled(pairs['held_out']))} |"
             f" {per_seed('held_out')} | {signed(pooled(pairs['adapted']))} | {per_seed('adapted')} |"
             f" {signed(pooled(pairs['below']))} | {signed(pooled(pairs['blind']))} | {per_seed('blind')} |"
-            f" {100 * np.median(errors):.1f} (median) |"
+            f" {100 * np.median(errors):.1f} (median) | {over_seeds(seed_means(pairs['held_out']))} |"
+            f" {over_seeds(seed_means(pairs['adapted']))} |"
         )
     return lines
 
@@ -361,5 +368,42 @@ def methods_table(runs: list[dict], candidate: str) -> list[str]:
             f" {' | '.join(f'{percent(picked[m])} ({100 * (picked[m] - before):+.1f})' for m in METHODS)} |"
             f" {100 * (picked['360-MLC'] - picked['SSLayout360-ST']):+.1f} |"
             f" {(picked['360-MLC'] - before) / (bound - before):.0%} |"
+        )
+    return lines
+
+
+def ceiling_table(runs: list[dict], candidate: str) -> list[str]:
+    """Per capture: how far the pick by ``candidate`` falls below the best checkpoint held out, and how far the
+    checkpoint best on the adapted rooms themselves falls (chosen with their labels: the most any score computed on the
+    adapted rooms can aim for), per seed and in the median seed, beside the rank correlation of adapted-room and
+    held-out 2D IoU over the fine-tuned checkpoints. Where that correlation is near zero or below, the next building's
+    best checkpoint is not one the adapted rooms can point to."""
+    lines = [
+        (
+            f"| capture | seeds | `{candidate}` pick below the best checkpoint held out, points per seed (median) |"
+            " best checkpoint on the adapted rooms below it, per seed (median) | Spearman of adapted-room with"
+            " held-out 2D IoU over the fine-tuned checkpoints, per seed |"
+        ),
+        "|---|---|---|---|---|",
+    ]
+    for capture in dict.fromkeys(r["capture"] for r in runs):
+        by_seed = {r["seed"]: [] for r in runs if r["capture"] == capture}
+        for run in runs:
+            if run["capture"] == capture:
+                by_seed[run["seed"]] += run["epochs"]
+        below_pick, below_adapted, ranks = [], [], []
+        for checkpoints in by_seed.values():
+            best = max(row["held_out_iou_2d"] for row in checkpoints)
+            below_pick.append(best - pick(checkpoints, candidate)["held_out_iou_2d"])
+            below_adapted.append(best - max(checkpoints, key=lambda row: row["adapted_iou_2d"])["held_out_iou_2d"])
+            tuned = [row for row in checkpoints if row["epoch"] > 0]
+            ranks.append(spearman([row["adapted_iou_2d"] for row in tuned], [row["held_out_iou_2d"] for row in tuned]))
+
+        def gaps(values: list[float]) -> str:
+            return f"{' / '.join(percent(v) for v in values)} ({percent(float(np.median(values)))})"
+
+        lines.append(
+            f"| {capture} | {', '.join(map(str, by_seed))} | {gaps(below_pick)} | {gaps(below_adapted)} |"
+            f" {' / '.join(f'{r:+.2f}' for r in ranks)} |"
         )
     return lines

@@ -7,7 +7,7 @@ import numpy as np
 
 from benchmarks.common import points, verdict
 from benchmarks.protocol import seed_interval
-from benchmarks.selection_tables import paired_rooms, pooled, seed_means, signed
+from benchmarks.selection_tables import over_seeds, paired_rooms, pooled, seed_means, signed
 
 # Issue 25's targets for mlc adapt's defaults on the test seeds: the held-out gain's mean and its interval's lower end
 # per regime (the first word of a capture's name), the adapted rooms' mean gain, and the pick's distance to the oracle.
@@ -111,12 +111,6 @@ def capture_targets_table(runs: list[dict], candidate: str, preset: str, exact: 
 # Issue 42's targets for the preset turned upright: adapted-room and held-out gains, and the pick's distance from the
 # best checkpoint held out in the median run.
 UPRIGHT_ADAPTED_TARGET, UPRIGHT_HELD_OUT_TARGET, UPRIGHT_PICK_GAP = 0.16, 0.08, 0.02
-
-
-def over_seeds(values: list[float]) -> str:
-    """Points per seed as their mean with its 95% t interval over the seeds."""
-    interval = seed_interval(values)
-    return f"{points(interval.mean)} [{points(interval.low)}, {points(interval.high)}]"
 
 
 def upright_targets_table(runs: list[dict], candidate: str, upright: str, unaligned: str) -> list[str]:

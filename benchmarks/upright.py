@@ -27,14 +27,13 @@ import cv2
 import numpy as np
 
 from benchmarks.common import seed_arguments, write_rows, write_section
-from mlc.geometry import pose_matrix
 from mlc.inference import predict_panoramas
 from mlc.metrics import layout_metrics
 from mlc.models.checkpoints import SHIPPED_CHECKPOINT, load_horizonnet
 from mlc.scenes import load_split
+from mlc.scenes.corner_annotations import corner_layout_boundaries, read_corner_layout
 from mlc.scenes.images import read_rgb
 from mlc.synth.generate import SynthConfig, condition_stream, generate_dataset
-from mlc.synth.layout import footprint_boundaries
 from mlc.upright import estimate_tilt, rotate_panorama, tilt_rotation, upright_panorama
 
 ROOMS, VIEWS, HEIGHT, TILT_DEG = 8, 6, 256, 2.0
@@ -46,14 +45,8 @@ ANNOTATION = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "real
 
 def photo_truth(columns: int) -> tuple[np.ndarray, float]:
     """The photograph's annotated walls as boundaries ``(2, columns)`` and its camera height."""
-    annotation = json.loads(ANNOTATION.read_text())
-    points = annotation["layoutPoints"]["points"]
-    theta = np.array([2 * np.pi * (p["coords"][0] - 0.5) for p in points])
-    distance = np.array([np.hypot(p["xyz"][0], p["xyz"][2]) for p in points])
-    footprint = np.stack([distance * np.sin(theta), distance * np.cos(theta)], axis=1)
-    cam_h = annotation["cameraHeight"]
-    pose = pose_matrix(np.eye(3), (0, -cam_h, 0))
-    return footprint_boundaries(footprint, pose, cam_h, annotation["layoutHeight"], columns), cam_h
+    layout = read_corner_layout(ANNOTATION)
+    return corner_layout_boundaries(layout, columns), layout.cam_h
 
 
 def synthetic_rows(root: Path, domain: str, seed: int) -> list[dict]:

@@ -125,6 +125,7 @@ def test_the_interval_table_pairs_each_room_with_itself():
         "-5.0 [-5.0, -5.0]",
         "-5.0 / -5.0",
     ]
+    assert cells[10:] == ["+10.0 [+10.0, +10.0]", "+20.0 [+20.0, +20.0]"]  # the seeds agree: no width
 
 
 def test_the_epoch_budget_compares_each_run_with_its_own_first_epochs():

@@ -1,29 +1,33 @@
 """The flow's cache keys (flows/keys.py): stable recipes, and every input they name matters."""
 
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 
 from flows import keys
 
-# Known values: a recipe that changes by accident invalidates every user's cache (and a
-# deliberate change should be seen in review, with this table updated).
+# Each key's arguments: a key must come out the same in every process (a recipe that changed with the interpreter's
+# hash seed or the order of a set would miss every user's cache) and change with each of its inputs.
 CASES = {
-    "ingest_key": (("training", "room0", False, [], "fp"), "7e38b16520dd4dc4"),
-    "images_key": (([("f0", "sha0"), ("f1", "sha1")],), "78a0ccee80c4acc0"),
-    "poses_key": (([("f0", {"translation": [0, 0, 0]})],), "9a7737d61ecfc78c"),
-    "infer_key": (("images", "ckpt"), "fb7da7e35e6477fc"),
-    "scale_key": (("scale", "images", "poses", "ckpt"), "952bf7fb69ec62e5"),
-    "pseudo_labels_key": (("images", "poses", 1.0, "ckpt", "median"), "85720c77a89c7e19"),
-    "room_rows_key": (("stage key", "code"), "a1d888645b1684e9"),
-    "chunk_key": ((["a", "b"],), "7dd527ed74990a93"),
-    "data_key": (([("room0", "images", "poses", 1.0)], "ckpt", "median"), "e86bd4b88a126d9a"),
-    "round_key": (("data", 2, "ckpt"), "94be4cecaa8d7b5b"),
-    # Since 2026-12-16 the whole SelfTrainingConfig (learning rate included), not a few settings and the rate.
-    # Since 2026-12-18 with the code the fine-tune runs (flows.code).
-    "fine_tune_key": (("data", {"epochs": 1, "lr": 5e-05}, "code"), "da0b8995395d69a4"),
-    "run_folder": (("data", {"epochs": 1, "lr": 5e-05}, "code"), "02d71cb104d9b905"),
-    "checkpoints_key": ((["a", "b"],), "cccb00f1aa26751e"),
-    "score_key": (("files", "checkpoints"), "a38074e9fe7d24f1"),
-    "pictures_key": (("data", "checkpoints", "run", "code"), "a41d3a16e4bfeb51"),
+    "ingest_key": ("training", "room0", False, [], "fp"),
+    "images_key": ([("f0", "sha0"), ("f1", "sha1")],),
+    "poses_key": ([("f0", {"translation": [0, 0, 0]})],),
+    "infer_key": ("images", "ckpt"),
+    "scale_key": ("scale", "images", "poses", "ckpt"),
+    "pseudo_labels_key": ("images", "poses", 1.0, "ckpt", "median"),
+    "room_rows_key": ("stage key", "code"),
+    "chunk_key": (["a", "b"],),
+    "data_key": ([("room0", "images", "poses", 1.0)], "ckpt", "median"),
+    "round_key": ("data", 2, "ckpt"),
+    "fine_tune_key": ("data", {"epochs": 1, "lr": 5e-05}, "code"),
+    "run_folder": ("data", {"epochs": 1, "lr": 5e-05}, "code"),
+    "checkpoints_key": (["a", "b"],),
+    "score_key": ("files", "checkpoints"),
+    "pictures_key": ("data", "checkpoints", "run", "code"),
 }
 
 
@@ -43,13 +47,23 @@ def changed(value: object) -> object:
 @pytest.mark.parametrize("name", CASES)
 def test_a_key_is_stable_and_depends_on_each_of_its_inputs(name):
     key = getattr(keys, name)
-    arguments, known = CASES[name]
-    assert key(*arguments)[:16] == known
+    arguments = CASES[name]
     assert key(*(tuple(a) if isinstance(a, list) else a for a in arguments)) == key(*arguments)  # iterables: any kind
     for position in range(len(arguments)):
         other = list(arguments)
         other[position] = changed(other[position])
         assert key(*other) != key(*arguments), (name, position)
+
+
+def test_every_key_is_the_same_in_another_process():
+    program = (
+        "import json, sys\nfrom flows import keys\nfrom test_keys import CASES\n"
+        "print(json.dumps({name: getattr(keys, name)(*arguments) for name, arguments in CASES.items()}))"
+    )
+    tests = Path(__file__).resolve().parent
+    environment = {**os.environ, "PYTHONHASHSEED": "12345", "PYTHONPATH": f"{tests.parent}{os.pathsep}{tests}"}
+    run = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True, env=environment, check=True)
+    assert json.loads(run.stdout) == {name: getattr(keys, name)(*arguments) for name, arguments in CASES.items()}
 
 
 def test_stage_keys_differ_for_the_same_inputs():

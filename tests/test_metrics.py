@@ -1,4 +1,3 @@
-import json
 from pathlib import Path
 
 import numpy as np
@@ -6,6 +5,7 @@ import pytest
 
 from mlc.geometry import pose_matrix
 from mlc.metrics import layout_metrics, layout_scores
+from mlc.scenes.corner_annotations import corner_layout_boundaries, read_corner_layout
 from mlc.synth.layout import footprint_boundaries
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "real"
@@ -74,23 +74,14 @@ def test_shape_mismatch_is_refused():
 
 def real_corners() -> tuple[np.ndarray, np.ndarray, float, float]:
     """The fixture's wall corners: longitude (rad), horizontal distance, camera and room height."""
-    annotation = json.loads((REAL / "pano_bathroom.layout.json").read_text())
-    points = annotation["layoutPoints"]["points"]
-    theta = np.array([2 * np.pi * (p["coords"][0] - 0.5) for p in points])
-    distance = np.array([np.hypot(p["xyz"][0], p["xyz"][2]) for p in points])
-    return theta, distance, annotation["cameraHeight"], annotation["layoutHeight"]
+    layout = read_corner_layout(REAL / "pano_bathroom.layout.json")
+    return layout.longitudes, layout.distances, layout.cam_h, layout.room_h
 
 
 def real_layout(columns: int) -> tuple[np.ndarray, float]:
     """The fixture's annotated corners as dense boundaries (our conventions)."""
-    theta, distance, cam_h, room_h = real_corners()
-    footprint = np.stack([distance * np.sin(theta), distance * np.cos(theta)], axis=1)
-    return (
-        footprint_boundaries(footprint, pose_matrix(np.eye(3), (0, -cam_h, 0)), cam_h, room_h, columns).astype(
-            np.float64
-        ),
-        cam_h,
-    )
+    layout = read_corner_layout(REAL / "pano_bathroom.layout.json")
+    return corner_layout_boundaries(layout, columns), layout.cam_h
 
 
 @pytest.mark.skipif(not REAL.exists(), reason="shared fixtures not present")
@@ -111,3 +102,10 @@ def test_metrics_of_the_real_annotation_against_itself_and_a_shrunk_copy():
     closer = gt.copy()
     closer[1] = np.arctan(np.tan(gt[1]) / 0.9)
     assert layout_metrics(closer, gt, cam_h)["iou_2d"] == pytest.approx(0.81, abs=2e-3)
+
+
+def test_a_file_that_is_not_a_corner_annotation_is_a_clear_error(tmp_path):
+    path = tmp_path / "layout.json"
+    path.write_text('{"layoutPoints": {"points": [{"coords": [0.5]}]}}')
+    with pytest.raises(ValueError, match="layout.json: not a corner annotation"):
+        read_corner_layout(path)
