@@ -281,6 +281,7 @@ class FlowRun:
                 checkpoint_sha=sha,
                 aggregate=LAYOUT_AGGREGATE,
                 refine_heights=self.refine_heights,
+                known_boundaries=winner.predictions,
             ),
             {
                 room: (RoomInputs(frames, rooms.scales[room]), layout_keys[room])

@@ -19,6 +19,10 @@ class FineTune:
     selected_epoch: int
     selection: str = DEFAULT_SELECTION
     round_number: int = 1
+    # The tables folder holding the selected checkpoint's predictions of every room it scored (``boundaries`` rows),
+    # so that the winner's layouts need not predict them again; empty where they were not kept (an epoch resumed
+    # from its file has none in memory).
+    predictions: str = ""
 
     @property
     def selected(self) -> dict:
@@ -58,6 +62,7 @@ class StageInputs:
     upright_dir: str = ""  # align: where the upright copy of the frames goes
     fine_tunes: tuple[FineTune, ...] = ()  # score: the checkpoints to score
     pseudo_labels: tuple[tuple[str, str], ...] = ()  # score: per round, (checkpoint, tables) of its pseudo-labels
+    known_boundaries: str = ""  # layouts: a tables folder that may hold the model's predictions already
 
 
 @dataclass(frozen=True)

@@ -39,6 +39,7 @@ from mlc.tables import (
     partition_notes,
     partition_path,
     partition_provenance,
+    predictions_of,
     pseudo_label_kind,
     pseudo_labels_table,
     read_partition,
@@ -294,14 +295,20 @@ def pseudo_label_rooms(
 def layout_rooms(
     inputs: StageInputs, tables: str, jobs: list[RoomJob], label: str, content_key: str
 ) -> dict[str, RoomOutcome]:
-    """The ``layouts`` rows of a chunk of rooms (at their scales) by one model,
-    loaded once for the chunk: every frame's layout and the room's fused footprint (:mod:`mlc.layouts`)."""
+    """The ``layouts`` rows of a chunk of rooms (at their scales) by one model, loaded once for the chunk if it has to
+    predict (its predictions are read from ``inputs.known_boundaries`` where they are there): every frame's layout and
+    the room's fused footprint (:mod:`mlc.layouts`)."""
     model = functools.cache(lambda: load_horizonnet(Path(inputs.checkpoint)).to(best_device()))
 
     def lay_out(job: RoomJob) -> str:
         scale = job.inputs.scale
         room = reload_room(inputs.data_dir, inputs.split, job.room, job.inputs.frames, scale)
-        phi = np.stack(predict_boundaries(model(), room.frames))
+        known = (
+            predictions_of(Path(inputs.known_boundaries), job.room, job.inputs.frames, inputs.checkpoint_sha)
+            if inputs.known_boundaries
+            else None
+        )
+        phi = known if known is not None else np.stack(predict_boundaries(model(), room.frames))
         return str(
             write_partition(
                 Path(tables),

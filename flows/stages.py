@@ -49,8 +49,9 @@ from mlc.floor_plan import layout_file_paths, write_layout_files
 from mlc.inference import best_device, predict_boundaries, room_predictions
 from mlc.models.checkpoints import file_sha256, load_horizonnet
 from mlc.pictures import room_pictures
+from mlc.scenes.mvl import Room
 from mlc.selection import champion_score
-from mlc.tables import ground_truth_by_epoch, predictions_of, read_partition
+from mlc.tables import boundaries_table, ground_truth_by_epoch, predictions_of, read_partition, write_partition
 from mlc.training.self_training import EpochScore, SelfTrainingConfig, dataset_score, self_train
 
 SCALE_STAGE = "scale"
@@ -180,6 +181,7 @@ def fine_tune(
         for entry in record.epochs:  # epochs an interrupted run completed but could not log
             log_epoch(entry)
         tracking.client(uri).set_tag(run_id, "selected_epoch", str(record.selected_epoch))
+    predictions = keep_predictions(record.selected, loaded, Path(out_dir) / "tables", content_key)
     epochs = [
         {
             "epoch": e.epoch,
@@ -200,7 +202,21 @@ def fine_tune(
         selected_epoch=record.selected_epoch,
         selection=config.selection,
         round_number=round_number,
+        predictions=predictions,
     )
+
+
+def keep_predictions(selected: EpochScore, rooms: dict[str, Room], tables: Path, content_key: str) -> str:
+    """Write the ``boundaries`` rows of the checkpoint ``selected`` (its predictions of the rooms, made to score it)
+    into ``tables``; the folder, or "" when they are not in memory (an epoch resumed from its file)."""
+    kept = [name for name in rooms if name in selected.predictions]
+    sha = file_sha256(selected.checkpoint) if kept else ""
+    for name in kept:
+        frames = [frame.name for frame in rooms[name].frames]
+        write_partition(
+            tables, "boundaries", name, boundaries_table(name, frames, selected.predictions[name], sha), [content_key]
+        )
+    return str(tables) if kept else ""
 
 
 @task(task_run_name="register", **RETRIES)

@@ -1,6 +1,6 @@
 """The flow's cache across runs, folders and code (architecture section 8): capture folders that share room names
-never share rows, a table changed behind the cache is written again, and a library change recomputes exactly the
-stages that can run it."""
+never share rows, a table changed behind the cache is written again, a library change recomputes exactly the
+stages that can run it, and the winner's predictions are made once."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from test_flow import TINY, computed, rooms_of, run
 
@@ -136,3 +137,44 @@ def test_a_library_change_recomputes_the_stages_that_run_it_and_no_other(harness
     } == {"ingest": 2, "align": 2, "infer": 2, "pseudo_labels": 2}
     assert computed(second)["fine_tune"] == 1 and computed(second)["score"] == 2
     assert second["selection_score"] == first["selection_score"]  # the change does nothing: the same numbers again
+
+
+def test_the_winners_layouts_are_read_from_the_predictions_that_scored_it(harness, tmp_path):
+    """The fine-tune keeps its selected checkpoint's predictions of every room beside its checkpoints; they are what
+    that checkpoint predicts, and the layouts stage reads them instead of predicting again (rows of that model only)."""
+    import pandas as pd
+
+    from flows.records import RoomInputs, StageInputs
+    from flows.room_stages import layout_rooms
+    from flows.tasking import RoomJob
+    from mlc.inference import predict_boundaries
+    from mlc.models.checkpoints import file_sha256, load_horizonnet
+    from mlc.scenes import load_split
+    from mlc.tables import boundaries_table, predictions_of, read_partition, write_partition
+
+    data, work = tmp_path / "data", tmp_path / "work"
+    generate_dataset(data, SynthConfig(rooms=1, seed=5, **TINY))
+    summary = run(data, work, align=False)
+    (room,) = rooms_of(data)
+    scores = pd.read_parquet(Path(summary["tables"]) / "scores")
+    chosen = scores[(scores["run_id"] == summary["run_id"]) & (scores["epoch"] == summary["selected_epoch"])]
+    (checkpoint,) = {Path(path) for path in chosen["checkpoint"]}
+    kept, sha = checkpoint.parent / "tables", file_sha256(checkpoint)
+    frames = load_split(data, "training").rooms[room].frames
+    names = [frame.name for frame in frames]
+    predicted = np.stack(predict_boundaries(load_horizonnet(checkpoint), frames))
+    np.testing.assert_allclose(predictions_of(kept, room, names, sha), predicted, atol=1e-5)
+
+    def floor_of_layouts(known: Path, model_sha: str) -> np.ndarray:
+        out = tmp_path / f"layouts-{model_sha[:6]}"
+        inputs = StageInputs(str(data), "training", str(checkpoint), model_sha, "median", known_boundaries=str(known))
+        layout_rooms.fn(inputs, str(out), [RoomJob(room, "key", RoomInputs(tuple(names)))], room, "key")
+        rows = read_partition(out, "layouts", room).to_pandas()
+        return np.stack(rows[rows["kind"] == "frame"]["phi_floor"].to_numpy())
+
+    shifted = predicted.copy()
+    shifted[:, 1] += 0.05  # rows changed by hand: the stage shows whether it read them
+    write_partition(kept, "boundaries", room, boundaries_table(room, names, shifted, sha))
+    np.testing.assert_allclose(floor_of_layouts(kept, sha), shifted[:, 1], atol=1e-6)
+    # Rows that another model wrote are not this model's predictions: it predicts.
+    np.testing.assert_allclose(floor_of_layouts(kept, "another model"), predicted[:, 1], atol=1e-5)
