@@ -35,23 +35,15 @@ from typing import Iterator
 
 from benchmarks.common import run_again, write_section
 from flows.servers import prefect_server
+from flows.stages import STAGES
 from flows.tasking import ROOMS_PER_TASK
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 VIEWS, HEIGHT, EPOCHS = 4, 64, 1
 SIZES = (1, 10, 100, 1000)
 RUNS = ("cold", "cached", "added room")
-# Task run names (flows/stages.py) start with their stage's name.
-STAGE_PREFIXES = {
-    "ingest": "ingest-",
-    "infer": "infer-",
-    "scale": "scale-",
-    "pseudo_labels": "pseudo-labels-",
-    "fine_tune": "fine-tune-",
-    "score": "score-",
-    "register": "register",
-    "pictures": "pictures",
-}
+# Task run names start with their stage's name (the run name templates of flows/stages.py, up to their first field).
+STAGE_PREFIXES = {stage.name: stage.task.task_run_name.split("{")[0] for stage in STAGES}
 TARGETS = {
     "cold_marginal_s": 0.6,
     "cached_marginal_s": 0.030,

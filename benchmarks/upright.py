@@ -138,14 +138,16 @@ def summary_lines(rows: list[dict]) -> list[str]:
             r["pixel_error_true_tilt_undone"] / r["pixel_error_tilted"] for r in chosen if "pixel_error_aligned" in r
         ]
         scored = [r for r in chosen if "iou_2d_aligned" in r]
-        ious = " / ".join(
-            f"{np.median([r[f'iou_2d_{k}'] for r in scored]):.3f}" for k in ("upright", "tilted", "aligned")
+        ious = (
+            " / ".join(f"{np.median([r[f'iou_2d_{k}'] for r in scored]):.3f}" for k in ("upright", "tilted", "aligned"))
+            if scored
+            else ""
         )
         lines.append(
             f"| {label} | {len(chosen)} | {np.median(errors):.2f}° | {np.percentile(errors, 90):.2f}° |"
             f" {np.median([r['segments'] for r in chosen]):.0f} |"
             f" {f'{np.median(left):.0%}' if left else ''} | {f'{np.median(undone):.0%}' if undone else ''} |"
-            f" {ious if scored else ''} |"
+            f" {ious} |"
         )
     return lines
 
