@@ -118,7 +118,7 @@ def differences_table(work: Path = RESULTS / "selection") -> list[str]:
 
 # The runs whose picks the ceiling table explains: the captures under each condition, dev (where the cause was looked
 # for) and test (the reported runs), each run once.
-CEILING_PARTS = {"dev": ("conditions_adapt", "real_capture"), "test": ("test_real_capture_upright",)}
+CEILING_PARTS = {"dev": ("conditions_adapt", "real_capture"), "test": ("test_real_capture_upright", "test_anchored")}
 
 
 def ceiling(split: str, work: Path = RESULTS / "selection") -> list[str]:
