@@ -166,9 +166,10 @@ def align_room(inputs: StageInputs, tables: str, job: RoomJob) -> str:
             or row["img_sha256"] != image_sha[frame.name]
             or not upright_image_path(frame, out_dir).is_file()
         ):
-            row = tilt_row(frame.name, write_upright_image(frame, out_dir)) | {"img_sha256": image_sha[frame.name]}
+            tilt = write_upright_image(frame, out_dir)
+            row = tilt_row(job.room, frame.name, tilt) | {"img_sha256": image_sha[frame.name]}
         copy_frame_files(frame, out_dir)
-        rows.append(row)
+        rows.append({"room": job.room} | row)  # rows kept from before rooms were named in them get the name too
     return str(write_partition(Path(tables), "alignment", job.room, pa.Table.from_pylist(rows), provenance=[job.key]))
 
 

@@ -50,9 +50,9 @@ def align_frame(frame: Frame, out_dir: Path) -> Tilt:
     return tilt
 
 
-def tilt_row(frame: str, tilt: Tilt) -> dict:
+def tilt_row(room: str, frame: str, tilt: Tilt) -> dict:
     """A frame's row of the ``alignment`` table."""
-    return {"frame": frame, "pitch_deg": tilt.pitch, "roll_deg": tilt.roll, "segments": tilt.segments}
+    return {"room": room, "frame": frame, "pitch_deg": tilt.pitch, "roll_deg": tilt.roll, "segments": tilt.segments}
 
 
 def align_split(scenes: SceneSplit, out_dir: Path, progress: Callable[[int], None] | None = None) -> dict:
@@ -71,7 +71,7 @@ def align_split(scenes: SceneSplit, out_dir: Path, progress: Callable[[int], Non
         for frame in room.frames:
             try:
                 tilts[frame.name] = tilt = align_frame(frame, out_dir)
-                rows.append(tilt_row(frame.name, tilt))
+                rows.append(tilt_row(name, frame.name, tilt))
             except (ValueError, OSError) as error:
                 reason = f"{type(error).__name__}: {error}"
                 failed.append({"frame": frame.name, "path": str(frame.image_path), "reason": reason})

@@ -39,7 +39,7 @@ def test_tilted_panoramas_reach_the_model_upright_and_each_frame_is_aligned_once
     for room, frames in scenes.items():
         stream = condition_stream("target", 4, int(room.rsplit("room", 1)[1]), "tilt")  # the generator's draws
         rows = read_partition(tables, "alignment", room).to_pylist()
-        assert [row["frame"] for row in rows] == frames
+        assert [(row["room"], row["frame"]) for row in rows] == [(room, frame) for frame in frames]
         for row in rows:
             pitch, roll = stream.uniform(-TILT_DEG, TILT_DEG, 2)
             errors.append(max(abs(row["pitch_deg"] - pitch), abs(row["roll_deg"] - roll)))

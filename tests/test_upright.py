@@ -138,7 +138,7 @@ def test_mlc_align_writes_an_upright_copy_and_the_tilts_it_took_out(tilted_split
     errors = []
     for room, frames in aligned.rooms.items():
         rows = pq.read_table(out / "alignment" / room / "part-0.parquet").to_pylist()
-        assert [row["frame"] for row in rows] == [f.name for f in frames.frames]
+        assert [(row["room"], row["frame"]) for row in rows] == [(room, f.name) for f in frames.frames]
         for row, frame, before in zip(rows, frames.frames, original.rooms[room].frames):
             errors.append(
                 max(abs(row["pitch_deg"] - truth[frame.name][0]), abs(row["roll_deg"] - truth[frame.name][1]))
