@@ -8,8 +8,8 @@ image, of the aligned one, and of the tilted image turned back by its true tilt 
 The real photograph (``tests/fixtures/real/pano_bathroom.png``, at 256x512 and 512x1024): tilted by 8 known angles
 of 1-3 degrees each way (``mlc.upright.rotate_panorama``), the tilt found beside the one found in the photograph
 itself (it is upright to within a fraction of a degree, which the differences take out), and the shipped model's 2D
-IoU against the photograph's annotation (``../shared/fixtures/real``) upright, tilted and aligned. Per-frame rows:
-``benchmarks/results/upright_frames.csv`` (``_dev`` for the dev seeds).
+IoU against the photograph's annotation (``pano_bathroom.layout.json`` beside it) upright, tilted and aligned.
+Per-frame rows: ``benchmarks/results/upright_frames.csv`` (``_dev`` for the dev seeds).
 
     .venv/bin/python -m benchmarks.upright --write          # test seeds 10-12, about 3 minutes on 2 cores
     .venv/bin/python -m benchmarks.upright --dev
@@ -40,7 +40,7 @@ ROOMS, VIEWS, HEIGHT, TILT_DEG = 8, 6, 256, 2.0
 RESULTS = Path(__file__).resolve().parent / "results"
 PHOTO = Path(__file__).resolve().parent.parent / "tests" / "fixtures" / "real" / "pano_bathroom.png"
 # Its annotated layout (LGT-Net's format) lies in the team's shared fixtures, beside the repository.
-ANNOTATION = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "real" / "pano_bathroom.layout.json"
+ANNOTATION = PHOTO.with_name("pano_bathroom.layout.json")
 
 
 def photo_truth(columns: int) -> tuple[np.ndarray, float]:

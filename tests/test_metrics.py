@@ -8,7 +8,7 @@ from mlc.metrics import layout_metrics, layout_scores
 from mlc.scenes.corner_annotations import corner_layout_boundaries, read_corner_layout
 from mlc.synth.layout import footprint_boundaries
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "real"
+REAL = Path(__file__).resolve().parent / "fixtures" / "real"
 
 
 def box_layout(
@@ -84,7 +84,6 @@ def real_layout(columns: int) -> tuple[np.ndarray, float]:
     return corner_layout_boundaries(layout, columns), layout.cam_h
 
 
-@pytest.mark.skipif(not REAL.exists(), reason="shared fixtures not present")
 def test_real_annotation_becomes_boundaries_that_pass_through_its_corners():
     # Many columns, so that the column nearest to a corner is within 4e-4 rad of it.
     gt, cam_h = real_layout(8192)
@@ -94,7 +93,6 @@ def test_real_annotation_becomes_boundaries_that_pass_through_its_corners():
     np.testing.assert_allclose(gt[0, columns], -np.arctan2(room_h - cam_h, distance), atol=2e-3)
 
 
-@pytest.mark.skipif(not REAL.exists(), reason="shared fixtures not present")
 def test_metrics_of_the_real_annotation_against_itself_and_a_shrunk_copy():
     gt, cam_h = real_layout(1024)
     assert layout_metrics(gt, gt, cam_h)["iou_2d"] == pytest.approx(1.0)
