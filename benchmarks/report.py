@@ -65,8 +65,11 @@ def adaptation_row(runs: list[dict], capture: str, what: str) -> str:
     pairs = paired_rooms(chosen, capture, chosen[0]["selection"])
     supervised = chosen[0]["method"] == "supervised"
     # The bound reads labels to pick: its best checkpoint held out, so it has no gap and no label-free adapted rooms.
-    held_out = {s: (best, pairs["held_out"][s][1]) for s, (best, _) in pairs["below"].items()} if supervised else None
-    held_out = held_out or pairs["held_out"]
+    held_out = (
+        {s: (best, pairs["held_out"][s][1]) for s, (best, _) in pairs["below"].items()}
+        if supervised
+        else pairs["held_out"]
+    )
     before = np.mean([np.mean(start) for _, start in held_out.values()])
     after = np.mean([np.mean(picked) for picked, _ in held_out.values()])
     gains, adapted, gaps = seed_means(held_out), seed_means(pairs["adapted"]), seed_means(pairs["below"])

@@ -135,18 +135,26 @@ def over_seeds(values: list[float]) -> str:
     return signed(seed_interval(values))
 
 
+def seed_checkpoints(runs: list[dict], capture: str) -> dict[int, list[dict]]:
+    """Per seed of ``capture``, in order, every checkpoint of its runs (each learning rate's and round's epochs, the
+    first run's epoch 0 first): what a pick over the seed's epochs and learning rates chooses from."""
+    seeds = sorted({r["seed"] for r in runs if r["capture"] == capture})
+    return {
+        seed: [row for r in runs if r["capture"] == capture and r["seed"] == seed for row in r["epochs"]]
+        for seed in seeds
+    }
+
+
 def paired_rooms(runs: list[dict], capture: str, candidate: str) -> dict[str, dict[int, tuple[list, list]]]:
     """Per seed of ``capture``, room by room: ``held_out`` and ``adapted`` (the pick of ``candidate`` over the seed's
     epochs and learning rates, and the pre-trained model), ``below`` (the oracle checkpoint and the pick) and ``blind``
     (the pick and the mean over the fine-tuned checkpoints: what a choice without any score gets on average; the
     oracle is the maximum of a series that swings by points between epochs)."""
     pairs: dict[str, dict[int, tuple[list, list]]] = {"held_out": {}, "adapted": {}, "below": {}, "blind": {}}
-    for seed in sorted({r["seed"] for r in runs if r["capture"] == capture}):
-        group = [r for r in runs if r["capture"] == capture and r["seed"] == seed]
-        checkpoints = [row for r in group for row in r["epochs"]]
+    for seed, checkpoints in seed_checkpoints(runs, capture).items():
         chosen = pick(checkpoints, candidate)
         oracle = max(checkpoints, key=lambda row: row["held_out_iou_2d"])
-        first = group[0]["epochs"][0]
+        first = checkpoints[0]
         # Every round's epochs from 1: a round's epoch 0 is the model it starts from, counted once already.
         tuned = [row["held_out_rooms"] for row in checkpoints if row["epoch"] > 0]
         pairs["held_out"][seed] = (chosen["held_out_rooms"], first["held_out_rooms"])
@@ -387,10 +395,7 @@ def ceiling_table(runs: list[dict], candidate: str) -> list[str]:
         "|---|---|---|---|---|",
     ]
     for capture in dict.fromkeys(r["capture"] for r in runs):
-        by_seed = {r["seed"]: [] for r in runs if r["capture"] == capture}
-        for run in runs:
-            if run["capture"] == capture:
-                by_seed[run["seed"]] += run["epochs"]
+        by_seed = seed_checkpoints(runs, capture)
         below_pick, below_adapted, ranks = [], [], []
         for checkpoints in by_seed.values():
             best = max(row["held_out_iou_2d"] for row in checkpoints)
