@@ -1,7 +1,6 @@
 """Servers on 127.0.0.1 for the tests and the benchmarks: a Prefect API server, an MLflow tracking
 server and an MLflow model server. Each runs in a process group of its own, is waited for until
-it answers, and is stopped by its PID with everything it started. Each command has a name of its
-own: tests/test_docs.py reads them to check that the guides' commands are the ones tests run."""
+it answers, and is stopped by its PID with everything it started."""
 
 from __future__ import annotations
 

@@ -1,15 +1,11 @@
-"""The guides' fenced blocks, and the proof that a block needing a long-running stack is one its test runs.
-A block preceded by ``<!-- exercised-by: tests/X.py -->`` needs a long-running stack (Prefect and
-MLflow servers, a Dask cluster, Docker); it is not run here, but each of its commands must be one
-that X runs, in one of these normalised forms:
+"""The guides' fenced blocks, and how the tests run them.
 
-- an argument list of X (``[str(BIN / "prefect"), "deployment", "run", ...]``, ``stack + ["start"]``)
-  or a command line, commented or not, of a file X reads or runs (``infra/stack.sh`` ...): the
-  documented words are its first words, where X's interpolations (``f"data_dir={data}"``,
-  ``"$MLC_WORK_POOL"`` without a default) stand for anything;
-- ``mlc adapt ...``: a ``run_adapt(...)`` call of X that gets every option the command gives, the
-  options mapped to ``run_adapt``'s arguments as ``flows/cli.py`` passes them;
-- ``export NAME=...``: X or its files read NAME; ``eval "$(CMD)"``: CMD; ``A && B``: A and B.
+A block preceded by ``<!-- exercised-by: tests/X.py NAME -->`` needs a long-running stack (Prefect and
+MLflow servers, a Dask cluster): tests/test_docs.py does not run it, X does, through ``run_exercised``
+or ``exercised_script`` with the block's NAME. The guide's placeholders (a host, a size) are replaced by
+the test's, each of them checked to be in the block, so the commands that run are the ones a reader pastes.
+A block preceded by ``<!-- checked-by: tests/X.py NAME -->`` cannot run here (it needs a Docker engine);
+X checks what it names.
 
 Other markers: ``<!-- save-as: FILE -->`` (the block is a file that a later block runs) and
 ``<!-- serves: URL -->`` (a server: started, asked for URL, stopped). The ```json blocks are
@@ -18,10 +14,10 @@ examples of outputs and inputs, compared with the real ones.
 
 from __future__ import annotations
 
-import ast
 import re
-import shlex
+import subprocess
 import sys
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,15 +25,8 @@ REPO = Path(__file__).resolve().parent.parent
 DOCS = REPO / "docs"
 BIN = Path(sys.executable).parent
 SMALLER = {"--epochs 10": "--epochs 1", "epochs=10": "epochs=1"}
-# What each exercising test reads or runs besides itself.
-RUNS = {
-    "tests/test_stack.py": ("infra/stack.sh", "infra/prefect.yaml"),
-    "tests/test_infra.py": ("infra/prefect.yaml", "infra/docker-compose.yml", "infra/stack.sh", "infra/Dockerfile"),
-    "tests/test_serving.py": ("flows/servers.py",),
-}
-
-
-# --- the guides' blocks ---------------------------------------------------------------------
+# Markers of blocks that tests/test_docs.py leaves to another test: (test file, block name).
+ELSEWHERE = ("exercised-by", "checked-by")
 
 
 @dataclass(frozen=True)
@@ -50,7 +39,8 @@ class Block:
 
     @property
     def runnable(self) -> bool:
-        return self.lang in ("bash", "python") and (self.marker is None or self.marker[0] != "exercised-by")
+        """Run by tests/test_docs.py in its workspace (not by another test)."""
+        return self.lang in ("bash", "python") and (self.marker is None or self.marker[0] not in ELSEWHERE)
 
 
 def guide_blocks(guide: str) -> list[Block]:
@@ -91,189 +81,57 @@ def substituted(command: str) -> str:
     return command
 
 
-# --- blocks exercised by other tests ------------------------------------------------------------
+# --- blocks that other tests run -------------------------------------------------------------
 
 
-def exercising_sources(test: str) -> dict[str, str]:
-    """The test file and the files it reads, runs or imports (RUNS), each of them named by the test or by a file
-    before it (by its file name, or by its module's name)."""
-    sources = {test: (REPO / test).read_text()}
-    for path in RUNS[test]:
-        module = path.removesuffix(".py").replace("/", ".")
-        assert any(Path(path).name in text or module in text for text in sources.values()), (
-            f"{test} neither names nor runs {path}"
-        )
-        sources[path] = (REPO / path).read_text()
-    return sources
-
-
-def word_pattern(node: ast.expr) -> str | None:
-    """A regular expression for the word a Python expression builds (an interpolation matches anything)."""
-    if isinstance(node, ast.Constant):
-        return re.escape(node.value) if isinstance(node.value, str) else None
-    if isinstance(node, ast.JoinedStr):
-        return "".join(re.escape(part.value) if isinstance(part, ast.Constant) else ".*" for part in node.values)
-    if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "str" and len(node.args) == 1:
-        return word_pattern(node.args[0])
-    if isinstance(node, ast.BinOp) and isinstance(node.op, ast.Div):  # pathlib: REPO / "infra" / "stack.sh"
-        left, right = word_pattern(node.left), word_pattern(node.right)
-        return None if left is None or right is None else f"{left}/{right}"
-    if isinstance(node, (ast.Name, ast.Attribute, ast.Subscript)):
-        return ".*"
-    return None
-
-
-def argv_pattern(node: ast.expr, lists: dict[str, ast.List]) -> list[str] | None:
-    """The argument list a Python expression builds: a list of words, names of such lists, and their sums."""
-    if isinstance(node, ast.Name) and node.id in lists:
-        return argv_pattern(lists[node.id], lists)
-    if isinstance(node, ast.List):
-        words = [word_pattern(element) for element in node.elts]
-        return words if words and None not in words else None
-    if isinstance(node, ast.BinOp) and isinstance(node.op, ast.Add):
-        left, right = argv_pattern(node.left, lists), argv_pattern(node.right, lists)
-        return None if left is None or right is None else left + right
-    return None
-
-
-def python_forms(source: str) -> list[list[str]]:
-    tree = ast.parse(source)
-    lists = {
-        n.targets[0].id: n.value
-        for n in ast.walk(tree)
-        if isinstance(n, ast.Assign)
-        and len(n.targets) == 1
-        and isinstance(n.targets[0], ast.Name)
-        and isinstance(n.value, ast.List)
-    }
-    forms = [argv_pattern(node, lists) for node in ast.walk(tree) if isinstance(node, (ast.List, ast.BinOp))]
-    return [form for form in forms if form]
-
-
-def shell_word_pattern(word: str, defaults: dict[str, str], depth: int = 0) -> str:
-    """A regular expression for a shell word: variables with a default in the file expanded, others match anything."""
-    pieces, position = [], 0
-    for match in re.finditer(r"\$\{(\w+)[^}]*\}|\$(\w+)|\$\([^)]*\)", word):
-        pieces.append(re.escape(word[position : match.start()]))
-        name = match.group(1) or match.group(2)
-        pieces.append(
-            shell_word_pattern(defaults[name], defaults, depth + 1) if name in defaults and depth < 5 else ".*"
-        )
-        position = match.end()
-    return "".join(pieces) + re.escape(word[position:])
-
-
-def shell_forms(text: str) -> list[list[str]]:
-    """Every command a shell, YAML or Dockerfile line gives, commented or not, from each of its words on."""
-    defaults = dict(re.findall(r'(\w+)="\$\{\w+:-([^}]*)\}"', text))
-    forms = []
-    for line in text.splitlines():
-        try:
-            words = shlex.split(line.strip().lstrip("#"))
-        except ValueError:
-            continue
-        segment: list[str] = []
-        for word in [*words, "&&"]:
-            if word in ("&&", "||", ";", ";;", "|"):
-                forms += [[shell_word_pattern(w, defaults) for w in segment[i:]] for i in range(len(segment))]
-                segment = []
-            else:
-                segment.append(word)
-    return forms
-
-
-def adapt_arguments() -> dict[str, int | str]:
-    """``mlc adapt``'s parameters -> the ``run_adapt`` argument (position or keyword) that flows/cli.py passes them
-    as."""
-    tree = ast.parse((REPO / "flows" / "cli.py").read_text())
-    function = next(n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef) and n.name == "adapt")
-    (call,) = [n for n in ast.walk(function) if isinstance(n, ast.Call) and getattr(n.func, "id", None) == "run_adapt"]
-    parameters = {a.arg for a in function.args.args}
-    targets: dict[str, int | str] = {}
-    for target, value in [*enumerate(call.args), *((k.arg, k.value) for k in call.keywords)]:
-        for name in {n.id for n in ast.walk(value) if isinstance(n, ast.Name)} & parameters:
-            targets[name] = target
-    return targets
-
-
-def adapt_is_exercised(words: list[str], test_source: str) -> bool:
-    """``mlc adapt ...`` in the normal form of a ``run_adapt`` call of the test: every option given reaches it."""
-    import typer
-
-    from flows.cli import app
-
-    params = typer.main.get_command(app).commands["adapt"].params
-    by_option = {opt: p for p in params for opt in p.opts}
-    (argument,) = [p for p in params if p.param_type_name == "argument"]
-    given: dict[str, str | None] = {}
-    rest = iter(words[2:])
-    for word in rest:
-        param = by_option[word] if word.startswith("--") else argument  # an option the CLI does not know fails here
-        given[param.name] = word if param is argument else None if param.is_flag else next(rest)
-    targets = adapt_arguments()
-    flags = {p.name for p in params if getattr(p, "is_flag", False)}
-    assert set(given) <= set(targets) | flags, (
-        f"mlc adapt passes {set(given) - set(targets) - flags} to run_adapt as nothing"
-    )
-
-    def gets(call: ast.Call, name: str) -> bool:
-        target = targets.get(name)
-        if target is None:  # an output flag (--json)
-            return True
-        if isinstance(target, int):
-            fixed = call.args[target] if target < len(call.args) else None
-            return fixed is not None and (not isinstance(fixed, ast.Constant) or fixed.value == given[name])
-        return target in {k.arg for k in call.keywords}
-
-    calls = [
-        n
-        for n in ast.walk(ast.parse(test_source))
-        if isinstance(n, ast.Call) and getattr(n.func, "id", getattr(n.func, "attr", None)) == "run_adapt"
+def marked_block(key: str, test: str, name: str) -> Block:
+    """The one block of the guides marked ``<!-- KEY: TEST NAME -->``."""
+    (block,) = [
+        block
+        for guide in sorted(path.stem for path in DOCS.glob("*.md"))
+        for block in guide_blocks(guide)
+        if block.marker == (key, f"{test} {name}")
     ]
-    return any(all(gets(call, name) for name in given) for call in calls)
+    return block
 
 
-def exercised(command: str, sources: dict[str, str]) -> list[str]:
-    """The parts of a (substituted) documented command that the sources do not run; empty when all are.
-
-    ``sources``: the exercising test first, then the files it reads or runs."""
-    words = shlex.split(command)
-    if "&&" in words:
-        parts, part = [], []
-        for word in [*words, "&&"]:
-            if word == "&&":
-                parts.append(shlex.join(part))
-                part = []
-            else:
-                part.append(word)
-        return [missing for part in parts for missing in exercised(part, sources)]
-    if words[0] == "export":
-        return [
-            w
-            for w in words[1:]
-            if not any(re.search(rf"\b{re.escape(w.split('=', 1)[0])}\b", text) for text in sources.values())
-        ]
-    if words[0] == "eval" and len(words) == 2 and words[1].startswith("$(") and words[1].endswith(")"):
-        return exercised(words[1][2:-1], sources)
-    if Path(words[0]).name == "mlc" and words[1:2] == ["adapt"]:
-        return [] if adapt_is_exercised(words, next(iter(sources.values()))) else [command]
-    forms = [
-        form
-        for path, text in sources.items()
-        for form in (python_forms(text) if path.endswith(".py") else shell_forms(text))
-    ]
-    forms = [form for form in forms if form[0].replace(".*", "")]  # a command names its program
-    matches = any(len(form) >= len(words) and all(re.fullmatch(f, w) for f, w in zip(form, words)) for form in forms)
-    return [] if matches else [command]
+def exercised_script(test: str, name: str, replace: dict[str, str] | None = None) -> str:
+    """The block ``exercised-by: TEST NAME`` as a bash script that stops at its first failing command, with the
+    guide's placeholders replaced by the test's (``replace``: documented text -> text here)."""
+    block = marked_block("exercised-by", test, name)
+    script = substituted(block.code)
+    for documented, here in (replace or {}).items():
+        assert documented in script, f"docs/{block.guide}.md, block {name!r}: no {documented!r} in\n{block.code}"
+        script = script.replace(documented, here)
+    return "\n".join(f"{command} || exit $?" for command in commands(script)) + "\n"
 
 
-def check_exercised(guide: str) -> list[Block]:
-    """Each ``exercised-by`` block of a guide: every command is one its test runs. Returns those blocks."""
-    marked = [b for b in guide_blocks(guide) if b.marker and b.marker[0] == "exercised-by"]
-    for block in marked:
-        sources = exercising_sources(block.marker[1])
-        for command in commands(block.code):
-            assert not exercised(substituted(command), sources), (
-                f"docs/{guide}.md: {command!r} is not run by {block.marker[1]} or {', '.join(RUNS[block.marker[1]])}"
-            )
-    return marked
+@dataclass(frozen=True)
+class Exercised:
+    stdout: str
+    stderr: str
+    env: dict[str, str]  # the environment the block leaves (its exports and evals), for the blocks after it
+
+
+def run_exercised(
+    test: str, name: str, env: dict[str, str], cwd: Path, replace: dict[str, str] | None = None, timeout: float = 600
+) -> Exercised:
+    """Run the block ``exercised-by: TEST NAME`` in ``cwd`` as a reader pastes it into one shell; it must succeed."""
+    script = exercised_script(test, name, replace)
+    with tempfile.TemporaryDirectory() as scratch:
+        after = Path(scratch) / "env"
+        done = subprocess.run(
+            ["bash", "-c", f"{script}env -0 > {after}"],
+            cwd=cwd,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+        )
+        assert done.returncode == 0, (
+            f"{name}:\n{script}exit {done.returncode}\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}"
+        )
+        left = dict(item.split("=", 1) for item in after.read_text().split("\0") if "=" in item)
+    for shells_own in ("OLDPWD", "SHLVL", "_"):
+        left.pop(shells_own, None)
+    return Exercised(done.stdout, done.stderr, left)

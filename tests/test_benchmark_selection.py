@@ -29,7 +29,8 @@ def test_quick_selection_benchmark(tmp_path):
     assert set(quality) == {"predictions", "median", "mean", "mode", "ray_casting"} and all(
         0 <= v <= 1 for v in quality.values()
     )
-    # The pre-trained model's predictions, scored the same way twice, agree.
+    # Epoch 0 is the pre-trained model, whose predictions the pseudo-labels are made from: a benchmark that scored
+    # another model, or other rooms, at epoch 0 would report two numbers here.
     assert quality["predictions"] == pytest.approx(result["epochs"][0]["adapted_iou_2d"])
     for name in SELECTION_SCORES:
         assert f"| quick | `{name}` |" in run.stdout

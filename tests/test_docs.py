@@ -1,8 +1,8 @@
 """The guides in docs/ work when pasted: their ```bash and ```python blocks run here, in order, on
 tiny synthetic data in a temporary folder that stands in for the repository root.
 
-
-How a block that needs a long-running stack proves its commands run, and the other markers: tests/doc_blocks.py.
+A block that needs a long-running stack is run by the test its marker names instead, and the other markers:
+tests/doc_blocks.py.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from doc_blocks import BIN, DOCS, REPO, Block, check_exercised, commands, guide_blocks, substituted
+from doc_blocks import BIN, DOCS, ELSEWHERE, REPO, Block, commands, guide_blocks, substituted
 
 from flows.servers import free_port, stop_group
 from mlc.atomic import write_bytes_atomic
@@ -311,13 +311,18 @@ def registry(adapted, workspace) -> Workspace:
 @pytest.fixture(scope="module")
 def cluster_and_gpu(workspace) -> list[Block]:
     workspace.run_guide("cluster-and-gpu")
-    return check_exercised("cluster-and-gpu")
+    return run_elsewhere("cluster-and-gpu")
 
 
 @pytest.fixture(scope="module")
 def scheduling(workspace) -> list[Block]:
     workspace.run_guide("scheduling")
-    return check_exercised("scheduling")
+    return run_elsewhere("scheduling")
+
+
+def run_elsewhere(guide: str) -> list[Block]:
+    """The guide's blocks that another test runs or checks (their markers name it)."""
+    return [block for block in guide_blocks(guide) if block.marker and block.marker[0] in ELSEWHERE]
 
 
 # --- the tests --------------------------------------------------------------------------------
@@ -328,12 +333,24 @@ def test_every_guide_is_here_and_its_blocks_are_known_kinds():
     for guide in GUIDES:
         for block in guide_blocks(guide):
             assert block.lang in ("bash", "python", "json", ""), block
-            assert block.marker is None or block.marker[0] in ("exercised-by", "save-as", "serves", "output-of"), block
+            assert block.marker is None or block.marker[0] in (*ELSEWHERE, "save-as", "serves", "output-of"), block
             if block.lang == "bash":  # pasted from the repository root
                 assert all(
                     c.startswith((".venv/bin/", "infra/stack.sh", "export ", "eval ", "docker "))
                     for c in commands(block.code)
                 ), block.code
+
+
+def test_every_block_left_to_another_test_is_asked_for_by_it():
+    """A block marked ``exercised-by: TEST NAME`` (or ``checked-by``) is one that TEST asks for by its NAME, through
+    tests/doc_blocks.py, and no two blocks share a name; TEST then runs it (or checks it) itself."""
+    marked = [block.marker for guide in GUIDES for block in run_elsewhere(guide)]
+    assert marked and len({value for _, value in marked}) == len(marked), marked
+    for key, value in marked:
+        test, name = value.split()
+        source = (REPO / test).read_text()
+        asks = r"(run_exercised|exercised_script)\(" if key == "exercised-by" else r"marked_block\(\s*\"checked-by\""
+        assert re.search(asks, source) and f'"{name}"' in source, f"{test} does not ask for the block {name!r}"
 
 
 @pytest.mark.slow  # runs the guide's commands
@@ -451,7 +468,7 @@ def test_registry(registry, adapted):
     assert json.loads(registry.output("registry", "upgrade-registry").stdout) == {
         "upgraded": {}
     }  # every version is an MLflow model already
-    assert [block.marker[1] for block in check_exercised("registry")] == ["tests/test_serving.py"]
+    assert [block.marker[1] for block in run_elsewhere("registry")] == ["tests/test_serving.py serve"]
     champion = json.loads(registry.output("registry", "models:/room-layout@champion").stdout)
     parent_scores = json.loads(registry.output("horizonnet-checkpoint", "mlc evaluate").stdout)
     assert champion["rooms"] == 2 and champion["h_mlc"] == pytest.approx(adapted["h_mlc"], rel=1e-4)
@@ -462,10 +479,10 @@ def test_registry(registry, adapted):
 def test_cluster_and_gpu(cluster_and_gpu, workspace):
     device, version, available = workspace.output("cluster-and-gpu", "best_device").stdout.split()
     assert (device, available) in {("cpu", "False"), ("cuda", "True")} and version == torch.__version__
-    assert [block.marker[1] for block in cluster_and_gpu] == [
-        "tests/test_stack.py",
-        "tests/test_stack.py",
-        "tests/test_infra.py",
+    assert [block.marker for block in cluster_and_gpu] == [
+        ("exercised-by", "tests/test_stack.py dask"),
+        ("exercised-by", "tests/test_stack.py worker"),
+        ("checked-by", "tests/test_infra.py compose"),  # no Docker engine here
     ]
 
 
@@ -476,7 +493,13 @@ def test_scheduling(scheduling, workspace):
         "prefect-worker: stopped",
         "mlflow: stopped",
     ]
-    assert [block.marker[1] for block in scheduling] == ["tests/test_stack.py"] * 3  # SQLite, PostgreSQL, arrivals
+    assert [block.marker[1].split()[1] for block in scheduling] == [
+        "stack-start",
+        "on-demand",
+        "stack-stop",
+        "stack-on-postgres",
+        "arrivals",
+    ]
 
 
 @pytest.mark.slow  # runs the guide's commands

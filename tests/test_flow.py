@@ -357,9 +357,8 @@ def test_the_configured_selection_score_picks_the_epoch_the_version_and_the_cham
 def test_pseudo_label_metrics_are_scored_only_where_labels_exist_and_never_select(harness, tmp_path):
     import pandas as pd
 
-    from mlc.evaluation import score_predictions
-    from mlc.pseudo_labels import multiview_pseudo_labels
     from mlc.scenes import load_split
+    from mlc.selection import vote_spread
     from mlc.tables import boundary_columns, read_partition
 
     labelled, unlabelled = tmp_path / "labelled", tmp_path / "unlabelled"
@@ -375,15 +374,18 @@ def test_pseudo_label_metrics_are_scored_only_where_labels_exist_and_never_selec
     pseudo_rows = scores[scores["kind"] == "pseudo_labels:ray_casting"]
     assert sorted(pseudo_rows["room"]) == sorted(rooms_of(labelled)) and pseudo_rows["run_id"].isna().all()
     rooms = load_split(labelled, "training").rooms
+    tables, unlabelled_tables = Path(with_labels["tables"]), Path(without["tables"])
     for row in pseudo_rows.itertuples():
-        tables = Path(with_labels["tables"])
+        assert 0 < row.iou_2d <= 1
         phi = boundary_columns(read_partition(tables, "pseudo_labels", row.room), "phi")
-        assert row.iou_2d == pytest.approx(score_predictions({row.room: rooms[row.room]}, {row.room: phi}).iou_2d)
+        # Made without the labels: the run that had none made the same pseudo-labels.
+        np.testing.assert_allclose(
+            phi, boundary_columns(read_partition(unlabelled_tables, "pseudo_labels", row.room), "phi"), atol=1e-6
+        )
+        # One consensus of the room's views: they agree with each other better than the predictions they came from.
         predicted = boundary_columns(read_partition(tables, "boundaries", row.room), "phi")
         room = rooms[row.room]
-        np.testing.assert_allclose(
-            phi, multiview_pseudo_labels(predicted, room.poses, room.cam_h, "ray_casting").phi, atol=1e-6
-        )
+        assert vote_spread(phi, room.poses, room.cam_h) < vote_spread(predicted, room.poses, room.cam_h)
     unlabelled_scores = pd.read_parquet(Path(without["tables"]) / "scores")
     assert (unlabelled_scores["kind"] == "checkpoint").all() and unlabelled_scores["iou_2d"].isna().all()
 

@@ -2,9 +2,11 @@
 
 import importlib
 import re
+import shlex
 from pathlib import Path
 
 import yaml
+from doc_blocks import commands, marked_block
 
 from conftest import postgres_major
 
@@ -48,6 +50,20 @@ def test_compose_and_stack_script_agree():
     dockerfile = (INFRA / "Dockerfile").read_text()
     for copied in re.findall(r"^COPY (\S+)", dockerfile, re.MULTILINE):
         assert (INFRA.parent / copied).exists(), copied
+
+
+def test_the_guide_s_compose_commands_deploy_as_the_stack_script_does():
+    """docs/cluster-and-gpu.md's compose block (no Docker engine here runs it): its file and its service exist, and
+    the worker deploys with the commands of ``infra/stack.sh deploy``, which tests/test_stack.py runs."""
+    block = marked_block("checked-by", "tests/test_infra.py", "compose")
+    compose = yaml.safe_load((INFRA / "docker-compose.yml").read_text())
+    up, deploy = [shlex.split(command) for command in commands(block.code)]
+    assert up == ["docker", "compose", "-f", "infra/docker-compose.yml", "up", "-d"]
+    assert deploy[:7] == ["docker", "compose", "-f", "infra/docker-compose.yml", "run", "--rm", "worker"]
+    assert "worker" in compose["services"] and deploy[7:9] == ["sh", "-c"]
+    body = re.search(r"^deploy\(\) \{\n(.*?)\n\}", (INFRA / "stack.sh").read_text(), re.DOTALL | re.MULTILINE).group(1)
+    stack_deploys = [re.sub(r'"\$BIN/(\w+)"', r"\1", line.strip()) for line in body.splitlines() if "$BIN/" in line]
+    assert deploy[9:] == [" && ".join(stack_deploys)]
 
 
 def test_the_compose_worker_gets_every_variable_the_deployments_read_and_the_stack_s_limits():

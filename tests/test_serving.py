@@ -15,9 +15,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from doc_blocks import exercised_script
 
 import mlc
-from flows.servers import model_server
+from flows.servers import free_port, running
 from mlc.layouts import panorama_layouts
 from mlc.models.checkpoints import SHIPPED_CHECKPOINT, file_sha256, load_horizonnet
 
@@ -33,14 +34,17 @@ def registry(tmp_path_factory) -> dict:
     winner."""
     from flows import tracking
 
-    root = tmp_path_factory.mktemp("registry")
+    # As docs/registry.md has it: the work directory work/mine of the folder that stands in for the repository root.
+    base = tmp_path_factory.mktemp("registry")
+    root = base / "work" / "mine"
+    root.mkdir(parents=True)
     uri = tracking.tracking_uri(root)
     run_id = tracking.client(uri).create_run(tracking.experiment_id(uri, root)).info.run_id
     registered = tracking.register_winner(
         uri, run_id, SHIPPED_CHECKPOINT, {"data_key": "rooms"}, "vote_spread", 0.25, None
     )
     assert (registered.registered_version, registered.champion_version) == ("1", "1")
-    return {"root": root, "uri": uri, "run_id": run_id}
+    return {"base": base, "root": root, "uri": uri, "run_id": run_id}
 
 
 @pytest.fixture(scope="module")
@@ -99,10 +103,14 @@ def test_mlflow_alone_loads_the_champion_and_serves_the_same_numbers(registry, p
     np.testing.assert_allclose(expected["corners"][0], library["corners"][0], atol=1e-4)
     np.testing.assert_allclose(expected["room_height"], library["room_height"], rtol=1e-5)
 
-    served_by = model_server(
-        "models:/room-layout@champion", only_the_store(registry["uri"]), tmp_path / "serve.log", tmp_path
-    )
-    with served_by as url:
+    # docs/registry.md's command, in the folder of its work/mine, with nothing of ours in the environment.
+    port = free_port()
+    here = {"$PWD/.venv/bin": str(BIN), "--port 5001": f"--port {port}"}
+    serve = ["bash", "-c", exercised_script("tests/test_serving.py", "serve", here)]
+    alone = {name: value for name, value in only_the_store(registry["uri"]).items() if name != "MLFLOW_TRACKING_URI"}
+    alone["PATH"] = os.environ["PATH"]
+    url = f"http://127.0.0.1:{port}"
+    with running(serve, f"{url}/ping", tmp_path / "serve.log", alone, registry["base"]):
         request = json.dumps({"inputs": photo.tolist(), "params": {"cam_h": 1.5}}).encode()
         with urllib.request.urlopen(
             urllib.request.Request(f"{url}/invocations", data=request, headers={"Content-Type": "application/json"}),

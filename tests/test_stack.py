@@ -3,20 +3,23 @@ tasks run on a Dask cluster."""
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
 import subprocess
 import sys
 import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
 import pytest
+from doc_blocks import exercised_script, run_exercised
 
 from conftest import postgres_major
-from flows.servers import free_port
+from flows.servers import free_port, stop_group
 from mlc.selection import DEFAULT_SELECTION
 from mlc.synth.generate import SynthConfig, generate_dataset
 
@@ -25,18 +28,18 @@ pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
 TINY = dict(domain="target", views=3, height=64, split="training")
-STACK = [str(REPO / "infra" / "stack.sh")]
-ARRIVAL_QUIET_S = 15
+TEST = "tests/test_stack.py"  # the guides' blocks marked exercised-by this file
 
 
 @dataclass
 class Stack:
-    """A running infra/stack.sh: the environment its commands need, and where the nightly run reads."""
+    """A running infra/stack.sh: the environment its commands need, the folder standing in for the repository
+    root, and the guide's data/mine in it (where the nightly and the on-demand runs read)."""
 
     database: str
     env: dict[str, str]
     root: Path
-    nightly_data: Path
+    data: Path
 
     def mlflow(self):
         from mlflow import MlflowClient
@@ -47,95 +50,61 @@ class Stack:
 
 @pytest.fixture(scope="module", params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
 def stack(request) -> Iterator[Stack]:
-    """infra/stack.sh started and deployed on ``request.param``'s stores, stopped by its recorded PIDs."""
+    """The stack of docs/scheduling.md, started and deployed by the guide's blocks (on ``request.param``'s
+    stores) in a folder that stands in for the repository root, and stopped by its block."""
     database = request.param
     if database == "postgres" and postgres_major() is None:
         pytest.skip("no PostgreSQL server installed (apt-get install postgresql; make test installs it)")
     # Not under pytest's tmp_path: as root the stack runs PostgreSQL as the postgres user, who must reach its folder.
     root = Path(tempfile.mkdtemp(prefix=f"mlc-stack-{database}-"))
     root.chmod(0o755)
-    nightly_data = root / "nightly"
-    env = {
-        **os.environ,
+    drop = ("PREFECT_API_URL", "MLFLOW_TRACKING_URI", "MLFLOW_S3_ENDPOINT_URL", "MLC_STACK_DB", "MLC_STACK_ARTIFACTS")
+    env = {name: value for name, value in os.environ.items() if name not in drop} | {
+        # What the guide leaves at its defaults, moved out of the way of other stacks on this machine.
         "MLC_STACK_DIR": str(root / "stack"),
-        "MLC_STACK_DB": database,
-        "MLC_NIGHTLY_DATA_DIR": str(nightly_data),
         "MLC_BIN": str(BIN),
         "PREFECT_PORT": str(free_port()),
         "MLFLOW_PORT": str(free_port()),
         "POSTGRES_PORT": str(free_port()),
-        "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
-        # The production form, as docker-compose.yml: stores on PostgreSQL, artifacts in an S3 bucket (moto's server).
-        "MLC_STACK_ARTIFACTS": "s3" if database == "postgres" else "files",
         "S3_PORT": str(free_port()),
-        # The watcher's folder, apart from the nightly one; a burst's window and epochs kept short.
-        "MLC_WATCH_DATA_DIR": str(root / "arrivals"),
-        "MLC_ARRIVAL_QUIET": f"PT{ARRIVAL_QUIET_S}S",
-        "MLC_ARRIVAL_EPOCHS": "1",
+        "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
     }
-    for name in ("PREFECT_API_URL", "MLFLOW_TRACKING_URI", "MLFLOW_S3_ENDPOINT_URL"):
-        env.pop(name, None)
+    started = env
     try:
-        started = subprocess.run(STACK + ["start"], env=env, capture_output=True, text=True, timeout=300)
-        assert started.returncode == 0, started.stdout + started.stderr
-        env.update(
-            line.removeprefix("export ").split("=", 1)
-            for line in subprocess.run(
-                STACK + ["env"], env=env, capture_output=True, text=True, check=True
-            ).stdout.splitlines()
-        )
-        deployed = subprocess.run(STACK + ["deploy"], env=env, capture_output=True, text=True, timeout=300, cwd=REPO)
-        assert deployed.returncode == 0, deployed.stdout[-3000:] + deployed.stderr[-3000:]
-        pause_schedules(env["PREFECT_API_URL"], "adapt/nightly")
-        yield Stack(database, env, root, nightly_data)
+        for block in (["stack-on-postgres"] if database == "postgres" else []) + ["stack-start", "arrivals"]:
+            started = run_exercised(TEST, block, started, root, timeout=300).env
+        # The tests run adapt/nightly themselves, and the watcher (tests/test_soak.py tests it) would adapt the rooms
+        # they write into data/mine on its own: neither runs on a schedule here.
+        pause_schedules(started["PREFECT_API_URL"], "adapt/nightly", "watch/captures")
+        yield Stack(database, started, root, root / "data" / "mine")
     finally:
-        stopped = subprocess.run(STACK + ["stop"], env=env, capture_output=True, text=True, timeout=120)
-        assert stopped.returncode == 0, stopped.stderr
+        run_exercised(TEST, "stack-stop", started, root, timeout=120)
         assert not list((root / "stack" / "pids").glob("*.pid"))
         shutil.rmtree(root, ignore_errors=True)
 
 
-def pause_schedules(api_url: str, deployment: str) -> None:
-    """Pause ``deployment``'s schedules (which deletes its scheduled runs): the tests run adapt/nightly
-    themselves, and its cron (02:00 UTC) firing during a test would register a version of its own."""
+def pause_schedules(api_url: str, *deployments: str) -> None:
+    """Pause the deployments' schedules (which deletes their scheduled runs)."""
     from prefect.client.orchestration import get_client
     from prefect.settings import PREFECT_API_URL, temporary_settings
 
     with temporary_settings(updates={PREFECT_API_URL: api_url}), get_client(sync_client=True) as client:
-        found = client.read_deployment_by_name(deployment)
-        for schedule in found.schedules:
-            client.update_deployment_schedule(found.id, schedule.id, active=False)
-        assert not any(s.active for s in client.read_deployment_schedules(found.id))
+        for deployment in deployments:
+            found = client.read_deployment_by_name(deployment)
+            for schedule in found.schedules:
+                client.update_deployment_schedule(found.id, schedule.id, active=False)
+            assert not any(s.active for s in client.read_deployment_schedules(found.id))
 
 
 def test_deployment_runs_on_the_local_stack(stack):
-    data = stack.root / "data"
-    generate_dataset(data, SynthConfig(rooms=2, seed=11, **TINY))
+    generate_dataset(stack.data, SynthConfig(rooms=2, seed=11, **TINY))
     for name in ("mlc-fine-tune", "mlc-registry"):
         limit = subprocess.run(
             [str(BIN / "prefect"), "gcl", "inspect", name], env=stack.env, capture_output=True, text=True, timeout=60
         )
         assert limit.returncode == 0 and "limit" in limit.stdout, limit.stdout + limit.stderr
-    ran = subprocess.run(
-        [
-            str(BIN / "prefect"),
-            "deployment",
-            "run",
-            "adapt/on-demand",
-            "-p",
-            f"data_dir={data}",
-            "-p",
-            "epochs=1",
-            "--watch",
-            "--watch-timeout",
-            "400",
-        ],
-        env=stack.env,
-        capture_output=True,
-        text=True,
-        timeout=450,
-    )
-    assert ran.returncode == 0 and "Completed" in ran.stdout, ran.stdout[-3000:] + ran.stderr[-3000:]
+    ran = run_exercised(TEST, "on-demand", stack.env, stack.root, timeout=450)
+    assert "Completed" in ran.stdout, ran.stdout[-3000:] + ran.stderr[-3000:]
     client = stack.mlflow()
     champion = client.get_model_version_by_alias("room-layout", "champion")
     assert (
@@ -155,7 +124,7 @@ def test_deployment_runs_on_the_local_stack(stack):
             [
                 str(BIN / "mlc"),
                 "adapt",
-                str(data),
+                str(stack.data),
                 "--epochs",
                 str(epochs),
                 "--lr",
@@ -220,22 +189,21 @@ def nightly_run(stack: Stack) -> tuple[dict[str, tuple[int, int]], re.Match]:
 @pytest.mark.parametrize("stack", [pytest.param("postgres", marks=pytest.mark.postgres)], indirect=True)
 def test_nightly_deployment_computes_only_the_new_rooms(stack):
     """Rooms arrive between two nights: only they are ingested, inferred and pseudo-labelled on the
-    second, and the champion moves only if the new model scores lower on the same (grown) rooms."""
-    generate_dataset(stack.nightly_data, SynthConfig(rooms=2, seed=13, **TINY))
+    second, and the champion moves only if the new model scores lower on the same (grown) rooms. The rooms
+    already in data/mine were adapted by the on-demand run in the same work directory (the guide's
+    MLC_WORKDIR), when it ran first: they are cached on the first night too."""
+    adapted = len(listed_rooms(stack.data))
+    generate_dataset(stack.data, SynthConfig(rooms=2, seed=13, **TINY))
     first, _ = nightly_run(stack)
     assert {stage: first[stage] for stage in ("ingest", "infer", "pseudo_labels")} == {
-        "ingest": (2, 0),
-        "infer": (2, 0),
-        "pseudo_labels": (2, 0),
+        stage: (2, adapted) for stage in ("ingest", "infer", "pseudo_labels")
     }
     before = stack.mlflow().get_model_version_by_alias("room-layout", "champion").version
 
-    generate_dataset(stack.nightly_data, SynthConfig(rooms=1, seed=14, **TINY))
+    generate_dataset(stack.data, SynthConfig(rooms=1, seed=14, **TINY))
     second, champion = nightly_run(stack)
     assert {stage: second[stage] for stage in ("ingest", "infer", "pseudo_labels")} == {
-        "ingest": (1, 2),
-        "infer": (1, 2),
-        "pseudo_labels": (1, 2),
+        stage: (1, adapted + 2) for stage in ("ingest", "infer", "pseudo_labels")
     }
     assert second["fine_tune"] == (1, 0)  # the data changed
     score, registered, now, moved, previous = champion.groups()
@@ -243,6 +211,14 @@ def test_nightly_deployment_computes_only_the_new_rooms(stack):
     assert (moved == "moved") == (float(score) < float(previous))
     assert now == (registered if moved == "moved" else str(before))
     assert stack.mlflow().get_model_version_by_alias("room-layout", "champion").version == now
+
+
+def listed_rooms(data: Path) -> list[str]:
+    """The rooms of a data directory's training scene list (none before it has one)."""
+    scene_list = data / "scene_list__training.json"
+    return (
+        [room for room in json.loads(scene_list.read_text()) if not room.startswith("_")] if scene_list.exists() else []
+    )
 
 
 def run_summary(stack: Stack, flow_run_id) -> tuple[dict[str, tuple[int, int]], re.Match]:
@@ -273,12 +249,12 @@ def run_summary(stack: Stack, flow_run_id) -> tuple[dict[str, tuple[int, int]], 
     return stages, champion
 
 
-def test_per_room_tasks_run_on_a_dask_cluster(harness, tmp_path):
+@pytest.mark.parametrize("stack", ["sqlite"], indirect=True)
+def test_per_room_tasks_run_on_a_dask_cluster(stack):
+    """docs/cluster-and-gpu.md's ``mlc adapt`` on a Dask cluster, with its tracking server: the stack's."""
     from distributed import Client, LocalCluster
 
-    from flows.adapt import run_adapt
-
-    data, work = tmp_path / "data", tmp_path / "work"
+    data, work = stack.root / "site-a", stack.root / "work" / "dask"
     generate_dataset(data, SynthConfig(rooms=2, seed=12, **TINY))
     with (
         LocalCluster(
@@ -286,10 +262,56 @@ def test_per_room_tasks_run_on_a_dask_cluster(harness, tmp_path):
         ) as cluster,
         Client(cluster) as client,
     ):
-        summary = run_adapt("dask", cluster.scheduler_address, data_dir=str(data), workdir=str(work), epochs=1)
-        assert summary["registered_version"] == "1"
-        assert summary["stages"]["infer"] == {"computed": 2, "cached": 0, "failed": 0}
+        here = {
+            "http://mlflow.example.com:5000": stack.env["MLFLOW_TRACKING_URI"],
+            "/shared/captures/site-a": str(data),
+            "/shared/mlc/work": str(work),
+            "tcp://HOST:8786": cluster.scheduler_address,
+        }
+        summary = json.loads(run_exercised(TEST, "dask", stack.env, stack.root, here).stdout)
         tasks_seen = client.run_on_scheduler(
             lambda dask_scheduler: sorted({str(key) for key in dask_scheduler.task_prefixes})
         )
     assert any("infer" in prefix for prefix in tasks_seen), tasks_seen
+    assert summary["stages"]["infer"] == {"computed": 2, "cached": 0, "failed": 0}
+    registered = stack.mlflow().get_model_version("room-layout", summary["registered_version"])
+    assert registered.tags["data_key"] == summary["data_key"]  # in the tracking server the guide named
+
+
+@pytest.mark.parametrize("stack", ["sqlite"], indirect=True)
+def test_a_worker_on_another_machine_joins_the_stack_s_pool(stack):
+    """docs/cluster-and-gpu.md's worker for a stack that runs elsewhere (STACK_HOST: here, 127.0.0.1), started
+    without the stack's environment, joins the pool that the deployments run on."""
+    from prefect.client.orchestration import get_client
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    def workers() -> set[str]:
+        with (
+            temporary_settings(updates={PREFECT_API_URL: stack.env["PREFECT_API_URL"]}),
+            get_client(sync_client=True) as client,
+        ):
+            return {worker.name for worker in client.read_workers_for_work_pool("mlc-process")}
+
+    here = {
+        "http://STACK_HOST:4200/api": stack.env["PREFECT_API_URL"],
+        "http://STACK_HOST:5000": stack.env["MLFLOW_TRACKING_URI"],
+    }
+    elsewhere = {name: value for name, value in os.environ.items() if not name.startswith(("PREFECT_", "MLFLOW_"))}
+    elsewhere["PREFECT_HOME"] = str(stack.root / "elsewhere")
+    before, log = workers(), stack.root / "worker-elsewhere.log"
+    with log.open("w") as output:
+        worker = subprocess.Popen(
+            ["bash", "-c", exercised_script(TEST, "worker", here)],
+            cwd=stack.root,
+            env=elsewhere,
+            stdout=output,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
+    try:
+        deadline = time.monotonic() + 180
+        while not workers() - before and worker.poll() is None and time.monotonic() < deadline:
+            time.sleep(1)
+        assert workers() - before, log.read_text()[-3000:]
+    finally:
+        stop_group(worker)
