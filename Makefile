@@ -34,13 +34,13 @@ demo: setup
 	$(BIN)/mlc predict $(DEMO)/data --split training --checkpoint models:/room-layout@champion --workdir $(DEMO)/work --out $(DEMO)/plan
 	@echo "The floor plan of the adapted rooms: $(DEMO)/plan/floor_plan.svg (and .geojson); in 3D: $(DEMO)/plan/building.glb; layouts: $(DEMO)/plan/layouts/"
 
-## The test suite (the ten slowest tests are listed at the end), then the stack on PostgreSQL
-## (tests marked postgres; the server from Debian's packages, installed if missing). One test at a
-## time: on two cores, three pytest-xdist workers ran it in 33 min instead of 44, but servers then
-## missed their start-up deadlines and CI failed.
+## The test suite, the stack on PostgreSQL included (tests marked postgres; the server from Debian's
+## packages, installed if missing); the ten slowest tests are listed at the end. Two test files at a
+## time (pytest-xdist; a file's module fixtures, such as a running stack, stay in one process): every
+## test process runs torch on one thread (tests/conftest.py), so one file at a time left a core idle.
+## Measured on a 2-core AMD EPYC (2026-12-25), the tests not marked postgres: 25:00 one at a time, 16:48 two at a time.
 test: setup postgres lint
-	$(BIN)/python -m pytest -m "not postgres" --durations=10
-	$(BIN)/python -m pytest -m postgres --durations=5
+	$(BIN)/python -m pytest -n 2 --dist loadfile --durations=10
 
 ## The style: ruff's checks and its formatting (configured in pyproject.toml, lines up to 120).
 lint: setup
@@ -56,7 +56,7 @@ postgres:
 ## The fast lane for iteration: every test not marked slow (flows, servers, training runs, benchmarks).
 ## CI runs everything (make test).
 test-fast: setup
-	$(BIN)/python -m pytest -m "not slow" --durations=5
+	$(BIN)/python -m pytest -m "not slow" -n 2 --dist loadfile --durations=5
 
 ## Speed benchmarks; they write their sections into docs/experiments/.
 bench: setup

@@ -14,6 +14,7 @@ examples of outputs and inputs, compared with the real ones.
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
@@ -79,6 +80,24 @@ def substituted(command: str) -> str:
     for big, small in SMALLER.items():
         command = command.replace(big, small)
     return command
+
+
+def json_blocks(guide: str) -> list:
+    """The guide's ```json blocks, parsed: examples of what a command prints or reads."""
+    return [json.loads(block.code) for block in guide_blocks(guide) if block.lang == "json"]
+
+
+def same_shape(example, real) -> bool:
+    """Same keys at every level and the same kinds of leaves (numbers, strings ...)."""
+    if isinstance(example, dict):
+        return (
+            isinstance(real, dict)
+            and example.keys() == real.keys()
+            and all(same_shape(example[k], real[k]) for k in example)
+        )
+    if isinstance(example, (int, float)) and not isinstance(example, bool):
+        return isinstance(real, (int, float)) and not isinstance(real, bool)
+    return type(example) is type(real)
 
 
 # --- blocks that other tests run -------------------------------------------------------------

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from doc_blocks import BIN, DOCS, ELSEWHERE, REPO, Block, commands, guide_blocks, substituted
+from doc_blocks import BIN, DOCS, ELSEWHERE, REPO, Block, commands, guide_blocks, json_blocks, same_shape, substituted
 
 from flows.servers import free_port, stop_group
 from mlc.atomic import write_bytes_atomic
@@ -198,23 +198,6 @@ def official_checkpoint(path: Path, config: HorizonNetConfig) -> dict[str, torch
         path,
     )
     return state_dict
-
-
-def json_blocks(guide: str) -> list:
-    return [json.loads(block.code) for block in guide_blocks(guide) if block.lang == "json"]
-
-
-def same_shape(example, real) -> bool:
-    """Same keys at every level and the same kinds of leaves (numbers, strings ...)."""
-    if isinstance(example, dict):
-        return (
-            isinstance(real, dict)
-            and example.keys() == real.keys()
-            and all(same_shape(example[k], real[k]) for k in example)
-        )
-    if isinstance(example, (int, float)) and not isinstance(example, bool):
-        return isinstance(real, (int, float)) and not isinstance(real, bool)
-    return type(example) is type(real)
 
 
 # --- the guides run in the order a user would follow them --------------------------------------
