@@ -73,8 +73,9 @@ def stack(request) -> Iterator[Stack]:
     try:
         for block in (["stack-on-postgres"] if database == "postgres" else []) + ["stack-start", "arrivals"]:
             started = run_exercised(TEST, block, started, root, timeout=300).env
-        # The tests run adapt/nightly themselves, and the watcher (tests/test_soak.py tests it) would adapt the rooms
-        # they write into data/mine on its own: neither runs on a schedule here.
+        # The tests run adapt/nightly themselves (its cron firing during one would register a version of its own),
+        # and the watcher (tests/test_soak.py tests it) would adapt the rooms they write into data/mine: neither runs
+        # on a schedule here.
         pause_schedules(started["PREFECT_API_URL"], "adapt/nightly", "watch/captures")
         yield Stack(database, started, root, root / "data" / "mine")
     finally:
