@@ -85,13 +85,13 @@ def prefect_server(home: Path, services: bool = True) -> Iterator[str]:
 
 
 @contextlib.contextmanager
-def model_server(model_uri: str, env: dict[str, str], log: Path, cwd: Path | None = None) -> Iterator[str]:
+def model_server(model_uri: str, env: dict[str, str], log: Path) -> Iterator[str]:
     """``mlflow models serve`` of ``model_uri`` in this environment (``--env-manager local``) on a
     free port, with the registry ``env`` names; yields its URL (``/invocations`` answers)."""
     port = free_port()
     serve = [str(BIN / "mlflow"), "models", "serve", "-m", model_uri, "--env-manager", "local"]
     url = f"http://127.0.0.1:{port}"
-    with running(serve + ["--host", "127.0.0.1", "--port", str(port)], f"{url}/ping", log, env, cwd):
+    with running(serve + ["--host", "127.0.0.1", "--port", str(port)], f"{url}/ping", log, env):
         yield url
 
 

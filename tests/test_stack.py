@@ -25,7 +25,6 @@ from mlc.synth.generate import SynthConfig, generate_dataset
 
 pytestmark = pytest.mark.slow
 
-REPO = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
 TINY = dict(domain="target", views=3, height=64, split="training")
 TEST = "tests/test_stack.py"  # the guides' blocks marked exercised-by this file
